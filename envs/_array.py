@@ -1,0 +1,60 @@
+"""The few array operations the dynamics need, for torch tensors, numpy arrays
+and Python floats alike, so each system's equations are written once."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+
+class _Torch:
+    cos, sin, tan, sqrt, atan = torch.cos, torch.sin, torch.tan, torch.sqrt, torch.atan
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return torch.clamp(a, lo, hi)
+
+
+class _Numpy:
+    cos, sin, tan, sqrt, atan = np.cos, np.sin, np.tan, np.sqrt, np.arctan
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return np.clip(a, lo, hi)
+
+
+class _Scalar:
+    cos, sin, tan, sqrt, atan = math.cos, math.sin, math.tan, math.sqrt, math.atan
+
+    @staticmethod
+    def clip(a, lo, hi):
+        return min(max(a, lo), hi)
+
+
+def ops_for(a):
+    """The operation set matching ``a``'s type."""
+    if isinstance(a, torch.Tensor):
+        return _Torch
+    if isinstance(a, np.ndarray | np.generic):
+        return _Numpy
+    return _Scalar
+
+
+def stack_last(cols, like):
+    """Stack a list of [...] columns into [..., d] of ``like``'s kind.
+
+    For torch, stacking on a new leading axis and moving it last keeps every
+    column contiguous, which is what lets compiled kernels vectorise.
+    """
+    if isinstance(like, torch.Tensor):
+        return torch.stack(cols, 0).movedim(0, -1)
+    return np.stack(cols, axis=-1)
+
+
+def columns(x):
+    """Split [..., d] into a list of d columns [...]."""
+    if isinstance(x, torch.Tensor):
+        return list(x.unbind(-1))
+    return [x[..., i] for i in range(x.shape[-1])]

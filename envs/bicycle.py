@@ -1,0 +1,258 @@
+"""The paper's 5-D kinematic bicycle as a Gymnasium environment.
+
+State x = (px, py, v, phi, delta): position [m], speed [m/s], heading [rad],
+steering angle [rad]. Controls u = (a, omega): acceleration [m/s^2] and
+steering rate [rad/s], each in [-2, 2]. With wheelbase L = 1:
+
+    px' = v cos(phi),  py' = v sin(phi),  v' = a,  phi' = (v / L) tan(delta),  delta' = omega.
+
+The simulator is forward Euler with step ``sim_dt`` = 0.001 s (the paper's
+black-box step), heading wrapped into [-pi, pi). The vehicle has a steering lock
+at +-pi/3 and a speed range of [-1, 6] m/s; both lie strictly outside the
+analysis box (delta in [-pi/6, pi/6], v in [0, 5]), so from any state in that box
+one black-box step follows the equations above exactly.
+
+Failure set: the disc of radius 2.5 at the origin, l(x) = |(px, py)| - 2.5.
+Task: drive from the west side of the obstacle to the goal at (4, 0).
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from envs._array import columns, ops_for, stack_last
+
+__all__ = ["BicycleEnv", "dynamics", "drift", "input_matrix", "simulate", "failure_margin"]
+
+STATE_NAMES = ("px", "py", "v", "phi", "delta")
+CONTROL_NAMES = ("a", "omega")
+STATE_LOW = (-5.0, -5.0, 0.0, -math.pi, -math.pi / 6)
+STATE_HIGH = (5.0, 5.0, 5.0, math.pi, math.pi / 6)
+CONTROL_LIMIT = 2.0
+WHEELBASE = 1.0
+OBSTACLE_RADIUS = 2.5
+HORIZON = 2.0
+SIM_DT = 0.001
+SPEED_RANGE = (-1.0, 6.0)
+STEERING_LOCK = math.pi / 3
+ARENA = 5.0  # |px|, |py| beyond this end the episode
+POSITION_LIMIT = 10.0  # states (and observations) keep |px|, |py| within this
+
+
+def _derivatives(v, phi, delta, a, omega, ops, wheelbase):
+    """The right-hand side, column by column, for any array type."""
+    return (v * ops.cos(phi), v * ops.sin(phi), a, v * ops.tan(delta) / wheelbase, omega)
+
+
+def _euler(cols, a, omega, h, ops, wheelbase):
+    """One Euler step of length h on the 5 state columns, with the vehicle's limits."""
+    px, py, v, phi, delta = cols
+    dpx, dpy, dv, dphi, ddelta = _derivatives(v, phi, delta, a, omega, ops, wheelbase)
+    return [
+        px + h * dpx,
+        py + h * dpy,
+        ops.clip(v + h * dv, *SPEED_RANGE),
+        (phi + h * dphi + math.pi) % (2 * math.pi) - math.pi,
+        ops.clip(delta + h * ddelta, -STEERING_LOCK, STEERING_LOCK),
+    ]
+
+
+def dynamics(x, u, wheelbase: float = WHEELBASE):
+    """f(x, u): x [..., 5], u [..., 2] (torch or numpy) -> [..., 5]."""
+    _, _, v, phi, delta = columns(x)
+    a, omega = columns(u)
+    return stack_last(list(_derivatives(v, phi, delta, a, omega, ops_for(x), wheelbase)), x)
+
+
+def drift(x: torch.Tensor, wheelbase: float = WHEELBASE) -> torch.Tensor:
+    """f0(x) = f(x, 0): [B, 5] -> [B, 5] (white-box reference only)."""
+    return dynamics(x, torch.zeros(*x.shape[:-1], 2, dtype=x.dtype, device=x.device), wheelbase)
+
+
+def input_matrix(x: torch.Tensor, wheelbase: float = WHEELBASE) -> torch.Tensor:
+    """G(x) with f = f0 + G u: [B, 5] -> [B, 5, 2], read off f column by column."""
+    f0 = drift(x, wheelbase)
+    eye = torch.eye(2, dtype=x.dtype, device=x.device)
+    return torch.stack([dynamics(x, eye[j].expand(*x.shape[:-1], 2), wheelbase) - f0 for j in range(2)], -1)
+
+
+def simulate(x: torch.Tensor, u: torch.Tensor, dt: float, sim_dt: float = SIM_DT,
+             wheelbase: float = WHEELBASE) -> torch.Tensor:
+    """The batched black box: the state dt seconds later under constant u.
+
+    x: [B, 5], u: [B, 2] (any float dtype, any device); dt must be a whole
+    number of ``sim_dt`` steps. Returns [B, 5] in x's dtype.
+    """
+    steps = _substeps(dt, sim_dt)
+    cols = columns(x)
+    a, omega = columns(u)
+    ops = ops_for(x)
+    for _ in range(steps):
+        cols = _euler(cols, a, omega, sim_dt, ops, wheelbase)
+    return stack_last(cols, x)
+
+
+def failure_margin(x):
+    """l(x) = |(px, py)| - 2.5: [..., 5] (numpy or torch) -> [...]; <= 0 is failure."""
+    return _margin(x[..., 0], x[..., 1])
+
+
+def _margin(px, py):
+    return (px ** 2 + py ** 2) ** 0.5 - OBSTACLE_RADIUS
+
+
+def _substeps(dt: float, sim_dt: float) -> int:
+    steps = round(dt / sim_dt)
+    if steps < 1 or abs(steps * sim_dt - dt) > 1e-9 * max(1.0, dt):
+        raise ValueError(f"dt={dt} s must be a positive whole multiple of sim_dt={sim_dt} s")
+    return steps
+
+
+class BicycleEnv(gym.Env):
+    """Drive a kinematic bicycle past a disc obstacle to a goal.
+
+    Observation: the state (px, py, v, phi, delta) as float32. Action: (a, omega)
+    in [-2, 2]^2, clipped to the box; NaN raises. Each step holds the action for
+    ``control_dt`` seconds (``control_dt / sim_dt`` Euler steps).
+
+    Reward: progress towards the goal [m] each step, minus 0.01 per step, plus 10
+    on reaching it. ``info``: ``cost`` = 1.0 if the vehicle was inside the failure
+    set at any instant of the step (Safety-Gymnasium's convention), ``failure``,
+    ``failure_margin`` (the smallest l over the step), ``goal_reached``,
+    ``out_of_arena``. The episode terminates at the goal, on leaving the arena
+    |px|, |py| <= 5, and on failure unless ``terminate_on_failure=False``.
+    Observations stay within |px|, |py| <= 10, the vehicle's speed range and
+    steering lock, and a heading in [-pi, pi].
+
+    ``reset(options={"state": x})`` starts from x; ``unwrapped.state`` reads it back.
+
+    >>> import gymnasium as gym, safe_gym
+    >>> env = gym.make("safe_gym/Bicycle-v0")
+    >>> obs, info = env.reset(seed=0, options={"state": [-4.0, 0.0, 1.0, 0.0, 0.0]})
+    >>> obs.round(3).tolist()
+    [-4.0, 0.0, 1.0, 0.0, 0.0]
+    >>> obs, reward, terminated, truncated, info = env.step([2.0, 0.0])
+    >>> round(float(obs[0]), 3), round(float(obs[2]), 3), info["cost"]
+    (-3.948, 1.1, 0.0)
+    """
+
+    metadata = {"render_modes": []}
+
+    # The safety problem, as plain data (see DESIGN.md).
+    state_names = STATE_NAMES
+    control_names = CONTROL_NAMES
+    state_low = np.array(STATE_LOW)
+    state_high = np.array(STATE_HIGH)
+    periodic_dims = (3,)
+    horizon = HORIZON
+
+    def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, wheelbase: float = WHEELBASE,
+                 goal: tuple[float, float] = (4.0, 0.0), goal_radius: float = 0.5,
+                 terminate_on_failure: bool = True, render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"BicycleEnv has no render modes, got render_mode={render_mode!r}")
+        if not (sim_dt > 0 and wheelbase > 0 and goal_radius > 0):
+            raise ValueError("sim_dt, wheelbase and goal_radius must be positive")
+        self._steps_per_action = _substeps(control_dt, sim_dt)
+        self.dt = float(control_dt)
+        self.sim_dt = float(sim_dt)
+        self.wheelbase = float(wheelbase)
+        self.goal = (float(goal[0]), float(goal[1]))
+        self.goal_radius = float(goal_radius)
+        self.terminate_on_failure = bool(terminate_on_failure)
+        self.action_space = spaces.Box(-CONTROL_LIMIT, CONTROL_LIMIT, shape=(2,), dtype=np.float32)
+        lim = POSITION_LIMIT
+        self.observation_space = spaces.Box(
+            low=np.array([-lim, -lim, SPEED_RANGE[0], -math.pi, -STEERING_LOCK], dtype=np.float32),
+            high=np.array([lim, lim, SPEED_RANGE[1], math.pi, STEERING_LOCK], dtype=np.float32),
+            dtype=np.float32,
+        )
+        self._state = np.zeros(5)
+
+    # -- the black-box interface -------------------------------------------------
+
+    @property
+    def state(self) -> np.ndarray:
+        """The current state, a float64 copy."""
+        return self._state.copy()
+
+    def failure_margin(self, x):
+        """l(x) for x [..., 5], numpy or torch."""
+        return failure_margin(x)
+
+    def simulate(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
+        """Batched transitions: x [B, 5], u [B, 2] -> x after dt seconds."""
+        return simulate(x, u, dt, self.sim_dt, self.wheelbase)
+
+    def drift(self, x: torch.Tensor) -> torch.Tensor:
+        """White-box f0(x), for reference solutions only."""
+        return drift(x, self.wheelbase)
+
+    def input_matrix(self, x: torch.Tensor) -> torch.Tensor:
+        """White-box G(x), for reference solutions only."""
+        return input_matrix(x, self.wheelbase)
+
+    # -- gymnasium ---------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if options and options.get("state") is not None:
+            self._state = self._checked_state(options["state"])
+        else:
+            r = self.np_random
+            self._state = np.array([r.uniform(-4.5, -3.5), r.uniform(-1.5, 1.5), r.uniform(0.5, 1.5),
+                                    r.uniform(-math.pi / 8, math.pi / 8), 0.0])
+        return self._obs(), self._info(float(failure_margin(self._state)), False)
+
+    def step(self, action):
+        a, omega = self._checked_action(action)
+        before = self._goal_distance()
+        # Python floats: a scalar loop is ten times faster than numpy on one state.
+        cols, ops, lowest = self._state.tolist(), ops_for(0.0), math.inf
+        for _ in range(self._steps_per_action):
+            cols = _euler(cols, a, omega, self.sim_dt, ops, self.wheelbase)
+            lowest = min(lowest, _margin(cols[0], cols[1]))
+        self._state = np.array(cols)
+        failed = lowest <= 0.0
+        reached = self._goal_distance() <= self.goal_radius
+        out = max(abs(cols[0]), abs(cols[1])) > ARENA
+        reward = before - self._goal_distance() - 0.01 + (10.0 if reached else 0.0)
+        terminated = reached or out or (failed and self.terminate_on_failure)
+        info = self._info(lowest, failed)
+        info.update(goal_reached=reached, out_of_arena=out)
+        return self._obs(), float(reward), bool(terminated), False, info
+
+    # -- helpers -----------------------------------------------------------------
+
+    def _obs(self) -> np.ndarray:
+        return self._state.astype(np.float32)
+
+    def _info(self, margin: float, failed: bool) -> dict:
+        return {"cost": 1.0 if failed else 0.0, "failure": bool(failed), "failure_margin": float(margin)}
+
+    def _goal_distance(self) -> float:
+        return math.hypot(self._state[0] - self.goal[0], self._state[1] - self.goal[1])
+
+    def _checked_state(self, x) -> np.ndarray:
+        x = np.array(x, dtype=np.float64).reshape(-1)
+        if x.shape != (5,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"state must be 5 finite numbers (px, py, v, phi, delta), got {x!r}")
+        inside = (max(abs(x[0]), abs(x[1])) <= POSITION_LIMIT and SPEED_RANGE[0] <= x[2] <= SPEED_RANGE[1]
+                  and abs(x[4]) <= STEERING_LOCK)
+        if not inside:
+            raise ValueError(f"state {x.tolist()} is outside the vehicle's range: |px|, |py| <= {POSITION_LIMIT} m, "
+                             f"speed in {SPEED_RANGE} m/s, |steering| <= {STEERING_LOCK:.4f} rad")
+        x[3] = (x[3] + math.pi) % (2 * math.pi) - math.pi
+        return x
+
+    def _checked_action(self, action) -> tuple[float, float]:
+        u = np.asarray(action, dtype=np.float64).reshape(-1)
+        if u.shape != (2,) or not np.all(np.isfinite(u)):
+            raise ValueError(f"action must be 2 finite numbers (a, omega), got {action!r}")
+        u = np.clip(u, -CONTROL_LIMIT, CONTROL_LIMIT)
+        return float(u[0]), float(u[1])

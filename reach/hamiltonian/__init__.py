@@ -1,0 +1,16 @@
+"""Hamiltonian estimators, one interface (``Hamiltonian``):
+``H(x, p)``, ``optimal_control(x, p)``, ``dissipation(x)``."""
+
+from reach.hamiltonian.analytic import ControlAffineHamiltonian
+from reach.hamiltonian.base import Hamiltonian
+from reach.hamiltonian.corners import AxisCornerHamiltonian, CornerHamiltonian
+from reach.hamiltonian.sampled import ProjectedFlowMax, SampledHamiltonian
+
+__all__ = [
+    "AxisCornerHamiltonian",
+    "ControlAffineHamiltonian",
+    "CornerHamiltonian",
+    "Hamiltonian",
+    "ProjectedFlowMax",
+    "SampledHamiltonian",
+]

@@ -1,0 +1,158 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+
+import safe_gym
+from envs import bicycle
+from envs.bicycle import BicycleEnv
+
+
+def test_gymnasium_check_env(bicycle):
+    check_env(bicycle.unwrapped, skip_render_check=True)
+
+
+def test_sb3_check_env():
+    sb3_env_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    sb3_env_checker.check_env(BicycleEnv(), warn=True)
+
+
+def test_registered_by_import_and_by_module_prefix():
+    assert "safe_gym/Bicycle-v0" in gym.registry
+    env = gym.make("safe_gym:safe_gym/Bicycle-v0")
+    assert isinstance(env.unwrapped, BicycleEnv)
+    assert env.spec.max_episode_steps == 200
+
+
+def test_dynamics_are_the_papers_equations():
+    x = torch.tensor([[1.0, -2.0, 3.0, 0.7, -0.3]], dtype=torch.float64)
+    u = torch.tensor([[0.5, -1.5]], dtype=torch.float64)
+    v, phi, delta = 3.0, 0.7, -0.3
+    expected = [v * math.cos(phi), v * math.sin(phi), 0.5, v * math.tan(delta) / 1.0, -1.5]
+    assert torch.allclose(bicycle.dynamics(x, u), torch.tensor([expected], dtype=torch.float64))
+    assert np.allclose(bicycle.dynamics(x.numpy(), u.numpy()), [expected])
+
+
+def test_simulate_is_euler_with_sim_dt():
+    x = torch.tensor([[1.0, -2.0, 3.0, 0.7, -0.3]], dtype=torch.float64)
+    u = torch.tensor([[0.5, -1.5]], dtype=torch.float64)
+    one = bicycle.simulate(x, u, 0.001)
+    assert torch.allclose(one, x + 0.001 * bicycle.dynamics(x, u), atol=1e-15)
+    two = bicycle.simulate(bicycle.simulate(x, u, 0.001), u, 0.001)
+    assert torch.equal(bicycle.simulate(x, u, 0.002), two)
+    with pytest.raises(ValueError, match="whole multiple"):
+        bicycle.simulate(x, u, 0.0015)
+
+
+def test_simulate_wraps_heading_and_applies_vehicle_limits():
+    x = torch.tensor([[0.0, 0.0, 5.999, math.pi - 1e-4, math.pi / 3 - 1e-4]], dtype=torch.float64)
+    u = torch.tensor([[2.0, 2.0]], dtype=torch.float64)
+    out = bicycle.simulate(x, u, 0.01)
+    assert -math.pi <= out[0, 3] < 0  # crossed +pi, wrapped
+    assert out[0, 2] == 6.0 and out[0, 4] == pytest.approx(math.pi / 3)
+
+
+def test_box_edges_follow_the_equations_exactly(bicycle_problem):
+    # The vehicle's limits lie outside the analysis box: one black-box step from
+    # any corner of the box is a plain Euler step of f.
+    corners = bicycle_problem.state_box.corners(dtype=torch.float64)
+    for u in bicycle_problem.control_box.corners(dtype=torch.float64):
+        uu = u.expand(len(corners), 2)
+        got = bicycle.simulate(corners, uu, 0.001)
+        want = bicycle_problem.wrap_state(corners + 0.001 * bicycle.dynamics(corners, uu))
+        assert torch.allclose(got, want, atol=1e-12)
+
+
+def test_drift_and_input_matrix_reassemble_f():
+    x = torch.randn(50, 5, dtype=torch.float64)
+    u = torch.randn(50, 2, dtype=torch.float64)
+    f = bicycle.drift(x) + (bicycle.input_matrix(x) @ u[:, :, None])[:, :, 0]
+    assert torch.allclose(f, bicycle.dynamics(x, u))
+
+
+def test_reset_to_state_and_read_back(bicycle):
+    x = [-3.0, 1.0, 2.0, 3 * math.pi / 2, 0.1]
+    obs, info = bicycle.reset(options={"state": x})
+    state = bicycle.unwrapped.state
+    assert state.dtype == np.float64 and state[3] == pytest.approx(-math.pi / 2)
+    state[0] = 99.0  # a copy: the env is untouched
+    assert bicycle.unwrapped.state[0] == -3.0
+    assert obs.dtype == np.float32 and info["cost"] == 0.0
+    with pytest.raises(ValueError, match="5 finite numbers"):
+        bicycle.reset(options={"state": [0.0, 0.0, float("nan"), 0.0, 0.0]})
+    with pytest.raises(ValueError, match="outside the vehicle's range"):
+        bicycle.reset(options={"state": [0.0, 0.0, 9.0, 0.0, 0.0]})
+    with pytest.raises(ValueError, match="outside the vehicle's range"):
+        bicycle.reset(options={"state": [0.0, 11.0, 1.0, 0.0, 0.0]})
+
+
+def test_step_advances_control_dt_and_matches_simulate():
+    env = BicycleEnv(control_dt=0.05)
+    x0 = np.array([-4.0, 1.0, 1.5, 0.2, 0.05])
+    env.reset(options={"state": x0})
+    env.step(np.array([1.0, -0.5], dtype=np.float32))
+    batched = bicycle.simulate(torch.tensor(x0[None]), torch.tensor([[1.0, -0.5]], dtype=torch.float64), 0.05)
+    assert np.allclose(env.state, batched[0].numpy(), atol=1e-12)
+
+
+def test_cost_failure_and_termination():
+    env = BicycleEnv()
+    env.reset(options={"state": [-2.55, 0.0, 2.0, 0.0, 0.0]})  # 5 cm from the disc, heading in
+    _, _, terminated, _, info = env.step([0.0, 0.0])
+    assert info["failure"] and info["cost"] == 1.0 and info["failure_margin"] <= 0 and terminated
+    env = BicycleEnv(terminate_on_failure=False)
+    env.reset(options={"state": [-2.55, 0.0, 2.0, 0.0, 0.0]})
+    _, _, terminated, _, info = env.step([0.0, 0.0])
+    assert info["cost"] == 1.0 and not terminated
+
+
+def test_goal_reward_and_arena():
+    env = BicycleEnv()
+    env.reset(options={"state": [3.0, 0.0, 1.0, 0.0, 0.0]})
+    _, reward, terminated, _, info = env.step([0.0, 0.0])
+    assert not info["goal_reached"] and reward == pytest.approx(0.05 - 0.01)
+    env.reset(options={"state": [3.48, 0.0, 1.0, 0.0, 0.0]})
+    _, reward, terminated, _, info = env.step([0.0, 0.0])
+    assert info["goal_reached"] and terminated and reward > 10
+    env.reset(options={"state": [4.98, -3.0, 1.0, 0.0, 0.0]})
+    *_, terminated, _, info = env.step([0.0, 0.0])
+    assert info["out_of_arena"] and terminated
+
+
+def test_actions_are_clipped_and_nan_raises():
+    env = BicycleEnv()
+    env.reset(options={"state": [-4.0, 0.0, 1.0, 0.0, 0.0]})
+    env.step([100.0, 0.0])
+    assert env.state[2] == pytest.approx(1.0 + 2.0 * 0.05)
+    with pytest.raises(ValueError, match="2 finite numbers"):
+        env.step([float("nan"), 0.0])
+
+
+def test_problem_description_is_plain_data(bicycle):
+    base = bicycle.unwrapped
+    assert base.state_low.tolist() == [-5, -5, 0, -math.pi, -math.pi / 6]
+    assert base.periodic_dims == (3,) and base.horizon == 2.0 and base.sim_dt == 0.001
+    x = np.array([[3.0, 4.0, 0, 0, 0], [0, 0, 0, 0, 0]])
+    assert np.allclose(base.failure_margin(x), [2.5, -2.5])
+    assert torch.allclose(base.failure_margin(torch.tensor(x)), torch.tensor([2.5, -2.5], dtype=torch.float64))
+
+
+def test_random_agent_runs_an_episode(bicycle):
+    bicycle.action_space.seed(0)
+    bicycle.reset(seed=0)
+    steps = 0
+    while True:
+        *_, terminated, truncated, _ = bicycle.step(bicycle.action_space.sample())
+        steps += 1
+        if terminated or truncated:
+            break
+    assert 1 <= steps <= 200
+
+
+def test_seeded_resets_repeat():
+    a, b = BicycleEnv(), BicycleEnv()
+    assert np.array_equal(a.reset(seed=3)[0], b.reset(seed=3)[0])
+    assert safe_gym.__version__
