@@ -16,7 +16,7 @@ from collections.abc import Callable
 
 import torch
 
-from reach.hamiltonian.base import Hamiltonian
+from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian, compact_columns
 from reach.problem import Box
 
 __all__ = ["ControlAffineHamiltonian"]
@@ -43,8 +43,50 @@ class ControlAffineHamiltonian(Hamiltonian):
         h = (p * self.drift(x)).sum(-1) + (s * (lo + hi) / 2).sum(-1) + (s.abs() * (hi - lo) / 2).sum(-1)
         return h, torch.where(s >= 0, hi, lo)
 
+    def _frozen(self, states, shape, chunk_size):
+        return _FrozenControlAffine(self, states, shape, chunk_size)
+
     def _dissipation(self, x):
         lo, hi = self.control_box.tensors(x.device, x.dtype)
         g = self.input_matrix(x)
         centre_flow = self.drift(x) + g @ ((lo + hi) / 2)
         return centre_flow.abs() + g.abs() @ ((hi - lo) / 2)
+
+
+class _FrozenControlAffine(FrozenHamiltonian):
+    """f0 and G evaluated once at the states, kept as [*shape] columns."""
+
+    def __init__(self, h: ControlAffineHamiltonian, states, shape, chunk_size):
+        f0, g, alpha = [], [], []
+        for i in range(0, states.shape[0], chunk_size):
+            x = states[i:i + chunk_size]
+            f0.append(h.drift(x))
+            g.append(h.input_matrix(x))
+            alpha.append(h._dissipation(x))
+        f0, g, alpha = torch.cat(f0), torch.cat(g), torch.cat(alpha)
+        n, m = g.shape[1], g.shape[2]
+        cols = compact_columns([f0[:, i].reshape(shape).contiguous() for i in range(n)]
+                               + [g[:, i, j].reshape(shape).contiguous() for i in range(n) for j in range(m)])
+        self.f0 = cols[:n]
+        self.g = [cols[n + i * m: n + (i + 1) * m] for i in range(n)]
+        self.alpha = compact_columns([alpha[:, i].reshape(shape).contiguous() for i in range(n)])
+        lo, hi = h.control_box.low, h.control_box.high
+        self.centre = [(a + b) / 2 for a, b in zip(lo, hi)]
+        self.radius = [(b - a) / 2 for a, b in zip(lo, hi)]
+
+    def hamiltonian(self, p):
+        h = _dot(p, self.f0)
+        for j, (c, r) in enumerate(zip(self.centre, self.radius)):
+            s = _dot(p, [gi[j] for gi in self.g])
+            if not isinstance(s, float):
+                h = h + c * s + r * s.abs()
+        return h
+
+    def dissipation(self):
+        return self.alpha
+
+
+def _dot(p, cols):
+    """sum_i p_i * cols_i, skipping the columns that are exactly zero."""
+    terms = [pi * c for pi, c in zip(p, cols) if not (isinstance(c, float) and c == 0.0)]
+    return sum(terms[1:], terms[0]) if terms else 0.0

@@ -18,7 +18,7 @@ import torch
 
 from reach.blackbox import BlackBox, flow
 from reach.hamiltonian.base import Hamiltonian
-from reach.hamiltonian.sampled import ProjectedFlowMax
+from reach.hamiltonian.sampled import ProjectedFlowMax, freeze_candidates
 from reach.problem import ReachProblem
 
 __all__ = ["AxisCornerHamiltonian", "CornerHamiltonian"]
@@ -47,6 +47,10 @@ class CornerHamiltonian(Hamiltonian):
 
     def _dissipation(self, x):
         return self.kernel(x, torch.zeros_like(x), self.corners.to(x.device, x.dtype), abs_max=True)[2]
+
+    def _frozen(self, states, shape, chunk_size):
+        k = self.kernel
+        return freeze_candidates(self, k.blackbox, k.problem, self.corners, states, shape, chunk_size, k.query_dtype)
 
 
 class AxisCornerHamiltonian(Hamiltonian):

@@ -15,10 +15,12 @@ import torch
 
 from reach._checks import as_batch, check_finite, check_same_batch
 from reach.blackbox import BlackBox, flow_columns
-from reach.hamiltonian.base import Hamiltonian
+from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian, compact_columns
 from reach.problem import ReachProblem
 
-__all__ = ["ProjectedFlowMax", "SampledHamiltonian"]
+__all__ = ["ProjectedFlowMax", "SampledHamiltonian", "candidate_flows"]
+
+FROZEN_BYTES = 4 * 2 ** 30  # flows cached per state above this fall back to chunked evaluation
 
 
 class ProjectedFlowMax:
@@ -106,6 +108,55 @@ class ProjectedFlowMax:
         return h, idx, (torch.stack([c.abs().amax(1) for c in f], -1) if abs_max else None)
 
 
+def candidate_flows(blackbox: BlackBox, problem: ReachProblem, states: torch.Tensor, controls: torch.Tensor,
+                    *, chunk_size: int = 2 ** 17, query_dtype: torch.dtype | None = torch.float64) -> torch.Tensor:
+    """Flows of every state under every control: states [N, n], controls [K, m] -> [K, n, N].
+
+    Returned in the states' dtype; queried in ``query_dtype``. Laid out so that
+    each (control, coordinate) pair is one contiguous [N] vector.
+    """
+    k, n = controls.shape[0], problem.state_dim
+    out = torch.empty(k, n, states.shape[0], dtype=states.dtype, device=states.device)
+    per = max(1, chunk_size // k)
+    q = query_dtype or states.dtype
+    for i in range(0, states.shape[0], per):
+        x = states[i:i + per].to(q)
+        rows = x.shape[0]
+        u = controls.to(x.device, q).repeat(rows, 1)
+        cols = flow_columns(blackbox, problem, x.repeat_interleave(k, 0), u)
+        out[:, :, i:i + rows] = torch.stack(cols, 0).reshape(n, rows, k).permute(2, 0, 1).to(states.dtype)
+    return out
+
+
+class FrozenCandidates(FrozenHamiltonian):
+    """max_k <p, F_k> with the flows F of K candidate controls cached per state."""
+
+    def __init__(self, flows: torch.Tensor, shape: tuple[int, ...]):
+        k, n = flows.shape[:2]
+        cols = compact_columns([flows[c, i].reshape(shape) for c in range(k) for i in range(n)])
+        self.flows = [cols[c * n:(c + 1) * n] for c in range(k)]
+        self.alpha = compact_columns([flows[:, i].abs().amax(0).reshape(shape) for i in range(n)])
+
+    def hamiltonian(self, p):
+        h = None
+        for f in self.flows:
+            proj = sum((pi * fi for pi, fi in zip(p[1:], f[1:])), p[0] * f[0])
+            h = proj if h is None else torch.maximum(h, proj)
+        return h
+
+    def dissipation(self):
+        return self.alpha
+
+
+def freeze_candidates(h: Hamiltonian, blackbox, problem, controls, states, shape, chunk_size, query_dtype):
+    """The cached form when K * n * N values fit in ``FROZEN_BYTES``, else the chunked one."""
+    if controls.shape[0] * states.numel() * states.element_size() > FROZEN_BYTES:
+        return Hamiltonian._frozen(h, states, shape, chunk_size)
+    flows = candidate_flows(blackbox, problem, states, controls.to(states.device),
+                            chunk_size=max(chunk_size, controls.shape[0]), query_dtype=query_dtype)
+    return FrozenCandidates(flows, shape)
+
+
 def _pad(t: torch.Tensor, rows: int) -> torch.Tensor:
     """Extend t along dim 0 to ``rows`` by repeating its last row."""
     return torch.cat([t, t[-1:].expand(rows - t.shape[0], *t.shape[1:])])
@@ -139,3 +190,7 @@ class SampledHamiltonian(Hamiltonian):
 
     def _dissipation(self, x):
         return self.kernel(x, torch.zeros_like(x), self.controls.to(x.device, x.dtype), abs_max=True)[2]
+
+    def _frozen(self, states, shape, chunk_size):
+        k = self.kernel
+        return freeze_candidates(self, k.blackbox, k.problem, self.controls, states, shape, chunk_size, k.query_dtype)

@@ -1,0 +1,135 @@
+"""A regular grid on a box, hj_reachability's lattice: each axis is
+linspace(lo, hi, n) with both ends, except periodic axes, which exclude hi
+(spacing (hi - lo) / n) because hi is lo again."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+
+import torch
+
+from reach._checks import as_batch
+
+__all__ = ["Grid"]
+
+
+class Grid:
+    """Nodes of a box in R^d.
+
+    >>> g = Grid((0.0, -1.0), (1.0, 1.0), shape=(3, 4), periodic_dims=(1,))
+    >>> g.spacing
+    (0.5, 0.5)
+    >>> g.coordinates[1].tolist()
+    [-1.0, -0.5, 0.0, 0.5]
+    """
+
+    def __init__(self, lo: Sequence[float], hi: Sequence[float], shape: Sequence[int],
+                 periodic_dims: Sequence[int] = ()) -> None:
+        lo, hi, shape = tuple(map(float, lo)), tuple(map(float, hi)), tuple(map(int, shape))
+        if not (len(lo) == len(hi) == len(shape)) or not shape:
+            raise ValueError(f"Grid: lo, hi and shape need the same length, got {len(lo)}, {len(hi)}, {len(shape)}")
+        if any(n < 3 for n in shape):
+            raise ValueError(f"Grid: every axis needs at least 3 nodes, got shape {shape}")
+        if any(h <= low for low, h in zip(lo, hi)):
+            raise ValueError(f"Grid: need lo < hi on every axis, got {lo} and {hi}")
+        periodic = tuple(sorted(set(int(d) for d in periodic_dims)))
+        if any(d < 0 or d >= len(shape) for d in periodic):
+            raise ValueError(f"Grid: periodic_dims {periodic} out of range for {len(shape)} axes")
+        self.lo, self.hi, self.shape, self.periodic_dims = lo, hi, shape, periodic
+        self.spacing = tuple((h - low) / (n if d in periodic else n - 1)
+                             for d, (low, h, n) in enumerate(zip(lo, hi, shape)))
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
+
+    @property
+    def size(self) -> int:
+        n = 1
+        for s in self.shape:
+            n *= s
+        return n
+
+    def is_periodic(self, axis: int) -> bool:
+        return axis in self.periodic_dims
+
+    @property
+    def coordinates(self) -> list[torch.Tensor]:
+        """Node coordinates of each axis (float64)."""
+        return [self.lo[d] + self.spacing[d] * torch.arange(n, dtype=torch.float64) for d, n in enumerate(self.shape)]
+
+    def states(self, start: int = 0, stop: int | None = None, *, device=None, dtype=torch.float32) -> torch.Tensor:
+        """Nodes with flat (C-order) indices in [start, stop), as [stop - start, d]."""
+        stop = self.size if stop is None else stop
+        flat = torch.arange(start, stop, device=device)
+        cols = []
+        for d in reversed(range(self.ndim)):
+            n = self.shape[d]
+            cols.append(self.lo[d] + self.spacing[d] * (flat % n).to(torch.float64))
+            flat = flat // n
+        return torch.stack(cols[::-1], dim=1).to(dtype)
+
+    def chunks(self, chunk_size: int, **kw) -> Iterator[tuple[int, int, torch.Tensor]]:
+        """(start, stop, states) over all nodes, ``chunk_size`` at a time."""
+        for start in range(0, self.size, chunk_size):
+            stop = min(start + chunk_size, self.size)
+            yield start, stop, self.states(start, stop, **kw)
+
+    def contains(self, x: torch.Tensor) -> torch.Tensor:
+        """x: [B, d] -> [B] bool; periodic axes never leave the grid."""
+        x = as_batch("x", x, self.ndim)
+        inside = torch.ones(x.shape[0], dtype=torch.bool, device=x.device)
+        for d in range(self.ndim):
+            if not self.is_periodic(d):
+                inside &= (x[:, d] >= self.lo[d]) & (x[:, d] <= self.hi[d])
+        return inside
+
+    def interpolate(self, values: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+        """Multilinear interpolation of node values at states x: [B, d] -> [B] (or [B, k]).
+
+        ``values`` has the grid's shape, optionally with a trailing channel axis of
+        size k. States outside the box are clamped to it on non-periodic axes (the
+        value at the nearest boundary point); ``contains`` says which ones were.
+        """
+        x = as_batch("x", x, self.ndim)
+        channels = values.ndim == self.ndim + 1
+        if tuple(values.shape[: self.ndim]) != self.shape:
+            raise ValueError(f"values of shape {tuple(values.shape)} do not match the grid {self.shape}")
+        flat = values.reshape(self.size, -1)
+        x = x.to(flat.dtype)
+        lower, upper, weight = [], [], []
+        for d in range(self.ndim):
+            n = self.shape[d]
+            pos = (x[:, d] - self.lo[d]) / self.spacing[d]
+            if self.is_periodic(d):
+                pos = torch.remainder(pos, n)
+                i0 = pos.floor().clamp(0, n - 1)
+                i1 = (i0 + 1) % n
+            else:
+                pos = pos.clamp(0, n - 1)
+                i0 = pos.floor().clamp(0, n - 2)
+                i1 = i0 + 1
+            lower.append(i0.long())
+            upper.append(i1.long())
+            weight.append((pos - i0)[:, None])
+        out = torch.zeros(x.shape[0], flat.shape[1], dtype=flat.dtype, device=flat.device)
+        for corner in range(2 ** self.ndim):
+            index = torch.zeros(x.shape[0], dtype=torch.long, device=x.device)
+            w = torch.ones(x.shape[0], 1, dtype=flat.dtype, device=flat.device)
+            for d in range(self.ndim):
+                take_upper = (corner >> d) & 1
+                index = index * self.shape[d] + (upper[d] if take_upper else lower[d])
+                w = w * (weight[d] if take_upper else 1 - weight[d])
+            out += w * flat[index]
+        return out if channels else out[:, 0]
+
+    def to_json(self) -> dict:
+        return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape),
+                "periodic_dims": list(self.periodic_dims)}
+
+    @classmethod
+    def from_json(cls, data: dict) -> Grid:
+        return cls(data["lo"], data["hi"], data["shape"], data["periodic_dims"])
+
+    def __repr__(self) -> str:
+        return f"Grid(lo={self.lo}, hi={self.hi}, shape={self.shape}, periodic_dims={self.periodic_dims})"
