@@ -55,7 +55,7 @@ def worker(args) -> None:
         import torch
 
         import safe_gym
-        from reach.grid import Grid, solve
+        from reach.grid import Grid, SolverSettings, solve
         from reach.hamiltonian import CornerHamiltonian
 
         env = gym.make("safe_gym/Bicycle-v0")
@@ -67,7 +67,8 @@ def worker(args) -> None:
         grid = Grid(problem.state_box.low, problem.state_box.high, shape, periodic_dims=problem.periodic_dims)
         horizon = args.horizon
         start = time.perf_counter()
-        result = solve(grid, ham, problem.failure_margin, horizon, accuracy="high", compile=bool(args.compile),
+        settings = SolverSettings.with_accuracy("high", boundary=args.boundary)
+        result = solve(grid, ham, problem.failure_margin, horizon, settings=settings, compile=bool(args.compile),
                        dtype=getattr(torch, args.dtype), progress=False)
         seconds = time.perf_counter() - start
         values = result.values.numpy()
@@ -77,10 +78,12 @@ def worker(args) -> None:
     print(json.dumps({"seconds": seconds, "peak_gib": peak, **extra}))
 
 
-def run(solver, shape, dtype="float32", horizon=2.0, hamiltonian="analytic", compile=True, tmp=None):
-    out = Path(tmp) / f"{solver}-{hamiltonian}-{'x'.join(map(str, shape))}-{dtype}-{compile}-{horizon}.npy"
+def run(solver, shape, dtype="float32", horizon=2.0, hamiltonian="analytic", compile=True,
+        boundary="continuous", tmp=None):
+    out = Path(tmp) / f"{solver}-{hamiltonian}-{'x'.join(map(str, shape))}-{dtype}-{compile}-{horizon}-{boundary}.npy"
     cmd = [sys.executable, str(HERE / "grid_solver.py"), "--worker", solver, "--shape", *map(str, shape),
-           "--dtype", dtype, "--horizon", str(horizon), "--hamiltonian", hamiltonian, "--out", str(out)]
+           "--dtype", dtype, "--horizon", str(horizon), "--hamiltonian", hamiltonian, "--out", str(out),
+           "--boundary", boundary]
     if compile:
         cmd.append("--compile")
     # A fresh compiler cache per solve: the times below include a cold torch.compile.
@@ -89,7 +92,7 @@ def run(solver, shape, dtype="float32", horizon=2.0, hamiltonian="analytic", com
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
     info = json.loads(done.stdout.strip().splitlines()[-1])
-    label = f"{solver} {hamiltonian if solver != 'hj' else ''} {'x'.join(map(str, shape))} {dtype}"
+    label = f"{solver} {hamiltonian if solver != 'hj' else ''} {boundary} {'x'.join(map(str, shape))} {dtype}"
     print(f"{label}: {info}", flush=True)
     return np.load(out), info
 
@@ -110,6 +113,7 @@ def main() -> None:
     ap.add_argument("--horizon", type=float, default=2.0)
     ap.add_argument("--hamiltonian", default="analytic", choices=["analytic", "ham-ca"])
     ap.add_argument("--compile", action="store_true")
+    ap.add_argument("--boundary", default="continuous", choices=["continuous", "away_from_zero"])
     ap.add_argument("--out")
     ap.add_argument("--agreement-grid", type=int, nargs=5, default=[23, 23, 15, 31, 9])
     ap.add_argument("--eager-steps", type=int, default=4, help="steps of the eager solve to time")
@@ -120,68 +124,72 @@ def main() -> None:
 
     paper = (9, 9, 7, 11, 5) if args.quick else PAPER_GRID
     agree_grid = (11, 11, 9, 15, 7) if args.quick else tuple(args.agreement_grid)
+    hj_rule = "away_from_zero"
     with tempfile.TemporaryDirectory() as tmp:
         agreement = {}
         for dtype in ("float32", "float64"):
             ref, _ = run("hj", agree_grid, dtype, tmp=tmp)
-            ours, _ = run("ours", agree_grid, dtype, compile=False, tmp=tmp)
+            ours, _ = run("ours", agree_grid, dtype, compile=False, boundary=hj_rule, tmp=tmp)
             agreement[dtype] = compare(ours, ref)
         hj_values, hj = run("hj", paper, tmp=tmp)
-        ours_values, ours = run("ours", paper, tmp=tmp)
-        ca_values, ca = run("ours", paper, hamiltonian="ham-ca", tmp=tmp)
-        eager_h = ours["dt"] * args.eager_steps
-        _, eager = run("ours", paper, compile=False, horizon=eager_h, tmp=tmp)
+        solves = {(ham, rule): run("ours", paper, hamiltonian=ham, boundary=rule, tmp=tmp)
+                  for rule in ("continuous", hj_rule) for ham in ("analytic", "ham-ca")}
+        _, ours = solves["analytic", "continuous"]
+        _, eager = run("ours", paper, compile=False, horizon=ours["dt"] * args.eager_steps, tmp=tmp)
     eager_per_step = (eager["seconds"] - eager["setup_seconds"]) / eager["steps"]
+    rows = {f"{ham}, {rule}": {**info, "vs_hj": compare(vals, hj_values),
+                               "vs_analytic": compare(vals, solves["analytic", rule][0])}
+            for (ham, rule), (vals, info) in solves.items()}
     result = {
         "machine": machine(), "command": command(), "paper_grid": paper, "agreement_grid": agree_grid,
         "horizon": 2.0, "accuracy": "high", "agreement": agreement,
-        "hj_reachability": {**hj, "steps": ours["steps"]},
-        "ours_compiled_analytic": {**ours, "vs_hj": compare(ours_values, hj_values)},
-        "ours_compiled_ham_ca": {**ca, "vs_hj": compare(ca_values, hj_values),
-                                 "vs_ours_analytic": compare(ca_values, ours_values)},
+        "hj_reachability": {**hj, "steps": ours["steps"]}, "ours_compiled": rows,
         "ours_eager_analytic": {**eager, "per_step_seconds": eager_per_step},
         "ratio": ours["seconds"] / hj["seconds"],
-        "ham_ca_ratio": ca["seconds"] / ours["seconds"],
+        "ham_ca_ratio": rows["ham-ca, continuous"]["seconds"] / ours["seconds"],
         "paper_minutes": PAPER_MINUTES,
     }
     info = result["machine"]
     a32, a64 = agreement["float32"], agreement["float64"]
-    g = "x".join(map(str, paper))
     lines = [
         "## Grid solver: the bicycle BRT against hj_reachability",
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
-        "Bicycle avoid problem, horizon 2 s, accuracy \"high\" (WENO3 + TVD-RK3, CFL 0.75, BRT rule), "
-        "analytic Hamiltonian unless stated; each solve in its own process; wall time includes setup "
-        "and compilation (JAX's and torch.compile's).",
+        "Bicycle avoid problem, horizon 2 s, accuracy \"high\" (WENO3 + TVD-RK3, CFL 0.75, BRT rule); "
+        "each solve in its own process; wall time includes setup and compilation (JAX's, and a cold "
+        "torch.compile). Boundary rule: `away_from_zero` is hj_reachability's, `continuous` ours (the default; "
+        "the same pad except where the boundary value is within one cell's change of zero, see "
+        "`reach.grid.upwind.pad`).",
         "",
-        f"Agreement on {'x'.join(map(str, agree_grid))} (eager torch vs hj_reachability):",
+        f"Agreement on {'x'.join(map(str, agree_grid))}, analytic Hamiltonian, hj's boundary rule, eager torch:",
         "",
         "| dtype | max abs dV | MSE | sign agreement (abs V_hj > 1e-3) |",
         "|---|---|---|---|",
         f"| float32 | {a32['max_abs']:.2e} | {a32['mse']:.2e} | {a32['sign_agreement']:.6f} |",
         f"| float64 | {a64['max_abs']:.2e} | {a64['mse']:.2e} | {a64['sign_agreement']:.6f} |",
         "",
-        f"Paper grid {g} ({int(np.prod(paper)):,} nodes), float32:",
+        f"Paper grid {'x'.join(map(str, paper))} ({int(np.prod(paper)):,} nodes), float32, compiled:",
         "",
-        "| solver | wall s | steps | s/step | peak GiB | max abs dV vs hj | ratio to hj |",
-        "|---|---|---|---|---|---|---|",
-        f"| hj_reachability (JAX CPU) | {hj['seconds']:.0f} | {ours['steps']} | "
-        f"{hj['seconds'] / ours['steps']:.2f} | {hj['peak_gib']:.1f} | - | 1 |",
+        "| solver | Hamiltonian | boundary | wall s | steps | s/step | peak GiB | max abs dV vs hj | "
+        "vs our analytic: MSE / max | wall / hj |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+        f"| hj_reachability (JAX CPU) | analytic | away_from_zero | {hj['seconds']:.0f} | {ours['steps']} | "
+        f"{hj['seconds'] / ours['steps']:.2f} | {hj['peak_gib']:.1f} | - | - | 1 |",
     ]
-    for name, r, vals in (("ours, compiled, analytic", ours, ours_values), ("ours, compiled, Ham-CA", ca, ca_values)):
+    for name, r in rows.items():
+        ham, rule = name.split(", ")
         per_step = (r["seconds"] - r["setup_seconds"]) / r["steps"]
-        lines.append(f"| {name} | {r['seconds']:.0f} | {r['steps']} | {per_step:.2f} | {r['peak_gib']:.1f} | "
-                     f"{compare(vals, hj_values)['max_abs']:.1e} | "
+        versus = "-" if ham == "analytic" else f"{r['vs_analytic']['mse']:.1e} / {r['vs_analytic']['max_abs']:.1e}"
+        lines.append(f"| ours | {ham} | {rule} | {r['seconds']:.0f} | {r['steps']} | {per_step:.2f} | "
+                     f"{r['peak_gib']:.1f} | {r['vs_hj']['max_abs']:.1e} | {versus} | "
                      f"{r['seconds'] / hj['seconds']:.3f} |")
     lines += [
-        f"| ours, eager, analytic ({eager['steps']} steps timed) | - | - | {eager_per_step:.2f} | "
-        f"{eager['peak_gib']:.1f} | - | {eager_per_step * ours['steps'] / hj['seconds']:.2f} (per step) |",
+        f"| ours, eager ({eager['steps']} steps timed) | analytic | continuous | - | - | {eager_per_step:.2f} | "
+        f"{eager['peak_gib']:.1f} | - | - | {eager_per_step * ours['steps'] / hj['seconds']:.2f} (per step) |",
         "",
-        f"Ham-CA / analytic wall time: {result['ham_ca_ratio']:.2f}; Ham-CA vs analytic on the grid: MSE "
-        f"{result['ours_compiled_ham_ca']['vs_ours_analytic']['mse']:.1e}, max "
-        f"{result['ours_compiled_ham_ca']['vs_ours_analytic']['max_abs']:.1e}. The paper (RTX 3090, "
-        "hj_reachability): 45 min ground truth, 90 min Ham-CA.",
+        f"Ratio (ours compiled, analytic, default boundary / hj_reachability): {result['ratio']:.3f}. "
+        f"Ham-CA / analytic wall time: {result['ham_ca_ratio']:.2f}. The paper (RTX 3090, hj_reachability): "
+        "45 min ground truth, 90 min Ham-CA.",
     ]
     markdown = "\n".join(lines)
     print(markdown)

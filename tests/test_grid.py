@@ -102,12 +102,24 @@ def test_schemes_are_exact_on_low_degree_polynomials_inside(name, power):
     assert torch.allclose(left[k:-k], exact[k:-k], atol=1e-9) and torch.allclose(right[k:-k], exact[k:-k], atol=1e-9)
 
 
-def test_padding_extrapolates_away_from_zero_and_wraps():
+@pytest.mark.parametrize("boundary", ["away_from_zero", "continuous"])
+def test_padding_extrapolates_away_from_zero_and_wraps(boundary):
     v = torch.tensor([-1.0, -1.5, 3.0, 2.0])
-    assert upwind.pad(v, 0, 2, False).tolist() == [-2.0, -1.5, -1.0, -1.5, 3.0, 2.0, 3.0, 4.0]
-    assert upwind.pad(v, 0, 2, True).tolist() == [3.0, 2.0, -1.0, -1.5, 3.0, 2.0, -1.0, -1.5]
-    zero_end = torch.tensor([0.0, 1.0, 2.0])  # sign(0) = 0: the pad repeats the end value
-    assert upwind.pad(zero_end, 0, 1, False).tolist() == [0.0, 0.0, 1.0, 2.0, 3.0]
+    assert upwind.pad(v, 0, 2, False, boundary).tolist() == [-2.0, -1.5, -1.0, -1.5, 3.0, 2.0, 3.0, 4.0]
+    assert upwind.pad(v, 0, 2, True, boundary).tolist() == [3.0, 2.0, -1.0, -1.5, 3.0, 2.0, -1.0, -1.5]
+    zero_end = torch.tensor([0.0, 1.0, 2.0])  # the end value is 0: the pad repeats it
+    assert upwind.pad(zero_end, 0, 1, False, boundary).tolist() == [0.0, 0.0, 1.0, 2.0, 3.0]
+
+
+def test_continuous_padding_has_no_jump_at_zero():
+    def left_pad(end, boundary):
+        return upwind.pad(torch.tensor([end, end + 1.0, end + 2.0]), 0, 1, False, boundary)[0].item()
+
+    # hj's rule jumps by twice the slope as the end value crosses zero; ours moves with it.
+    assert left_pad(1e-7, "away_from_zero") - left_pad(-1e-7, "away_from_zero") == pytest.approx(2.0, abs=1e-6)
+    assert abs(left_pad(1e-7, "continuous") - left_pad(-1e-7, "continuous")) < 1e-3
+    assert left_pad(2e-4, "continuous") == pytest.approx(2e-4 + 0.2)  # inside the ramp: a fifth of the slope
+    assert left_pad(3e-3, "continuous") == left_pad(3e-3, "away_from_zero")
 
 
 # -- the solver on problems with known answers ------------------------------------
@@ -183,12 +195,15 @@ def test_brt_rule_only_lowers_values():
 
 def test_presets_and_settings():
     assert SolverSettings.with_accuracy("high") == SolverSettings("weno3", 3)
+    assert SolverSettings().boundary == "continuous"
     assert SolverSettings.with_accuracy("very_high").upwind == "weno5"
     assert SolverSettings.with_accuracy("low", cfl=0.5) == SolverSettings("first_order", 1, 0.5)
     with pytest.raises(ValueError, match="accuracy must be one of"):
         SolverSettings.with_accuracy("ultra")
     with pytest.raises(ValueError, match="cfl"):
         SolverSettings(cfl=1.5)
+    with pytest.raises(ValueError, match="boundary must be one of"):
+        SolverSettings(boundary="zero")
 
 
 def test_solve_rejects_bad_input():

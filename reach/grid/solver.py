@@ -29,7 +29,7 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from reach.grid.grid import Grid
-from reach.grid.upwind import SCHEMES
+from reach.grid.upwind import BOUNDARIES, SCHEMES
 from reach.grid.value import GridValue
 from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian
 
@@ -48,12 +48,15 @@ ACCURACY = {  # hj_reachability's presets
 @dataclass(frozen=True)
 class SolverSettings:
     """upwind: a scheme of ``reach.grid.upwind.SCHEMES``; time_order: TVD-RK order
-    1-3; cfl: the Courant number; brt: clip the Hamiltonian at 0 (tube, not set)."""
+    1-3; cfl: the Courant number; brt: clip the Hamiltonian at 0 (tube, not set);
+    boundary: "continuous" or "away_from_zero" (hj_reachability's), see
+    ``reach.grid.upwind.pad``."""
 
     upwind: str = "weno3"
     time_order: int = 3
     cfl: float = 0.75
     brt: bool = True
+    boundary: str = "continuous"
 
     def __post_init__(self) -> None:
         if self.upwind not in SCHEMES:
@@ -62,6 +65,8 @@ class SolverSettings:
             raise ValueError(f"time_order must be 1, 2 or 3, got {self.time_order}")
         if not 0 < self.cfl <= 1:
             raise ValueError(f"cfl must be in (0, 1], got {self.cfl}")
+        if self.boundary not in BOUNDARIES:
+            raise ValueError(f"boundary must be one of {BOUNDARIES}, got {self.boundary!r}")
 
     @classmethod
     def with_accuracy(cls, accuracy: str = "high", **overrides) -> SolverSettings:
@@ -72,15 +77,16 @@ class SolverSettings:
         return replace(cls(upwind=upwind, time_order=order), **overrides)
 
 
-def lax_friedrichs_rate(values: torch.Tensor, hamiltonian: FrozenHamiltonian, alpha: list[torch.Tensor],
-                        grid: Grid, upwind: str, brt: bool) -> torch.Tensor:
+def lax_friedrichs_rate(values: torch.Tensor, hamiltonian: FrozenHamiltonian, alpha: list,
+                        grid: Grid, settings: SolverSettings) -> torch.Tensor:
     """dV/dtau at every node, [*grid.shape]."""
-    scheme = SCHEMES[upwind]
-    left_right = [scheme(values, axis, grid.spacing[axis], grid.is_periodic(axis)) for axis in range(grid.ndim)]
+    scheme = SCHEMES[settings.upwind]
+    left_right = [scheme(values, axis, grid.spacing[axis], grid.is_periodic(axis), settings.boundary)
+                  for axis in range(grid.ndim)]
     h = hamiltonian.hamiltonian([(left + right) / 2 for left, right in left_right])
     for (left, right), a in zip(left_right, alpha):
         h = h + a * (right - left) / 2
-    return torch.clamp(h, max=0.0) if brt else h
+    return torch.clamp(h, max=0.0) if settings.brt else h
 
 
 def _tvd_runge_kutta(values, dt, rate, order):
@@ -141,29 +147,18 @@ def solve(grid: Grid, hamiltonian: Hamiltonian, initial, horizon: float, *, accu
     if stops[0] <= 0 or stops[-1] > horizon:
         raise ValueError(f"times must lie in (0, horizon={horizon}], got {sorted(times)}")
     started = time.perf_counter()
-
-    values = _initial_values(grid, initial, device, dtype, chunk_size)
-    initial_values = values.clone() if len(stops) > 1 else None
-    states = grid.states(device=device, dtype=dtype)
-    frozen = hamiltonian.frozen(states, grid.shape, chunk_size)
-    del states
-    alpha = [a if isinstance(a, float) else a.to(device=values.device, dtype=dtype) for a in frozen.dissipation()]
-    max_speed = float(torch.as_tensor(sum(a / h for a, h in zip(alpha, grid.spacing))).max())
-    dt_max = settings.cfl / max_speed if max_speed > 0 else horizon
+    initial_values = _initial_values(grid, initial, device, dtype, chunk_size)
+    frozen, alpha, dt_max = _freeze(grid, hamiltonian, settings, horizon, device, dtype, chunk_size)
 
     def rate(v):
-        return lax_friedrichs_rate(v, frozen, alpha, grid, settings.upwind, settings.brt)
+        return lax_friedrichs_rate(v, frozen, alpha, grid, settings)
 
-    if compile == "auto":
-        compile = grid.size >= COMPILE_FROM
-    stepper = _Stepper(compile)
-    fingerprint = _fingerprint(grid, settings, horizon, stops, values, alpha, dtype)
-    tau, steps, slices = 0.0, 0, []
-    state = _load_checkpoint(checkpoint, fingerprint, values.device) if checkpoint else None
-    if state is not None:
-        values, tau, steps, slices = state
-    last_save = time.perf_counter()
+    stepper = _Stepper(grid.size >= COMPILE_FROM if compile == "auto" else compile)
+    fingerprint = _fingerprint(grid, settings, horizon, stops, initial_values, alpha, dtype)
+    resumed = _load_checkpoint(checkpoint, fingerprint, initial_values.device) if checkpoint else None
+    values, tau, steps, slices = resumed or (initial_values.clone(), 0.0, 0, [])
     setup = time.perf_counter() - started
+    last_save = time.perf_counter()
     bar = tqdm(total=horizon, disable=not progress, unit="s", desc="HJ solve", initial=tau,
                bar_format="{l_bar}{bar}| {n:.3f}/{total:.3f} s [{elapsed}<{remaining}]")
     for stop in stops:
@@ -189,6 +184,14 @@ def solve(grid: Grid, hamiltonian: Hamiltonian, initial, horizon: float, *, accu
     # Slices in paper time, ascending: V(., 0) (the result), the requested ones, V(., T) = l.
     slices = sorted(slices + [(0.0, values), (horizon, initial_values)], key=lambda s: s[0])
     return GridValue(grid, values, horizon, torch.stack([v for _, v in slices]), [t for t, _ in slices], info)
+
+
+def _freeze(grid, hamiltonian, settings, horizon, device, dtype, chunk_size):
+    """The Hamiltonian frozen at the nodes, its dissipation bound, and the CFL step."""
+    frozen = hamiltonian.frozen(grid.states(device=device, dtype=dtype), grid.shape, chunk_size)
+    alpha = [a if isinstance(a, float) else a.to(device=device, dtype=dtype) for a in frozen.dissipation()]
+    max_speed = float(torch.as_tensor(sum(a / h for a, h in zip(alpha, grid.spacing))).max())
+    return frozen, alpha, settings.cfl / max_speed if max_speed > 0 else horizon
 
 
 def _initial_values(grid, initial, device, dtype, chunk_size) -> torch.Tensor:
