@@ -58,7 +58,9 @@ def worker(args) -> None:
         from reach.grid import Grid, SolverSettings, solve
         from reach.hamiltonian import CornerHamiltonian
 
-        env = gym.make("safe_gym/Bicycle-v0")
+        # The paper's system: vehicle limits outside the box, so the black box follows
+        # the equations hj_reachability solves at every grid node (faces included).
+        env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
         problem = safe_gym.problem_from_env(env)
         if args.hamiltonian == "analytic":
             ham = safe_gym.reference_hamiltonian(env, problem)
@@ -92,7 +94,8 @@ def run(solver, shape, dtype="float32", horizon=2.0, hamiltonian="analytic", com
     if done.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-3000:]}")
     info = json.loads(done.stdout.strip().splitlines()[-1])
-    label = f"{solver} {hamiltonian if solver != 'hj' else ''} {boundary} {'x'.join(map(str, shape))} {dtype}"
+    what = "hj_reachability away_from_zero" if solver == "hj" else f"ours {hamiltonian} {boundary}"
+    label = f"{what} {'x'.join(map(str, shape))} {dtype} compile={compile}"
     print(f"{label}: {info}", flush=True)
     return np.load(out), info
 

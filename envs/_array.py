@@ -46,15 +46,24 @@ def stack_last(cols, like):
     """Stack a list of [...] columns into [..., d] of ``like``'s kind.
 
     For torch, stacking on a new leading axis and moving it last keeps every
-    column contiguous, which is what lets compiled kernels vectorise.
+    column contiguous, which is what lets compiled kernels vectorise. A single
+    numpy state [d] comes back from Python floats as a float64 array.
     """
     if isinstance(like, torch.Tensor):
         return torch.stack(cols, 0).movedim(0, -1)
+    if like.ndim == 1:
+        return np.array(cols, dtype=np.float64)
     return np.stack(cols, axis=-1)
 
 
 def columns(x):
-    """Split [..., d] into a list of d columns [...]."""
+    """Split [..., d] into a list of d columns [...].
+
+    A single numpy state [d] splits into Python floats: on one state, scalar
+    arithmetic is an order of magnitude faster than numpy's.
+    """
     if isinstance(x, torch.Tensor):
         return list(x.unbind(-1))
+    if x.ndim == 1:
+        return x.tolist()
     return [x[..., i] for i in range(x.shape[-1])]

@@ -7,10 +7,17 @@ steering rate [rad/s], each in [-2, 2]. With wheelbase L = 1:
     px' = v cos(phi),  py' = v sin(phi),  v' = a,  phi' = (v / L) tan(delta),  delta' = omega.
 
 The simulator is forward Euler with step ``sim_dt`` = 0.001 s (the paper's
-black-box step), heading wrapped into [-pi, pi). The vehicle has a steering lock
-at +-pi/3 and a speed range of [-1, 6] m/s; both lie strictly outside the
-analysis box (delta in [-pi/6, pi/6], v in [0, 5]), so from any state in that box
-one black-box step follows the equations above exactly.
+black-box step), heading wrapped into [-pi, pi). The vehicle's envelope is the
+paper's analysis box: speed in [0, 5] m/s (it brakes to a stop and does not
+reverse), steering lock at +-pi/6. A certificate on that box then covers every
+speed and steering angle the vehicle can reach, so a safety filter never meets a
+state its value function knows nothing about (only the position can leave the
+box, and leaving the arena ends the episode). The price: on the faces of the box
+a black-box step saturates (braking at v = 0 leaves v at 0), where the paper's
+unconstrained equations above would leave the box. ``envelope="paper"`` widens
+the limits to v in [-1, 6], |delta| <= pi/3, strictly outside the box, so that
+from any state in it one black-box step follows the equations exactly: the
+system the paper's ground truth solves (benchmarks against hj_reachability).
 
 Failure set: the disc of radius 2.5 at the origin, l(x) = |(px, py)| - 2.5.
 Task: drive from the west side of the obstacle to the goal at (4, 0).
@@ -27,7 +34,7 @@ from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
 
-__all__ = ["BicycleEnv", "dynamics", "drift", "input_matrix", "simulate", "failure_margin"]
+__all__ = ["BicycleEnv", "dynamics", "drift", "goal_seeking_action", "input_matrix", "simulate", "failure_margin"]
 
 STATE_NAMES = ("px", "py", "v", "phi", "delta")
 CONTROL_NAMES = ("a", "omega")
@@ -38,8 +45,9 @@ WHEELBASE = 1.0
 OBSTACLE_RADIUS = 2.5
 HORIZON = 2.0
 SIM_DT = 0.001
-SPEED_RANGE = (-1.0, 6.0)
-STEERING_LOCK = math.pi / 3
+# The vehicle's limits (speed range, steering lock) for each envelope (see above).
+ENVELOPES = {"box": ((0.0, 5.0), math.pi / 6), "paper": ((-1.0, 6.0), math.pi / 3)}
+SPEED_RANGE, STEERING_LOCK = ENVELOPES["box"]
 ARENA = 5.0  # |px|, |py| beyond this end the episode
 POSITION_LIMIT = 10.0  # states (and observations) keep |px|, |py| within this
 
@@ -49,16 +57,16 @@ def _derivatives(v, phi, delta, a, omega, ops, wheelbase):
     return (v * ops.cos(phi), v * ops.sin(phi), a, v * ops.tan(delta) / wheelbase, omega)
 
 
-def _euler(cols, a, omega, h, ops, wheelbase):
+def _euler(cols, a, omega, h, ops, wheelbase, speed_range=SPEED_RANGE, steering_lock=STEERING_LOCK):
     """One Euler step of length h on the 5 state columns, with the vehicle's limits."""
     px, py, v, phi, delta = cols
     dpx, dpy, dv, dphi, ddelta = _derivatives(v, phi, delta, a, omega, ops, wheelbase)
     return [
         px + h * dpx,
         py + h * dpy,
-        ops.clip(v + h * dv, *SPEED_RANGE),
+        ops.clip(v + h * dv, *speed_range),
         (phi + h * dphi + math.pi) % (2 * math.pi) - math.pi,
-        ops.clip(delta + h * ddelta, -STEERING_LOCK, STEERING_LOCK),
+        ops.clip(delta + h * ddelta, -steering_lock, steering_lock),
     ]
 
 
@@ -81,20 +89,36 @@ def input_matrix(x: torch.Tensor, wheelbase: float = WHEELBASE) -> torch.Tensor:
     return torch.stack([dynamics(x, eye[j].expand(*x.shape[:-1], 2), wheelbase) - f0 for j in range(2)], -1)
 
 
-def simulate(x: torch.Tensor, u: torch.Tensor, dt: float, sim_dt: float = SIM_DT,
-             wheelbase: float = WHEELBASE) -> torch.Tensor:
+def simulate(x, u, dt: float, sim_dt: float = SIM_DT, wheelbase: float = WHEELBASE, envelope: str = "box"):
     """The batched black box: the state dt seconds later under constant u.
 
-    x: [B, 5], u: [B, 2] (any float dtype, any device); dt must be a whole
-    number of ``sim_dt`` steps. Returns [B, 5] in x's dtype.
+    x: [B, 5], u: [B, 2] (torch, any float dtype and device; or numpy, where a
+    single state [5] with u [2] runs as fast scalar code); dt must be a whole
+    number of ``sim_dt`` steps. Returns x's type, shape and dtype.
     """
     steps = _substeps(dt, sim_dt)
+    limits = _envelope(envelope)
     cols = columns(x)
     a, omega = columns(u)
-    ops = ops_for(x)
+    ops = ops_for(cols[0])
     for _ in range(steps):
-        cols = _euler(cols, a, omega, sim_dt, ops, wheelbase)
+        cols = _euler(cols, a, omega, sim_dt, ops, wheelbase, *limits)
     return stack_last(cols, x)
+
+
+def goal_seeking_action(state, goal=(4.0, 0.0), cruise_speed: float = 2.0):
+    """A task policy that ignores the obstacle: steer the heading at the goal, hold a cruise speed.
+
+    state: [5] (px, py, v, phi, delta) -> action [2] (a, omega) in [-2, 2], float32.
+    A proportional law on the heading error sets the steering angle it wants;
+    omega drives delta towards it, a drives v towards ``cruise_speed``.
+    """
+    px, py, v, phi, delta = (float(s) for s in state)
+    heading_error = (math.atan2(goal[1] - py, goal[0] - px) - phi + math.pi) % (2 * math.pi) - math.pi
+    delta_wanted = max(-math.pi / 6, min(math.pi / 6, 1.5 * heading_error))
+    omega = max(-CONTROL_LIMIT, min(CONTROL_LIMIT, 8.0 * (delta_wanted - delta)))
+    a = max(-CONTROL_LIMIT, min(CONTROL_LIMIT, 2.0 * (cruise_speed - v)))
+    return np.array([a, omega], dtype=np.float32)
 
 
 def failure_margin(x):
@@ -104,6 +128,12 @@ def failure_margin(x):
 
 def _margin(px, py):
     return (px ** 2 + py ** 2) ** 0.5 - OBSTACLE_RADIUS
+
+
+def _envelope(name: str):
+    if name not in ENVELOPES:
+        raise ValueError(f"envelope must be one of {sorted(ENVELOPES)}, got {name!r}")
+    return ENVELOPES[name]
 
 
 def _substeps(dt: float, sim_dt: float) -> int:
@@ -130,6 +160,8 @@ class BicycleEnv(gym.Env):
     steering lock, and a heading in [-pi, pi].
 
     ``reset(options={"state": x})`` starts from x; ``unwrapped.state`` reads it back.
+    ``envelope``: "box" (default; speed and steering limits = the analysis box) or
+    "paper" (wider limits, the paper's equations hold everywhere in the box).
 
     >>> import gymnasium as gym, safe_gym
     >>> env = gym.make("safe_gym/Bicycle-v0")
@@ -153,12 +185,14 @@ class BicycleEnv(gym.Env):
 
     def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, wheelbase: float = WHEELBASE,
                  goal: tuple[float, float] = (4.0, 0.0), goal_radius: float = 0.5,
-                 terminate_on_failure: bool = True, render_mode: str | None = None) -> None:
+                 terminate_on_failure: bool = True, envelope: str = "box", render_mode: str | None = None) -> None:
         if render_mode is not None:
             raise ValueError(f"BicycleEnv has no render modes, got render_mode={render_mode!r}")
         if not (sim_dt > 0 and wheelbase > 0 and goal_radius > 0):
             raise ValueError("sim_dt, wheelbase and goal_radius must be positive")
         self._steps_per_action = _substeps(control_dt, sim_dt)
+        self.envelope = envelope
+        self.speed_range, self.steering_lock = _envelope(envelope)
         self.dt = float(control_dt)
         self.sim_dt = float(sim_dt)
         self.wheelbase = float(wheelbase)
@@ -168,8 +202,8 @@ class BicycleEnv(gym.Env):
         self.action_space = spaces.Box(-CONTROL_LIMIT, CONTROL_LIMIT, shape=(2,), dtype=np.float32)
         lim = POSITION_LIMIT
         self.observation_space = spaces.Box(
-            low=np.array([-lim, -lim, SPEED_RANGE[0], -math.pi, -STEERING_LOCK], dtype=np.float32),
-            high=np.array([lim, lim, SPEED_RANGE[1], math.pi, STEERING_LOCK], dtype=np.float32),
+            low=np.array([-lim, -lim, self.speed_range[0], -math.pi, -self.steering_lock], dtype=np.float32),
+            high=np.array([lim, lim, self.speed_range[1], math.pi, self.steering_lock], dtype=np.float32),
             dtype=np.float32,
         )
         self._state = np.zeros(5)
@@ -187,7 +221,11 @@ class BicycleEnv(gym.Env):
 
     def simulate(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
         """Batched transitions: x [B, 5], u [B, 2] -> x after dt seconds."""
-        return simulate(x, u, dt, self.sim_dt, self.wheelbase)
+        return simulate(x, u, dt, self.sim_dt, self.wheelbase, self.envelope)
+
+    def goal_seeking_action(self) -> np.ndarray:
+        """The obstacle-blind task policy at the current state (see ``goal_seeking_action``)."""
+        return goal_seeking_action(self._state, self.goal)
 
     def drift(self, x: torch.Tensor) -> torch.Tensor:
         """White-box f0(x), for reference solutions only."""
@@ -215,7 +253,7 @@ class BicycleEnv(gym.Env):
         # Python floats: a scalar loop is ten times faster than numpy on one state.
         cols, ops, lowest = self._state.tolist(), ops_for(0.0), math.inf
         for _ in range(self._steps_per_action):
-            cols = _euler(cols, a, omega, self.sim_dt, ops, self.wheelbase)
+            cols = _euler(cols, a, omega, self.sim_dt, ops, self.wheelbase, self.speed_range, self.steering_lock)
             lowest = min(lowest, _margin(cols[0], cols[1]))
         self._state = np.array(cols)
         failed = lowest <= 0.0
@@ -242,11 +280,11 @@ class BicycleEnv(gym.Env):
         x = np.array(x, dtype=np.float64).reshape(-1)
         if x.shape != (5,) or not np.all(np.isfinite(x)):
             raise ValueError(f"state must be 5 finite numbers (px, py, v, phi, delta), got {x!r}")
-        inside = (max(abs(x[0]), abs(x[1])) <= POSITION_LIMIT and SPEED_RANGE[0] <= x[2] <= SPEED_RANGE[1]
-                  and abs(x[4]) <= STEERING_LOCK)
+        speeds, lock = self.speed_range, self.steering_lock
+        inside = max(abs(x[0]), abs(x[1])) <= POSITION_LIMIT and speeds[0] <= x[2] <= speeds[1] and abs(x[4]) <= lock
         if not inside:
             raise ValueError(f"state {x.tolist()} is outside the vehicle's range: |px|, |py| <= {POSITION_LIMIT} m, "
-                             f"speed in {SPEED_RANGE} m/s, |steering| <= {STEERING_LOCK:.4f} rad")
+                             f"speed in {speeds} m/s, |steering| <= {lock:.4f} rad (envelope {self.envelope!r})")
         x[3] = (x[3] + math.pi) % (2 * math.pi) - math.pi
         return x
 

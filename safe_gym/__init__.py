@@ -3,12 +3,24 @@
 ``import safe_gym`` registers the ``safe_gym/...`` environment ids.
 """
 
+from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
+from safe_gym.certificate import Certificate
+from safe_gym.evaluate import evaluate
+from safe_gym.filter import SafetyFilterWrapper
+from safe_gym.pipeline import compute_certificate
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 from safe_gym.registration import register_envs
 
-__version__ = "0.1.0"
-
 register_envs()
 
-__all__ = ["EnvBlackBox", "__version__", "problem_from_env", "reference_hamiltonian"]
+__all__ = [
+    "Certificate",
+    "EnvBlackBox",
+    "SafetyFilterWrapper",
+    "__version__",
+    "compute_certificate",
+    "evaluate",
+    "problem_from_env",
+    "reference_hamiltonian",
+]

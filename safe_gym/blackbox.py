@@ -96,6 +96,20 @@ class EnvBlackBox:
         return torch.from_numpy(out).to(device=x.device, dtype=x.dtype), self.dt
 
 
+    def step_one(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """One transition from one state, in numpy: x [n], u [m] -> x_next [n] (float64).
+
+        On the simulate path a single numpy state takes the env's scalar code,
+        some 20 times faster than a batch of one through torch.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if self.path == "simulate":
+            return np.asarray(self.env.unwrapped.simulate(x, np.asarray(u, dtype=np.float64), self.dt))
+        self._set(self._copy, x.copy())
+        self._copy.step(np.asarray(u).astype(self._action_dtype))
+        return np.asarray(self._get(self._copy), dtype=np.float64).reshape(-1)
+
+
 def _copy_env(env: gym.Env) -> gym.Env:
     """An independent unwrapped copy of env (deepcopy, else a fresh make from its spec)."""
     try:

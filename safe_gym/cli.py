@@ -1,13 +1,16 @@
-"""The ``safe-gym`` command."""
+"""The ``safe-gym`` command: certify, evaluate, demo, check."""
 
 from __future__ import annotations
 
 import argparse
 import sys
+import time
+from pathlib import Path
 
 import gymnasium as gym
 
 ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0"}
+DEMO_GRID = (21, 21, 11, 21, 7)
 
 
 def _make(name: str) -> gym.Env:
@@ -16,7 +19,53 @@ def _make(name: str) -> gym.Env:
     return gym.make(ENV_ALIASES.get(name.lower(), name))
 
 
-def _demo(args: argparse.Namespace) -> int:
+def _load_agent(spec: str):
+    """'random', 'goal', or an SB3 model file as [algo:]path.zip (default algo: ppo)."""
+    if spec in ("random", "goal"):
+        return spec
+    algo, _, path = spec.rpartition(":") if ":" in spec and not spec.startswith("/") else ("ppo", "", spec)
+    import stable_baselines3
+
+    cls = getattr(stable_baselines3, algo.upper(), None)
+    if cls is None:
+        raise SystemExit(f"unknown SB3 algorithm {algo!r} in --agent {spec}")
+    return cls.load(path, device="cpu")
+
+
+def cmd_certify(args) -> int:
+    import safe_gym
+
+    env = _make(args.env)
+    start = time.perf_counter()
+    cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
+                                        grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
+                                        accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
+                                        compile="auto" if args.compile is None else args.compile)
+    cert.save(args.output)
+    print(f"certificate for {env.spec.id} ({args.method}, {args.solver}, grid "
+          f"{cert.provenance['grid_shape']}) written to {args.output} in {time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    import safe_gym
+
+    env = _make(args.env)
+    cert = safe_gym.Certificate.load(args.certificate, env=env)
+    table = safe_gym.evaluate(env, _load_agent(args.agent), episodes=args.episodes, seed=args.seed,
+                              certificate=cert, mode=args.mode, threshold=args.threshold)
+    print({"markdown": table.to_markdown, "csv": table.to_csv, "json": table.to_json}[args.format]())
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from safe_gym.demo import run_demo
+
+    run_demo(Path(args.out), grid_shape=tuple(args.grid), episodes=args.episodes, seed=args.seed)
+    return 0
+
+
+def cmd_check(args) -> int:
     from safe_gym.checks import estimator_table, markdown
 
     env = _make(args.env)
@@ -26,15 +75,56 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="safe-gym", description=__doc__)
+def build_parser() -> argparse.ArgumentParser:
+    from safe_gym.estimators import METHODS
+
+    parser = argparse.ArgumentParser(prog="safe-gym", description="Reachability certificates and safety "
+                                     "filters for black-box Gymnasium environments.")
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="the bicycle end to end on a small default")
-    demo.add_argument("--env", default="bicycle", help="env id or alias (default: bicycle)")
-    demo.add_argument("--pairs", type=int, default=10_000, help="random (x, p) pairs to check")
-    demo.add_argument("--seed", type=int, default=0)
-    demo.set_defaults(run=_demo)
-    args = parser.parse_args(argv)
+
+    p = sub.add_parser("certify", help="compute a certificate for an env")
+    p.add_argument("env", help="env id or alias (bicycle)")
+    p.add_argument("--method", default="ham-ca", choices=sorted(METHODS))
+    p.add_argument("--solver", default="grid", choices=["grid"])
+    p.add_argument("--grid", type=int, nargs="+", help="nodes per state axis (default: the env's)")
+    p.add_argument("--horizon", type=float, help="seconds (default: the env's)")
+    p.add_argument("--accuracy", default="high", choices=["low", "medium", "high", "very_high"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint", help="file for the solve's checkpoint (resumes if present)")
+    p.add_argument("--compile", dest="compile", action="store_true", default=None, help="force torch.compile")
+    p.add_argument("--no-compile", dest="compile", action="store_false", help="force eager")
+    p.add_argument("-o", "--output", required=True, help="certificate directory to write")
+    p.set_defaults(run=cmd_certify)
+
+    p = sub.add_parser("evaluate", help="filtered vs unfiltered rollouts of an agent")
+    p.add_argument("env")
+    p.add_argument("--certificate", required=True)
+    p.add_argument("--agent", default="random", help="random, goal, or [ppo:|sac:...]model.zip")
+    p.add_argument("--episodes", type=int, default=100)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", default="value", choices=["value", "lookahead"])
+    p.add_argument("--threshold", type=float, help="default: the certificate's")
+    p.add_argument("--format", default="markdown", choices=["markdown", "csv", "json"])
+    p.set_defaults(run=cmd_evaluate)
+
+    p = sub.add_parser("demo", help="the bicycle end to end on a small grid: certify, evaluate, plot, report")
+    p.add_argument("-o", "--out", "--output", dest="out", default="safe-gym-demo",
+                   help="output folder (report.md, PNGs, the certificate)")
+    p.add_argument("--grid", type=int, nargs=5, default=list(DEMO_GRID))
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("check", help="black-box Hamiltonian estimators against an env's white-box model")
+    p.add_argument("--env", default="bicycle")
+    p.add_argument("--pairs", type=int, default=10_000)
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(run=cmd_check)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
     return args.run(args)
 
 

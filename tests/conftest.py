@@ -11,6 +11,12 @@ def bicycle():
 
 
 @pytest.fixture
+def paper_bicycle():
+    """The paper's system: vehicle limits outside the box, so f = the equations in it."""
+    return gym.make("safe_gym/Bicycle-v0", envelope="paper")
+
+
+@pytest.fixture
 def bicycle_problem(bicycle):
     return safe_gym.problem_from_env(bicycle)
 
@@ -22,3 +28,10 @@ def pairs(bicycle_problem):
     x = bicycle_problem.state_box.sample(10_000, generator=gen, dtype=torch.float64)
     p = torch.randn(10_000, 5, generator=gen, dtype=torch.float64)
     return x, p
+
+
+@pytest.fixture(scope="session")
+def small_certificate():
+    """A Ham-CA certificate of the bicycle on a tiny grid (seconds to compute)."""
+    env = gym.make("safe_gym/Bicycle-v0")
+    return safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), progress=False)

@@ -48,22 +48,30 @@ def test_simulate_is_euler_with_sim_dt():
 
 
 def test_simulate_wraps_heading_and_applies_vehicle_limits():
-    x = torch.tensor([[0.0, 0.0, 5.999, math.pi - 1e-4, math.pi / 3 - 1e-4]], dtype=torch.float64)
+    x = torch.tensor([[0.0, 0.0, 4.999, math.pi - 1e-4, math.pi / 6 - 1e-4]], dtype=torch.float64)
     u = torch.tensor([[2.0, 2.0]], dtype=torch.float64)
     out = bicycle.simulate(x, u, 0.01)
     assert -math.pi <= out[0, 3] < 0  # crossed +pi, wrapped
-    assert out[0, 2] == 6.0 and out[0, 4] == pytest.approx(math.pi / 3)
+    assert out[0, 2] == 5.0 and out[0, 4] == pytest.approx(math.pi / 6)
+    stopped = bicycle.simulate(torch.tensor([[0.0, 0.0, 0.01, 0.0, 0.0]], dtype=torch.float64),
+                               torch.tensor([[-2.0, 0.0]], dtype=torch.float64), 0.05)
+    assert stopped[0, 2] == 0.0  # brakes to a stop, never reverses
 
 
-def test_box_edges_follow_the_equations_exactly(bicycle_problem):
-    # The vehicle's limits lie outside the analysis box: one black-box step from
-    # any corner of the box is a plain Euler step of f.
-    corners = bicycle_problem.state_box.corners(dtype=torch.float64)
+def test_envelope_is_the_analysis_box(bicycle_problem):
+    # From anywhere in the box, under any control, speed and steering stay in the
+    # box; inside it by more than one step's change, a step is a plain Euler step of f.
+    box = bicycle_problem.state_box
     for u in bicycle_problem.control_box.corners(dtype=torch.float64):
-        uu = u.expand(len(corners), 2)
-        got = bicycle.simulate(corners, uu, 0.001)
-        want = bicycle_problem.wrap_state(corners + 0.001 * bicycle.dynamics(corners, uu))
-        assert torch.allclose(got, want, atol=1e-12)
+        x = box.sample(2000, generator=torch.Generator().manual_seed(1), dtype=torch.float64)
+        x = torch.cat([x, box.corners(dtype=torch.float64)])
+        uu = u.expand(len(x), 2)
+        got = bicycle.simulate(x, uu, 0.001)
+        assert box.contains(torch.cat([torch.zeros(len(x), 2, dtype=x.dtype), got[:, 2:]], 1)).all()
+        lo, hi = box.tensors(dtype=torch.float64)
+        interior = ((x[:, 2:] - lo[2:] > 0.002) & (hi[2:] - x[:, 2:] > 0.002)).all(1)
+        want = bicycle_problem.wrap_state(x + 0.001 * bicycle.dynamics(x, uu))
+        assert torch.allclose(got[interior], want[interior], atol=1e-12)
 
 
 def test_drift_and_input_matrix_reassemble_f():

@@ -38,7 +38,8 @@ def test_compact_columns_shares_constants_and_repeats():
     assert out[0] is a and out[1] == 2.0 and out[2] is a and out[3] == 0.0
 
 
-def test_ham_ca_solve_equals_the_analytic_solve(bicycle, bicycle_problem):
+def test_ham_ca_solve_equals_the_analytic_solve(paper_bicycle, bicycle_problem):
+    bicycle = paper_bicycle
     grid = bicycle_grid(bicycle_problem, (11, 11, 7, 11, 5))
     kw = dict(horizon=0.5, progress=False)
     exact = solve(grid, safe_gym.reference_hamiltonian(bicycle, bicycle_problem), bicycle_problem.failure_margin, **kw)

@@ -12,8 +12,10 @@ from reach.hamiltonian import (
 
 
 @pytest.fixture
-def box(bicycle):
-    return safe_gym.EnvBlackBox(bicycle)
+def box(paper_bicycle):
+    # Estimators are compared with the analytic equations on the paper's system, where
+    # the two must agree exactly (the default envelope saturates on the box faces).
+    return safe_gym.EnvBlackBox(paper_bicycle)
 
 
 @pytest.fixture

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 
+import numpy as np
 import torch
 
 from reach._checks import as_batch
@@ -122,6 +123,34 @@ class Grid:
                 w = w * (weight[d] if take_upper else 1 - weight[d])
             out += w * flat[index]
         return out if channels else out[:, 0]
+
+    def interpolate_one(self, values: np.ndarray, x: Sequence[float]):
+        """``interpolate`` for one state, in numpy: ~20 us instead of a batched call's ~1 ms.
+
+        values: [*shape] or [*shape, k] numpy; x: d floats (the same clamping rule).
+        Returns a float, or [k].
+        """
+        index, weight = [], []
+        for d in range(self.ndim):
+            n = self.shape[d]
+            pos = (float(x[d]) - self.lo[d]) / self.spacing[d]
+            if self.is_periodic(d):
+                pos %= n
+                i0 = min(int(pos), n - 1)
+                index.append((i0, (i0 + 1) % n))
+            else:
+                pos = min(max(pos, 0.0), n - 1.0)
+                i0 = min(int(pos), n - 2)
+                index.append((i0, i0 + 1))
+            weight.append(pos - i0)
+        block = values[np.ix_(*index)]
+        for w in weight:  # contract one axis at a time
+            block = block[0] * (1 - w) + block[1] * w
+        return float(block) if block.ndim == 0 else block
+
+    def contains_one(self, x: Sequence[float]) -> bool:
+        """``contains`` for one state."""
+        return all(self.is_periodic(d) or self.lo[d] <= x[d] <= self.hi[d] for d in range(self.ndim))
 
     def to_json(self) -> dict:
         return {"lo": list(self.lo), "hi": list(self.hi), "shape": list(self.shape),

@@ -6,6 +6,7 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
@@ -44,6 +45,7 @@ class GridValue:
         self.slices, self.slice_times = slices, None if slice_times is None else [float(t) for t in slice_times]
         self.info = dict(info or {})
         self._grads: dict[float, torch.Tensor] = {}
+        self._arrays: dict[str, np.ndarray] = {}
 
     def _at(self, t: float) -> torch.Tensor:
         if t == 0.0:
@@ -67,6 +69,17 @@ class GridValue:
 
     def grad(self, x: torch.Tensor, t: float = 0.0) -> torch.Tensor:
         """dV/dx at x: [B, n] -> [B, n]."""
+        return self.grid.interpolate(self._gradient_field(t), x)
+
+    def value_one(self, state) -> float:
+        """V(state, 0) for one state (n floats), fast: the safety filter's per-step call."""
+        return self.grid.interpolate_one(self._numpy("values", self.values), state)
+
+    def grad_one(self, state) -> np.ndarray:
+        """dV/dx at one state, [n] numpy."""
+        return self.grid.interpolate_one(self._numpy("grad", self._gradient_field(0.0)), state)
+
+    def _gradient_field(self, t: float) -> torch.Tensor:
         if t not in self._grads:
             v = self._at(t)
             cols = []
@@ -74,7 +87,12 @@ class GridValue:
                 left, right = first_order(v, axis, self.grid.spacing[axis], self.grid.is_periodic(axis))
                 cols.append((left + right) / 2)
             self._grads[t] = torch.stack(cols, -1)
-        return self.grid.interpolate(self._grads[t], x)
+        return self._grads[t]
+
+    def _numpy(self, key: str, tensor: torch.Tensor) -> np.ndarray:
+        if key not in self._arrays:
+            self._arrays[key] = tensor.detach().cpu().numpy()
+        return self._arrays[key]
 
     def contains(self, x: torch.Tensor) -> torch.Tensor:
         """x: [B, n] -> [B] bool, inside the grid's box (periodic axes always are)."""

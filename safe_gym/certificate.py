@@ -1,0 +1,215 @@
+"""The certificate: what crosses from the offline computation to the online filter.
+
+A directory holding ``manifest.json`` (the problem, the method, the threshold,
+provenance, and a SHA-256 of every file and of the manifest itself) and
+``value.safetensors`` (the value function). Nothing is pickled.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from reach.grid import GridValue
+from reach.policy import ValueGradientPolicy
+from safe_gym.blackbox import EnvBlackBox, GetState, SetState
+from safe_gym.estimators import make_estimator
+from safe_gym.problem import problem_from_env
+
+__all__ = ["Certificate"]
+
+FORMAT = "safe-gym/certificate/1"
+VALUE_FILE = "value.safetensors"
+
+
+class Certificate:
+    """A value function, its safe policy and a threshold, for one env's problem.
+
+    value:      a ``reach.value.ValueFunction`` (a ``GridValue`` from the grid solver).
+    method:     the Hamiltonian estimator the policy maximises (``safe_gym.estimators``).
+    problem:    the plain data of the env's problem (state box, control box,
+                periodic dims, horizon); checked against any env it is bound to.
+    threshold:  the filter's default threshold: the verified delta when verified, else 0.
+    provenance: env id and parameters, solver settings, version, seed, creation time.
+
+    ``bind(env)`` (done by ``load(path, env=...)`` and by the filter) attaches the
+    env's black box, which the safe policy queries; binding again to another
+    env of the same problem moves it there.
+    """
+
+    def __init__(self, value, method: str, problem: dict, threshold: float = 0.0, epsilon: float | None = None,
+                 beta: float | None = None, provenance: dict | None = None, method_options: dict | None = None):
+        self.value_function = value
+        self.method, self.method_options = method, dict(method_options or {})
+        self.problem_data = dict(problem)
+        self.threshold, self.epsilon, self.beta = float(threshold), epsilon, beta
+        self.provenance = dict(provenance or {})
+        self.policy = None
+        self.problem = None
+        self._estimator = None
+        self._bound_to = None
+
+    # -- binding to an env -----------------------------------------------------------
+
+    def bind(self, env: gym.Env, set_state: SetState | None = None, get_state: GetState | None = None,
+             **problem_overrides) -> Certificate:
+        """Attach env's black box for the safe policy; raises ValueError if env's problem differs."""
+        problem = problem_from_env(env, **problem_overrides)
+        self._check_matches(env, problem)
+        box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
+        self._estimator = make_estimator(self.method, env, problem, box, **self.method_options)
+        self.problem = problem
+        self.policy = ValueGradientPolicy(self.value_function, self._estimator)
+        self._bound_to = env.unwrapped
+        return self
+
+    def _check_matches(self, env, problem) -> None:
+        mine = self.problem_data
+        theirs = problem_data(problem)
+        wrong = [k for k in ("state_low", "state_high", "control_low", "control_high", "periodic_dims")
+                 if len(mine[k]) != len(theirs[k])
+                 or not np.allclose(np.asarray(mine[k], float), np.asarray(theirs[k], float), rtol=0, atol=1e-9)]
+        env_id = env.spec.id if env.spec else None
+        cert_id = self.provenance.get("env_id")
+        if cert_id and env_id and cert_id != env_id:
+            wrong.insert(0, f"env id ({cert_id} vs {env_id})")
+        if wrong:
+            raise ValueError(f"this certificate was computed for another problem: {', '.join(wrong)} differ. "
+                             f"Certify this env (safe-gym certify) or load the certificate made for it.")
+        kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
+        if cert_id and kwargs != self.provenance.get("env_kwargs", kwargs):
+            warnings.warn(f"env parameters {kwargs} differ from the certificate's "
+                          f"{self.provenance.get('env_kwargs')}; the guarantee is for the latter", stacklevel=3)
+
+    # -- use ---------------------------------------------------------------------------
+
+    def value(self, x) -> torch.Tensor:
+        """V(x) at the full horizon: x [B, n] or [n] -> [B].
+
+        Once bound to an env, min(V, l): the exact value never exceeds the failure
+        margin l, but a grid's interpolation of a convex l between its nodes can,
+        which would call states just inside the failure set safe."""
+        x = _batch(x)
+        v = self.value_function.value(x)
+        if self.problem is None:
+            return v
+        return torch.minimum(v, self.problem.margin(x.to(v.dtype)).to(v.dtype))
+
+    def contains(self, x) -> torch.Tensor:
+        """x [B, n] or [n] -> [B] bool: inside the certified box."""
+        return self.value_function.contains(_batch(x))
+
+    def safe_action(self, x) -> torch.Tensor:
+        """The safe policy: x [B, n] or [n] -> [B, m]. Needs ``bind(env)``."""
+        if self.policy is None:
+            raise RuntimeError("the certificate is not bound to an env: call cert.bind(env) first")
+        return self.policy(_batch(x))
+
+    def value_at(self, state) -> float:
+        """V at one state (fast path for per-step filtering)."""
+        fast = getattr(self.value_function, "value_one", None)
+        if fast is None:
+            return float(self.value(torch.as_tensor(np.asarray(state, dtype=np.float64)))[0])
+        v = fast(state)
+        if self.problem is None:
+            return v
+        return min(v, float(self.problem.failure_margin(np.asarray(state, dtype=np.float64)[None])[0]))
+
+    def contains_at(self, state) -> bool:
+        grid = getattr(self.value_function, "grid", None)
+        return grid.contains_one(state) if grid is not None else bool(self.contains(state)[0])
+
+    def safe_action_at(self, state) -> np.ndarray:
+        """The safe action at one state, [m] numpy."""
+        if self.policy is None:
+            raise RuntimeError("the certificate is not bound to an env: call cert.bind(env) first")
+        x = torch.as_tensor(np.asarray(state, dtype=np.float64))[None]
+        fast = getattr(self.value_function, "grad_one", None)
+        p = torch.as_tensor(fast(state))[None] if fast else self.value_function.grad(x).to(x.dtype)
+        return self._estimator.optimal_control(x, p.to(x.dtype))[0].numpy()
+
+    # -- files -------------------------------------------------------------------------
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the certificate directory (atomically: a temporary directory, then a rename)."""
+        path = Path(path)
+        tmp = path.with_name(path.name + ".tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        self.value_function.save(tmp / VALUE_FILE)
+        manifest = {
+            "format": FORMAT, "value_kind": type(self.value_function).__name__, "method": self.method,
+            "method_options": self.method_options, "problem": self.problem_data, "threshold": self.threshold,
+            "epsilon": self.epsilon, "beta": self.beta, "provenance": self.provenance,
+            "files": {VALUE_FILE: _sha256(tmp / VALUE_FILE)},
+        }
+        manifest["manifest_sha256"] = _manifest_hash(manifest)
+        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, env: gym.Env | None = None, **bind_options) -> Certificate:
+        """Read and verify a certificate directory; with ``env``, also bind (and check) it."""
+        path = Path(path)
+        try:
+            manifest = json.loads((path / "manifest.json").read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path} is not a certificate directory (manifest.json: {e})") from None
+        if manifest.get("format") != FORMAT:
+            raise ValueError(f"{path}: unknown certificate format {manifest.get('format')!r}")
+        if manifest.get("manifest_sha256") != _manifest_hash(manifest):
+            raise ValueError(f"{path}/manifest.json was edited or damaged: its content hash does not match")
+        for name, digest in manifest["files"].items():
+            if not (path / name).exists() or _sha256(path / name) != digest:
+                raise ValueError(f"{path}/{name} is missing, truncated or edited: its SHA-256 does not match")
+        if manifest["value_kind"] != "GridValue":
+            raise ValueError(f"{path}: value kind {manifest['value_kind']!r} is not supported by this version")
+        cert = cls(GridValue.load(path / VALUE_FILE), manifest["method"], manifest["problem"],
+                   manifest["threshold"], manifest["epsilon"], manifest["beta"], manifest["provenance"],
+                   manifest["method_options"])
+        return cert.bind(env, **bind_options) if env is not None else cert
+
+    def __repr__(self) -> str:
+        return (f"Certificate(method={self.method!r}, env={self.provenance.get('env_id')!r}, "
+                f"threshold={self.threshold}, bound={self.policy is not None})")
+
+
+def problem_data(problem) -> dict:
+    """The JSON-able part of a ReachProblem (everything but the failure margin)."""
+    return {"state_low": list(problem.state_box.low), "state_high": list(problem.state_box.high),
+            "control_low": list(problem.control_box.low), "control_high": list(problem.control_box.high),
+            "periodic_dims": list(problem.periodic_dims), "horizon": problem.horizon,
+            "state_names": list(problem.state_names) if problem.state_names else None}
+
+
+def _batch(x) -> torch.Tensor:
+    x = torch.as_tensor(np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x)
+    return x[None] if x.ndim == 1 else x
+
+
+def _jsonable(obj):
+    return json.loads(json.dumps(obj, default=repr))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _manifest_hash(manifest: dict) -> str:
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()

@@ -1,0 +1,35 @@
+"""Hamiltonian estimators by method name, built for an env: the one place that
+maps ``method="ham-ca"`` and friends to ``reach.hamiltonian`` classes."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+
+from reach import ReachProblem
+from reach.hamiltonian import AxisCornerHamiltonian, CornerHamiltonian, Hamiltonian, SampledHamiltonian
+from safe_gym.blackbox import EnvBlackBox
+from safe_gym.problem import reference_hamiltonian
+
+__all__ = ["METHODS", "make_estimator"]
+
+METHODS = {
+    "ham-ca": "Ham-CA: max over the 2^m control-box vertices (black-box queries)",
+    "ham-ca-axis": "Ham-CA with m + 2 queries per state (the paper's scalable variant)",
+    "sampled": "max over n_controls uniformly sampled controls (black-box queries)",
+    "analytic": "the env's white-box model (drift, input_matrix): ground truth, not a black box",
+}
+
+
+def make_estimator(method: str, env: gym.Env, problem: ReachProblem, blackbox: EnvBlackBox | None = None,
+                   seed: int = 0, n_controls: int = 1000) -> Hamiltonian:
+    """The estimator ``method`` (a key of METHODS) on env's black box."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    if method == "analytic":
+        return reference_hamiltonian(env, problem)
+    box = blackbox or EnvBlackBox(env)
+    if method == "ham-ca":
+        return CornerHamiltonian(box, problem)
+    if method == "ham-ca-axis":
+        return AxisCornerHamiltonian(box, problem)
+    return SampledHamiltonian(box, problem, n_controls, seed=seed)

@@ -1,0 +1,112 @@
+"""The least-restrictive safety filter, as a Gymnasium wrapper."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+from safe_gym.blackbox import EnvBlackBox
+from safe_gym.certificate import Certificate
+
+__all__ = ["SafetyFilterWrapper"]
+
+MODES = ("value", "lookahead")
+
+
+class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Pass the agent's action through while the state is safe; otherwise apply the certificate's.
+
+    mode="value" (the paper's rule): intervene when V(x) < threshold.
+    mode="lookahead": run the agent's action for one control period through
+    the black box and intervene when the predicted state's V falls below the
+    threshold, the guard a continuous-time value needs under a held control.
+    In both modes a state outside the certificate's box counts as unsafe.
+
+    threshold defaults to the certificate's (the verified delta, else 0).
+    ``intervention_penalty`` is subtracted from the reward on intervened steps
+    (for training; 0 leaves the reward untouched). A NaN action raises
+    ValueError; an action outside the action space raises too, unless
+    ``clip_actions=True``. Observations are never changed.
+
+    ``info["safety"]`` on every step: value, threshold, intervened, outside,
+    agent_action, applied_action (and predicted_value in look-ahead mode). On the
+    last step of an episode ``info["safety_episode"]``: steps, interventions,
+    outside, failures.
+
+    >>> import gymnasium as gym, safe_gym
+    >>> env = gym.make("safe_gym/Bicycle-v0")
+    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), progress=False)
+    >>> env = safe_gym.SafetyFilterWrapper(env, cert)
+    >>> _ = env.reset(options={"state": [-2.9, 0.0, 4.0, 0.0, 0.0]})  # fast, heading for the obstacle
+    >>> _, _, _, _, info = env.step([2.0, 0.0])                         # the agent accelerates into it
+    >>> info["safety"]["intervened"]
+    True
+    """
+
+    def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
+                 mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
+                 set_state=None, get_state=None) -> None:
+        if mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, threshold=threshold, mode=mode,
+                                                 intervention_penalty=intervention_penalty,
+                                                 clip_actions=clip_actions)
+        gym.Wrapper.__init__(self, env)
+        if certificate.policy is None or certificate._bound_to is not env.unwrapped:
+            certificate.bind(env, set_state=set_state, get_state=get_state)
+        self.certificate = certificate
+        self.threshold = float(certificate.threshold if threshold is None else threshold)
+        self.mode, self.penalty, self.clip_actions = mode, float(intervention_penalty), bool(clip_actions)
+        self._get_state = get_state or (lambda e: e.state)
+        if mode == "lookahead":
+            self._predict = EnvBlackBox(env, dt=getattr(env.unwrapped, "dt", None), set_state=set_state,
+                                        get_state=get_state)
+        try:  # Gymnasium 1.x wrappers forward no attributes: a goal env's reward function is passed on.
+            self.compute_reward = env.get_wrapper_attr("compute_reward")
+        except AttributeError:
+            pass
+        self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
+
+    def reset(self, **kwargs):
+        self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        agent = self._checked(action)
+        state = np.asarray(self._get_state(self.env.unwrapped), dtype=np.float64)
+        cert = self.certificate
+        outside = not cert.contains_at(state)
+        value = cert.value_at(state)
+        safety = {"value": value, "threshold": self.threshold, "outside": outside}
+        if self.mode == "lookahead":
+            predicted = self._predict.step_one(state, agent)
+            safety["predicted_value"] = cert.value_at(predicted)
+            unsafe = outside or not cert.contains_at(predicted) or safety["predicted_value"] < self.threshold
+        else:
+            unsafe = outside or value < self.threshold
+        applied = cert.safe_action_at(state).astype(agent.dtype) if unsafe else agent
+        obs, reward, terminated, truncated, info = self.env.step(applied)
+        safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)
+        info = dict(info, safety=safety)
+        c = self._counts
+        c["steps"] += 1
+        c["interventions"] += int(unsafe)
+        c["outside"] += int(outside)
+        c["failures"] += int(bool(info.get("failure", False)))
+        if unsafe and self.penalty:
+            reward = reward - self.penalty
+        if terminated or truncated:
+            info["safety_episode"] = dict(c)
+        return obs, reward, terminated, truncated, info
+
+    def _checked(self, action) -> np.ndarray:
+        space = self.action_space
+        a = np.asarray(action, dtype=space.dtype).reshape(space.shape)
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"the agent's action contains NaN or infinity: {action!r}")
+        if not space.contains(a):
+            if not self.clip_actions:
+                raise ValueError(f"the agent's action {a.tolist()} is outside the action space {space}; "
+                                 f"pass clip_actions=True to clip it instead")
+            a = np.clip(a, space.low, space.high).astype(space.dtype)
+        return a

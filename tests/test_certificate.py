@@ -1,0 +1,79 @@
+import json
+import shutil
+
+import gymnasium as gym
+import pytest
+import torch
+
+import safe_gym
+from safe_gym import Certificate
+
+
+def test_round_trip_is_bit_exact(small_certificate, bicycle, tmp_path):
+    path = small_certificate.save(tmp_path / "c.cert")
+    back = Certificate.load(path, env=bicycle)
+    assert torch.equal(back.value_function.values, small_certificate.value_function.values)
+    assert back.method == "ham-ca" and back.threshold == small_certificate.threshold
+    assert back.problem_data == small_certificate.problem_data
+    assert back.provenance == json.loads(json.dumps(small_certificate.provenance))
+    x = torch.tensor([[-3.0, 1.0, 2.0, 0.5, 0.1], [4.0, -4.0, 0.5, -2.0, 0.0]], dtype=torch.float64)
+    assert torch.equal(back.value(x), small_certificate.value(x))
+    assert torch.equal(back.safe_action(x), small_certificate.safe_action(x))
+
+
+def test_provenance_says_how_it_was_made(small_certificate):
+    p = small_certificate.provenance
+    assert p["env_id"] == "safe_gym/Bicycle-v0" and p["method"] == "ham-ca" and p["solver"] == "grid"
+    assert p["grid_shape"] == [9, 9, 5, 9, 5] and p["package_version"] == safe_gym.__version__
+    assert p["solver_info"]["steps"] > 0 and "created" in p
+
+
+def test_single_state_paths_match_the_batched_ones(small_certificate):
+    x = torch.tensor([-3.0, 1.2, 2.2, 0.5, 0.1], dtype=torch.float64)
+    assert small_certificate.value_at(x.numpy()) == pytest.approx(float(small_certificate.value(x)[0]), abs=1e-6)
+    assert small_certificate.contains_at([7.0, 0, 0, 0, 0]) is False
+    assert (small_certificate.safe_action_at(x.numpy()) == small_certificate.safe_action(x)[0].numpy()).all()
+
+
+def test_mismatched_env_raises(small_certificate, tmp_path):
+    path = small_certificate.save(tmp_path / "c.cert")
+    with pytest.raises(ValueError, match="another problem: env id"):
+        Certificate.load(path, env=gym.make("Pendulum-v1"), state_low=(-3.0, -8.0), state_high=(3.0, 8.0),
+                         failure_margin=lambda x: x[:, 0], horizon=1.0)
+    with pytest.raises(ValueError, match="state_high differ"):
+        Certificate.load(path, env=gym.make("safe_gym/Bicycle-v0"), state_high=(6, 5, 5, 3.14159, 0.5236))
+
+
+def test_edited_truncated_or_missing_files_raise(small_certificate, tmp_path):
+    path = small_certificate.save(tmp_path / "c.cert")
+    edited = tmp_path / "edited.cert"
+    shutil.copytree(path, edited)
+    manifest = json.loads((edited / "manifest.json").read_text())
+    manifest["threshold"] = 0.5
+    (edited / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="edited or damaged"):
+        Certificate.load(edited)
+    truncated = tmp_path / "truncated.cert"
+    shutil.copytree(path, truncated)
+    data = (truncated / "value.safetensors").read_bytes()
+    (truncated / "value.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="SHA-256 does not match"):
+        Certificate.load(truncated)
+    with pytest.raises(ValueError, match="not a certificate directory"):
+        Certificate.load(tmp_path / "nowhere")
+
+
+def test_unbound_certificate_has_no_policy(small_certificate, tmp_path):
+    cert = Certificate.load(small_certificate.save(tmp_path / "c.cert"))
+    assert cert.value(torch.zeros(5)).shape == (1,)
+    with pytest.raises(RuntimeError, match="not bound"):
+        cert.safe_action(torch.zeros(5))
+
+
+def test_compute_certificate_rejects_bad_arguments(bicycle):
+    with pytest.raises(ValueError, match="unknown method"):
+        safe_gym.compute_certificate(bicycle, method="magic", progress=False)
+    with pytest.raises(ValueError, match="unknown solver"):
+        safe_gym.compute_certificate(bicycle, solver="deepreach", progress=False)
+    with pytest.raises(ValueError, match="axes for a 5-D state"):
+        safe_gym.compute_certificate(bicycle, grid_shape=(9, 9), progress=False)

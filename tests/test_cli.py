@@ -1,0 +1,46 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def safe_gym_cli(*args, timeout=600):
+    done = subprocess.run([sys.executable, "-m", "safe_gym.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return done.stdout
+
+
+@pytest.fixture(scope="module")
+def cert_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "bike.cert"
+    printed = safe_gym_cli("certify", "bicycle", "--grid", "7", "7", "5", "7", "5", "-o", str(out))
+    assert "written to" in printed
+    return out
+
+
+def test_certify_writes_a_certificate(cert_dir):
+    manifest = json.loads((cert_dir / "manifest.json").read_text())
+    assert manifest["method"] == "ham-ca" and manifest["provenance"]["grid_shape"] == [7, 7, 5, 7, 5]
+    assert (cert_dir / "value.safetensors").exists()
+
+
+def test_evaluate_prints_the_table(cert_dir):
+    out = safe_gym_cli("evaluate", "bicycle", "--certificate", str(cert_dir), "--agent", "goal",
+                       "--episodes", "2", "--format", "json")
+    rows = json.loads(out)
+    assert [r["label"].split(" ")[0] for r in rows] == ["unfiltered", "filtered"] and rows[0]["episodes"] == 2
+
+
+def test_demo_writes_report_and_plot(tmp_path):
+    out = tmp_path / "demo"
+    printed = safe_gym_cli("demo", "--out", str(out), "--grid", "7", "7", "5", "7", "5", "--episodes", "2")
+    assert "| label |" in printed
+    assert (out / "report.md").read_text().startswith("# safe-gym demo")
+    assert (out / "brt_slice.png").stat().st_size > 10_000 and (out / "bicycle.cert" / "manifest.json").exists()
+
+
+def test_check_and_help():
+    assert "Ham-CA corners" in safe_gym_cli("check", "--pairs", "200")
+    assert "certify" in safe_gym_cli("--help")

@@ -1,0 +1,147 @@
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import safe_gym
+from envs.bicycle import BicycleEnv, simulate
+from safe_gym import SafetyFilterWrapper
+
+FAR = [-4.5, 4.5, 0.5, 0.0, 0.0]      # far from the obstacle and slow: safe
+DOOMED = [-2.7, 0.0, 4.0, 0.0, 0.0]   # 20 cm away at 4 m/s: inside the tube
+
+
+def wrapped(cert, **kw):
+    return SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, **kw)
+
+
+def test_passes_actions_through_where_safe(small_certificate):
+    env = wrapped(small_certificate)
+    env.reset(options={"state": FAR})
+    action = np.array([0.5, -0.25], dtype=np.float32)
+    _, _, _, _, info = env.step(action)
+    s = info["safety"]
+    assert s["value"] >= env.threshold and not s["intervened"]
+    assert np.array_equal(s["applied_action"], action) and np.array_equal(s["agent_action"], action)
+
+
+def test_replaces_actions_below_the_threshold(small_certificate):
+    env = wrapped(small_certificate, threshold=1e6)  # everything is below
+    env.reset(options={"state": FAR})
+    state = env.unwrapped.state
+    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["safety"]["intervened"]
+    assert np.array_equal(info["safety"]["applied_action"], small_certificate.safe_action_at(state))
+    env = wrapped(small_certificate)
+    env.reset(options={"state": DOOMED})
+    _, _, _, _, info = env.step(np.array([2.0, 0.0], dtype=np.float32))
+    assert info["safety"]["value"] < 0 and info["safety"]["intervened"]
+
+
+def test_outside_the_box_is_unsafe_and_counted(small_certificate):
+    env = wrapped(small_certificate)
+    env.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})  # px 5.5 > the box's 5
+    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+    assert info["safety"]["outside"] and info["safety"]["intervened"]
+
+
+def test_lookahead_predicts_one_control_period(small_certificate):
+    env = wrapped(small_certificate, mode="lookahead")
+    env.reset(options={"state": FAR})
+    action = np.array([1.0, 1.0], dtype=np.float32)
+    _, _, _, _, info = env.step(action)
+    predicted = simulate(np.array(FAR), action.astype(np.float64), 0.05)
+    assert info["safety"]["predicted_value"] == pytest.approx(small_certificate.value_at(predicted))
+
+
+def test_bad_actions(small_certificate):
+    env = wrapped(small_certificate)
+    env.reset(options={"state": FAR})
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="outside the action space"):
+        env.step(np.array([3.0, 0.0]))
+    clipped = wrapped(small_certificate, clip_actions=True)
+    clipped.reset(options={"state": FAR})
+    _, _, _, _, info = clipped.step(np.array([3.0, 0.0]))
+    assert info["safety"]["agent_action"].tolist() == [2.0, 0.0]
+    with pytest.raises(ValueError, match="mode must be"):
+        wrapped(small_certificate, mode="psychic")
+
+
+def test_episode_counters_and_penalty(small_certificate):
+    env = wrapped(small_certificate, intervention_penalty=0.5, threshold=1e6)
+    plain = gym.make("safe_gym/Bicycle-v0")
+    env.reset(options={"state": DOOMED})
+    plain.reset(options={"state": DOOMED})
+    total = 0
+    while True:
+        obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+        _, plain_reward, *_ = plain.step(info["safety"]["applied_action"])
+        assert reward == pytest.approx(plain_reward - 0.5)
+        total += 1
+        if terminated or truncated:
+            break
+    episode = info["safety_episode"]
+    assert episode["steps"] == total and episode["interventions"] == total
+    assert episode["failures"] == int(info["failure"])
+
+
+def test_check_env_both(small_certificate):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    env = wrapped(small_certificate)
+    check_env(env, skip_render_check=True)
+    sb3_check_env(wrapped(small_certificate), warn=True)
+
+
+def test_vector_envs(small_certificate):
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
+
+    make = lambda: wrapped(small_certificate)  # noqa: E731
+    for vec in (DummyVecEnv([make, make]), SubprocVecEnv([make, make])):
+        vec.reset()
+        _, _, _, infos = vec.step(np.zeros((2, 2), dtype=np.float32))
+        assert all("safety" in i for i in infos)
+        vec.close()
+    gvec = gym.vector.SyncVectorEnv([make, make])
+    gvec.reset(seed=0)
+    _, _, _, _, infos = gvec.step(np.zeros((2, 2), dtype=np.float32))
+    assert "safety" in infos
+
+
+def test_ppo_learns_through_the_filter(small_certificate):
+    from stable_baselines3 import PPO
+
+    env = wrapped(small_certificate, intervention_penalty=0.1)
+    model = PPO("MlpPolicy", env, n_steps=512, batch_size=128, n_epochs=2, seed=0, verbose=0)
+    model.learn(2048)
+    assert model.num_timesteps >= 2048
+
+
+class GoalBicycle(BicycleEnv):
+    def compute_reward(self, achieved, desired, info):
+        return -np.linalg.norm(np.asarray(achieved) - np.asarray(desired), axis=-1)
+
+
+def test_goal_env_reward_function_passes_through(small_certificate):
+    env = SafetyFilterWrapper(GoalBicycle(), small_certificate)
+    assert env.compute_reward([0.0, 0.0], [3.0, 4.0], {}) == pytest.approx(-5.0)
+
+
+def test_evaluate_side_by_side(small_certificate):
+    env = gym.make("safe_gym/Bicycle-v0")
+    starts = [DOOMED[:1] + [0.1 * i] + DOOMED[2:] for i in range(3)]
+    table = safe_gym.evaluate(env, "goal", episodes=3, certificate=small_certificate, initial_states=starts)
+    unfiltered, filtered = table.rows
+    assert unfiltered.failures == 3 and filtered.interventions > 0
+    assert "unfiltered" in table.to_markdown() and table.to_csv().startswith("label,")
+    assert len(__import__("json").loads(table.to_json())) == 2
+    calls = []
+    table = safe_gym.evaluate(env, lambda obs: calls.append(1) or np.zeros(2, np.float32), episodes=1, seed=3)
+    assert len(table.rows) == 1 and len(calls) == table.rows[0].steps
+    with pytest.raises(ValueError, match="unknown agent"):
+        safe_gym.evaluate(env, "clever", episodes=1)
+    assert math.isfinite(table.rows[0].mean_return)
