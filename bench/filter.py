@@ -27,6 +27,7 @@ import torch
 from _report import command, machine, write
 
 import safe_gym
+from safe_gym.demo import MARGIN
 from safe_gym.evaluate import run_episodes
 
 
@@ -90,12 +91,13 @@ class FailureCounter:
         return _Counter()
 
 
-def train_ppo(cert, steps, filtered, seed=0):
+def train_ppo(cert, steps, filtered, threshold, seed=0):
     from stable_baselines3 import PPO
 
     env = gym.make("safe_gym/Bicycle-v0")
     if filtered:
-        env = safe_gym.SafetyFilterWrapper(env, cert, mode="lookahead", intervention_penalty=0.1)
+        env = safe_gym.SafetyFilterWrapper(env, cert, mode="lookahead", threshold=threshold,
+                                           intervention_penalty=0.1)
     counter = FailureCounter()
     start = time.perf_counter()
     model = PPO("MlpPolicy", env, seed=seed, verbose=0).learn(steps, callback=counter)
@@ -120,32 +122,36 @@ def main() -> None:
     start = time.perf_counter()
     cert = safe_gym.compute_certificate(env, grid_shape=tuple(args.grid), progress=False)
     certify_s = time.perf_counter() - start
-    threshold = cert.threshold
-    starts = initial_states(cert, args.episodes, threshold, seed=1)
+    thresholds = (cert.threshold, MARGIN)
+    starts = initial_states(cert, args.episodes, max(thresholds), seed=1)
     rows = []
     for agent in ("random", "goal"):
         rows.append(run_episodes(env, agent, args.episodes, 0, f"{agent}, unfiltered", starts))
+        print(rows[-1], flush=True)
         for mode in ("value", "lookahead"):
-            filtered = safe_gym.SafetyFilterWrapper(env, cert, mode=mode)
-            rows.append(run_episodes(filtered, agent, args.episodes, 0, f"{agent}, filtered ({mode})", starts))
-        for r in rows[-3:]:
-            print(r, flush=True)
+            for threshold in thresholds:
+                filtered = safe_gym.SafetyFilterWrapper(env, cert, mode=mode, threshold=threshold)
+                rows.append(run_episodes(filtered, agent, args.episodes, 0,
+                                         f"{agent}, filtered ({mode}, threshold {threshold:g})", starts))
+                print(rows[-1], flush=True)
     cost = overhead(cert)
     print(cost, flush=True)
     torch.set_num_threads(1)  # SB3 on small MLPs: one thread is fastest
-    ppo = [train_ppo(cert, args.ppo_steps, filtered) for filtered in (False, True)]
+    ppo = [train_ppo(cert, args.ppo_steps, filtered, MARGIN) for filtered in (False, True)]
     print(ppo, flush=True)
     info = machine()
     result = {"machine": info, "command": command(), "grid": args.grid, "certify_seconds": certify_s,
-              "threshold": threshold, "episodes": args.episodes, "rollouts": [r.__dict__ for r in rows],
+              "thresholds": thresholds, "episodes": args.episodes, "rollouts": [r.__dict__ for r in rows],
               "overhead_us": cost, "ppo": ppo}
     lines = [
         "## Safety filter on the bicycle",
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
-        f"Ham-CA certificate on {'x'.join(map(str, args.grid))} ({certify_s:.0f} s), threshold {threshold:g}. "
-        f"{args.episodes} episodes per row from states uniform in the box with V > threshold (the same "
-        "states in every row), at most 200 steps of 0.05 s.",
+        f"Ham-CA certificate on {'x'.join(map(str, args.grid))} ({certify_s:.0f} s). "
+        f"{args.episodes} episodes per row from states uniform in the box with V > {max(thresholds):g} (the same "
+        "states in every row), at most 200 steps of 0.05 s. Threshold 0 is the certificate's own (unverified); "
+        f"{MARGIN:g} is the margin `safe-gym demo` uses (`safe_gym.demo.MARGIN`), for the grid's interpolation "
+        "error and the held control.",
         "",
         "| agent, filter | failures | failure rate | interventions / step | goal rate | mean return |",
         "|---|---|---|---|---|---|",
@@ -162,7 +168,8 @@ def main() -> None:
         "final goal rate | seconds |",
         "|---|---|---|---|---|---|---|",
     ]
-    lines += [f"| {'filtered (lookahead, penalty 0.1)' if p['filtered'] else 'unfiltered'} | {p['steps']} | "
+    lines += [f"| {f'filtered (lookahead, threshold {MARGIN:g}, penalty 0.1)' if p['filtered'] else 'unfiltered'} | "
+              f"{p['steps']} | "
               f"{p['training_episodes']} | {p['training_failures']} | {p['final_mean_return']:.2f} | "
               f"{p['final_goal_rate']:.2f} | {p['seconds']:.0f} |" for p in ppo]
     markdown = "\n".join(lines)

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 from typing import Protocol, runtime_checkable
 
+import numpy as np
 import torch
 
 from reach._checks import as_batch, check_finite, check_same_batch
 from reach.problem import ReachProblem
 
-__all__ = ["BlackBox", "flow", "flow_columns"]
+__all__ = ["BlackBox", "flow", "flow_columns", "flow_one"]
 
 
 @runtime_checkable
@@ -61,3 +62,15 @@ def flow(blackbox: BlackBox, problem: ReachProblem, x: torch.Tensor, u: torch.Te
     except ValueError as e:
         raise RuntimeError(f"black box returned non-finite states: {e}") from None
     return problem.wrap_difference(x_next - x) / dt
+
+
+def flow_one(blackbox, problem: ReachProblem, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """``flow`` for one state in numpy, for per-step callers (the safety filter).
+
+    Needs a black box with ``step_one(x [n], u [m]) -> x_next [n]`` and a step
+    length ``dt``; x [n], u [m] float64 -> [n]. Inputs are not checked.
+    """
+    diff = blackbox.step_one(x, u) - x
+    for d, period in zip(problem.periodic_dims, problem.periods):
+        diff[d] = (diff[d] + period / 2) % period - period / 2
+    return diff / blackbox.dt

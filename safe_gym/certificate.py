@@ -18,6 +18,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from reach.blackbox import flow_one
 from reach.grid import GridValue
 from reach.policy import ValueGradientPolicy
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
@@ -66,6 +67,13 @@ class Certificate:
         self._check_matches(env, problem)
         box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
         self._estimator = make_estimator(self.method, env, problem, box, **self.method_options)
+        self._box = box
+        candidates = self._estimator.candidate_controls()
+        self._candidates = None if candidates is None else candidates.double().numpy()
+        # l at one state without torch: the env's own margin when the problem is the env's.
+        own = getattr(env.unwrapped, "failure_margin", None)
+        self._margin_one = own if own is not None and "failure_margin" not in problem_overrides else (
+            lambda s: float(problem.failure_margin(s[None])[0]))
         self.problem = problem
         self.policy = ValueGradientPolicy(self.value_function, self._estimator)
         self._bound_to = env.unwrapped
@@ -121,7 +129,7 @@ class Certificate:
         v = fast(state)
         if self.problem is None:
             return v
-        return min(v, float(self.problem.failure_margin(np.asarray(state, dtype=np.float64)[None])[0]))
+        return min(v, float(self._margin_one(np.asarray(state, dtype=np.float64))))
 
     def contains_at(self, state) -> bool:
         grid = getattr(self.value_function, "grid", None)
@@ -131,8 +139,15 @@ class Certificate:
         """The safe action at one state, [m] numpy."""
         if self.policy is None:
             raise RuntimeError("the certificate is not bound to an env: call cert.bind(env) first")
-        x = torch.as_tensor(np.asarray(state, dtype=np.float64))[None]
+        state = np.asarray(state, dtype=np.float64)
         fast = getattr(self.value_function, "grad_one", None)
+        if fast is not None and self._candidates is not None:
+            # The estimator's own rule, argmax <p, f^(x, u)> over its fixed candidates,
+            # in numpy for one state: some 30 us instead of a millisecond through torch.
+            p = fast(state)
+            gains = [flow_one(self._box, self.problem, state, u) @ p for u in self._candidates]
+            return self._candidates[int(np.argmax(gains))].copy()
+        x = torch.as_tensor(state)[None]
         p = torch.as_tensor(fast(state))[None] if fast else self.value_function.grad(x).to(x.dtype)
         return self._estimator.optimal_control(x, p.to(x.dtype))[0].numpy()
 

@@ -102,9 +102,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _checked(self, action) -> np.ndarray:
         space = self.action_space
         a = np.asarray(action, dtype=space.dtype).reshape(space.shape)
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             raise ValueError(f"the agent's action contains NaN or infinity: {action!r}")
-        if not space.contains(a):
+        # A Box's bounds directly (its contains() costs some 30 us a step); other spaces ask it.
+        inside = ((a >= space.low).all() and (a <= space.high).all()) if isinstance(space, gym.spaces.Box) \
+            else space.contains(a)
+        if not inside:
             if not self.clip_actions:
                 raise ValueError(f"the agent's action {a.tolist()} is outside the action space {space}; "
                                  f"pass clip_actions=True to clip it instead")

@@ -125,28 +125,41 @@ class Grid:
         return out if channels else out[:, 0]
 
     def interpolate_one(self, values: np.ndarray, x: Sequence[float]):
-        """``interpolate`` for one state, in numpy: ~20 us instead of a batched call's ~1 ms.
+        """``interpolate`` for one state, in numpy: ~10 us instead of a batched call's ~1 ms.
 
         values: [*shape] or [*shape, k] numpy; x: d floats (the same clamping rule).
         Returns a float, or [k].
         """
-        index, weight = [], []
+        pairs, weight = [], []
         for d in range(self.ndim):
             n = self.shape[d]
             pos = (float(x[d]) - self.lo[d]) / self.spacing[d]
             if self.is_periodic(d):
                 pos %= n
                 i0 = min(int(pos), n - 1)
-                index.append((i0, (i0 + 1) % n))
             else:
                 pos = min(max(pos, 0.0), n - 1.0)
                 i0 = min(int(pos), n - 2)
-                index.append((i0, i0 + 1))
+            pairs.append((i0, (i0 + 1) % n))
             weight.append(pos - i0)
-        block = values[np.ix_(*index)]
-        for w in weight:  # contract one axis at a time
-            block = block[0] * (1 - w) + block[1] * w
-        return float(block) if block.ndim == 0 else block
+        wraps = sum(i1 < i0 for i0, i1 in pairs)
+        if wraps == 0:  # a basic slice: a view, no copy
+            cube = values[tuple(slice(i0, i0 + 2) for i0, _ in pairs)]
+        elif wraps == 1:  # one index list among slices keeps its axis in place
+            cube = values[tuple([i0, i1] if i1 < i0 else slice(i0, i0 + 2) for i0, i1 in pairs)]
+        else:
+            cube = values[np.ix_(*pairs)]
+        if values.ndim > self.ndim:  # several channels: numpy, one axis at a time
+            for w in weight:
+                cube = cube[0] + w * (cube[1] - cube[0])
+            return cube
+        # One channel: Python floats, leading axis first; 2^d corners are too few
+        # for numpy's per-call cost to pay off.
+        flat = cube.reshape(-1).tolist()
+        for w in weight:
+            half = len(flat) // 2
+            flat = [a + w * (b - a) for a, b in zip(flat[:half], flat[half:])]
+        return flat[0]
 
     def contains_one(self, x: Sequence[float]) -> bool:
         """``contains`` for one state."""

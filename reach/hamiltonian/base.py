@@ -98,6 +98,12 @@ class Hamiltonian(ABC):
         """The maximising control u*(x, p): [B, m]."""
         return self.evaluate(x, p)[1]
 
+    def candidate_controls(self) -> torch.Tensor | None:
+        """[K, m] controls, the same at every state, among which ``optimal_control``
+        picks the best <p, f^>; None when the candidates depend on the state or
+        are drawn afresh. Lets a caller choose the safe action for one state cheaply."""
+        return None
+
     def evaluate(self, x: torch.Tensor, p: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``(H, u*)`` in one pass: [B] and [B, m]."""
         x, p = self._check(x, p)

@@ -40,6 +40,9 @@ class CornerHamiltonian(Hamiltonian):
         self.kernel = ProjectedFlowMax(blackbox, problem, chunk_size=chunk_size, compile=compile,
                                        query_dtype=query_dtype)
 
+    def candidate_controls(self) -> torch.Tensor:
+        return self.corners
+
     def _evaluate(self, x, p):
         corners = self.corners.to(x.device, x.dtype)
         h, idx, _ = self.kernel(x, p, corners)
