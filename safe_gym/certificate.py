@@ -55,7 +55,7 @@ class Certificate:
         self.provenance = dict(provenance or {})
         self.policy = None
         self.problem = None
-        self._estimator = None
+        self._estimator = self._box = self._candidates = None
         self._bound_to = None
 
     # -- binding to an env -----------------------------------------------------------
@@ -134,6 +134,12 @@ class Certificate:
     def contains_at(self, state) -> bool:
         grid = getattr(self.value_function, "grid", None)
         return grid.contains_one(state) if grid is not None else bool(self.contains(state)[0])
+
+    @property
+    def candidate_controls(self) -> np.ndarray | None:
+        """[K, m] float64: the fixed controls the safe policy chooses among (Ham-CA: the
+        control box's corners), or None when its estimator has no fixed set or it is unbound."""
+        return self._candidates
 
     def safe_action_at(self, state) -> np.ndarray:
         """The safe action at one state, [m] numpy."""

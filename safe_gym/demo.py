@@ -59,7 +59,8 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
         "",
         f"{episodes} episodes per row from the env's start distribution (west of the obstacle), the same "
         "seeds in every row. `value`: intervene when V(x) < threshold (the paper's rule); `lookahead`: when "
-        "V of the state one control period ahead under the agent's action would be. Threshold 0 trusts the "
+        "V of the state one control period ahead under the agent's action would be, and then apply the "
+        "control-box corner with the best V ahead. Threshold 0 trusts the "
         f"grid's value to the last digit; {margin:g} leaves a margin for its interpolation error and for "
         "holding a control for a whole period. The goal-seeking agent ignores the obstacle, which sits "
         "between it and the goal: the filter keeps it safe, it does not teach it a way round.",

@@ -19,7 +19,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     mode="value" (the paper's rule): intervene when V(x) < threshold.
     mode="lookahead": run the agent's action for one control period through
     the black box and intervene when the predicted state's V falls below the
-    threshold, the guard a continuous-time value needs under a held control.
+    threshold, the guard a continuous-time value needs under a held control;
+    the action applied then is the estimator's candidate control (Ham-CA: the
+    control box's corners) with the highest V one period ahead.
     In both modes a state outside the certificate's box counts as unsafe.
 
     threshold defaults to the certificate's (the verified delta, else 0).
@@ -84,7 +86,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             unsafe = outside or not cert.contains_at(predicted) or safety["predicted_value"] < self.threshold
         else:
             unsafe = outside or value < self.threshold
-        applied = cert.safe_action_at(state).astype(agent.dtype) if unsafe else agent
+        applied = self._safe_action(state).astype(agent.dtype) if unsafe else agent
         obs, reward, terminated, truncated, info = self.env.step(applied)
         safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)
         info = dict(info, safety=safety)
@@ -98,6 +100,22 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if terminated or truncated:
             info["safety_episode"] = dict(c)
         return obs, reward, terminated, truncated, info
+
+    def _safe_action(self, state: np.ndarray) -> np.ndarray:
+        """The certificate's safe action; in look-ahead mode, of the estimator's candidate
+        controls the one whose state a control period ahead has the highest V (the
+        discrete-time form of argmax <grad V, f>: it knows the action is held)."""
+        cert = self.certificate
+        candidates = cert.candidate_controls
+        if self.mode != "lookahead" or candidates is None:
+            return cert.safe_action_at(state)
+        scores = []
+        for u in candidates:
+            ahead = self._predict.step_one(state, u.astype(self.action_space.dtype))
+            scores.append(cert.value_at(ahead) if cert.contains_at(ahead) else -np.inf)
+        if not np.isfinite(max(scores)):  # every candidate leaves the box: the gradient's choice
+            return cert.safe_action_at(state)
+        return candidates[int(np.argmax(scores))].copy()
 
     def _checked(self, action) -> np.ndarray:
         space = self.action_space

@@ -1,7 +1,9 @@
 import json
+import math
 import shutil
 
 import gymnasium as gym
+import numpy as np
 import pytest
 import torch
 
@@ -33,6 +35,15 @@ def test_single_state_paths_match_the_batched_ones(small_certificate):
     assert small_certificate.value_at(x.numpy()) == pytest.approx(float(small_certificate.value(x)[0]), abs=1e-6)
     assert small_certificate.contains_at([7.0, 0, 0, 0, 0]) is False
     assert (small_certificate.safe_action_at(x.numpy()) == small_certificate.safe_action(x)[0].numpy()).all()
+    many = small_certificate.problem.state_box.sample(100, generator=torch.Generator().manual_seed(2),
+                                                      dtype=torch.float64)
+    many[:10, 3] = math.pi - 1e-3  # between the heading axis's last node and its first
+    batched = small_certificate.safe_action(many).numpy()
+    single = np.array([small_certificate.safe_action_at(s) for s in many.numpy()])
+    assert (single == batched).all()
+    values = np.array([small_certificate.value_at(s) for s in many.numpy()])
+    assert np.allclose(values, small_certificate.value(many).numpy(), atol=1e-6)
+    assert (values <= small_certificate.problem.margin(many).numpy() + 1e-12).all()  # V <= l
 
 
 def test_mismatched_env_raises(small_certificate, tmp_path):

@@ -55,6 +55,17 @@ def test_lookahead_predicts_one_control_period(small_certificate):
     assert info["safety"]["predicted_value"] == pytest.approx(small_certificate.value_at(predicted))
 
 
+def test_lookahead_applies_the_candidate_with_the_best_value_ahead(small_certificate):
+    env = wrapped(small_certificate, mode="lookahead", threshold=1e9)  # always intervenes
+    env.reset(options={"state": FAR})
+    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+    ahead = [small_certificate.value_at(simulate(np.array(FAR), u, 0.05))
+             for u in small_certificate.candidate_controls]
+    assert info["safety"]["intervened"]
+    assert np.array_equal(info["safety"]["applied_action"],
+                          small_certificate.candidate_controls[int(np.argmax(ahead))].astype(np.float32))
+
+
 def test_bad_actions(small_certificate):
     env = wrapped(small_certificate)
     env.reset(options={"state": FAR})

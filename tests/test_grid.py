@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -278,3 +279,20 @@ def test_grid_value_gradient_and_round_trip(tmp_path):
         GridValue.load(tmp_path / "junk.safetensors")
     with pytest.raises(ValueError, match="full-horizon values"):
         v.value(probe, t=0.5)
+
+
+@pytest.mark.parametrize("periodic", [(), (1,), (0, 2)])
+def test_single_state_interpolation_matches_the_batched_one(periodic):
+    # Random points, points past the box and points between a periodic axis's last
+    # node and its first: every branch of interpolate_one, one and several channels.
+    g = Grid((-1.0, 0.0, -2.0), (1.0, 2 * math.pi, 2.0), shape=(5, 7, 4), periodic_dims=periodic)
+    gen = torch.Generator().manual_seed(3)
+    values = torch.randn(5, 7, 4, 3, generator=gen, dtype=torch.float64)
+    x = torch.rand(200, 3, generator=gen, dtype=torch.float64) * torch.tensor([3.0, 8.0, 5.0]) - \
+        torch.tensor([1.5, 0.5, 2.5])
+    x[:20, 1] = 2 * math.pi - 0.1  # past the last node of axis 1
+    x[20:40, 0] = 0.95
+    for channels in (values, values[..., 0]):
+        batched = g.interpolate(channels, x).numpy()
+        single = np.array([g.interpolate_one(channels.numpy(), s) for s in x.numpy()])
+        assert np.allclose(single, batched, atol=1e-12)
