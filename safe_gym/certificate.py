@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import warnings
@@ -122,16 +123,19 @@ class Certificate:
         return self.policy(_batch(x))
 
     def value_at(self, state) -> float:
-        """V at one state (fast path for per-step filtering)."""
+        """V at one state, n floats (fast path for per-step filtering); min(V, l) once bound."""
+        state = self._one(state)
         fast = getattr(self.value_function, "value_one", None)
         if fast is None:
-            return float(self.value(torch.as_tensor(np.asarray(state, dtype=np.float64)))[0])
+            return float(self.value(torch.as_tensor(state))[0])
         v = fast(state)
         if self.problem is None:
             return v
-        return min(v, float(self._margin_one(np.asarray(state, dtype=np.float64))))
+        return min(v, float(self._margin_one(state)))
 
     def contains_at(self, state) -> bool:
+        """One state (n floats) inside the certified box."""
+        state = self._one(state)
         grid = getattr(self.value_function, "grid", None)
         return grid.contains_one(state) if grid is not None else bool(self.contains(state)[0])
 
@@ -145,7 +149,7 @@ class Certificate:
         """The safe action at one state, [m] numpy."""
         if self.policy is None:
             raise RuntimeError("the certificate is not bound to an env: call cert.bind(env) first")
-        state = np.asarray(state, dtype=np.float64)
+        state = self._one(state)
         fast = getattr(self.value_function, "grad_one", None)
         if fast is not None and self._candidates is not None:
             # The estimator's own rule, argmax <p, f^(x, u)> over its fixed candidates,
@@ -156,6 +160,15 @@ class Certificate:
         x = torch.as_tensor(state)[None]
         p = torch.as_tensor(fast(state))[None] if fast else self.value_function.grad(x).to(x.dtype)
         return self._estimator.optimal_control(x, p.to(x.dtype))[0].numpy()
+
+    def _one(self, state) -> np.ndarray:
+        """One state as float64 [n]; a wrong length or a NaN raises (the fast paths trust it)."""
+        s = np.asarray(state, dtype=np.float64)
+        n = len(self.problem_data["state_low"])
+        # A sum of Python floats is NaN or inf if any entry is: 0.4 us against numpy's 3.
+        if s.shape != (n,) or not math.isfinite(sum(s.tolist())):
+            raise ValueError(f"a state must be {n} finite numbers, got {np.asarray(state).tolist()!r}")
+        return s
 
     # -- files -------------------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -13,10 +14,20 @@ ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0"}
 DEMO_GRID = (21, 21, 11, 21, 7)
 
 
-def _make(name: str) -> gym.Env:
+def _make(name: str, **kwargs) -> gym.Env:
     import safe_gym  # noqa: F401 - registers the ids
 
-    return gym.make(ENV_ALIASES.get(name.lower(), name))
+    return gym.make(ENV_ALIASES.get(name.lower(), name), **kwargs)
+
+
+def _env_kwargs(text: str | None) -> dict:
+    try:
+        kwargs = json.loads(text) if text else {}
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--env-kwargs must be a JSON object, got {text!r}: {e}") from None
+    if not isinstance(kwargs, dict):
+        raise SystemExit(f"--env-kwargs must be a JSON object, got {text!r}")
+    return kwargs
 
 
 def _load_agent(spec: str):
@@ -68,8 +79,13 @@ def cmd_demo(args) -> int:
 def cmd_check(args) -> int:
     from safe_gym.checks import estimator_table, markdown
 
-    env = _make(args.env)
-    print(f"Hamiltonian estimators from black-box queries of {env.spec.id} "
+    kwargs = _env_kwargs(args.env_kwargs)
+    if args.env_kwargs is None and ENV_ALIASES.get(args.env.lower(), args.env) == "safe_gym/Bicycle-v0":
+        # The white-box model is the paper's unconstrained equations; the default envelope
+        # saturates on the box's faces, where the two rightly differ.
+        kwargs = {"envelope": "paper"}
+    env = _make(args.env, **kwargs)
+    print(f"Hamiltonian estimators from black-box queries of {env.spec.id} {kwargs or ''} "
           f"vs its white-box model, {args.pairs} random (x, p) pairs, float64:\n")
     print(markdown(estimator_table(env, n_pairs=args.pairs, seed=args.seed)))
     return 0
@@ -117,6 +133,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("check", help="black-box Hamiltonian estimators against an env's white-box model")
     p.add_argument("--env", default="bicycle")
+    p.add_argument("--env-kwargs", help='JSON keyword arguments for gym.make (default for the bicycle: '
+                   '{"envelope": "paper"}, the system its white-box model describes)')
     p.add_argument("--pairs", type=int, default=10_000)
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(run=cmd_check)

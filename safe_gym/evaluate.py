@@ -86,6 +86,10 @@ def as_policy(agent, env: gym.Env) -> Callable[[np.ndarray], np.ndarray]:
 def run_episodes(env: gym.Env, agent, episodes: int, seed: int, label: str,
                  initial_states: Sequence | None = None, max_steps: int | None = None) -> RunStats:
     """Roll ``agent`` out for ``episodes`` episodes; episode i resets with seed + i."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    if initial_states is not None and len(initial_states) < episodes:
+        raise ValueError(f"{episodes} episodes need as many initial states, got {len(initial_states)}")
     policy = as_policy(agent, env)
     failures = steps = interventions = goals = 0
     returns, lengths = [], []

@@ -88,3 +88,10 @@ def test_compute_certificate_rejects_bad_arguments(bicycle):
         safe_gym.compute_certificate(bicycle, solver="deepreach", progress=False)
     with pytest.raises(ValueError, match="axes for a 5-D state"):
         safe_gym.compute_certificate(bicycle, grid_shape=(9, 9), progress=False)
+
+
+def test_single_state_inputs_are_checked(small_certificate):
+    for bad in ([0.0, 1.0], [float("nan"), 0, 0, 0, 0], [[0.0] * 5]):
+        for method in (small_certificate.value_at, small_certificate.contains_at, small_certificate.safe_action_at):
+            with pytest.raises(ValueError, match="5 finite numbers"):
+                method(bad)

@@ -42,5 +42,7 @@ def test_demo_writes_report_and_plot(tmp_path):
 
 
 def test_check_and_help():
-    assert "Ham-CA corners" in safe_gym_cli("check", "--pairs", "200")
+    table = safe_gym_cli("check", "--pairs", "200")
+    corners = next(line for line in table.splitlines() if line.startswith("| Ham-CA corners"))
+    assert float(corners.split("|")[3]) < 1e-8  # max relative error against the white-box H
     assert "certify" in safe_gym_cli("--help")

@@ -155,4 +155,8 @@ def test_evaluate_side_by_side(small_certificate):
     assert len(table.rows) == 1 and len(calls) == table.rows[0].steps
     with pytest.raises(ValueError, match="unknown agent"):
         safe_gym.evaluate(env, "clever", episodes=1)
+    with pytest.raises(ValueError, match="at least 1"):
+        safe_gym.evaluate(env, "random", episodes=0)
+    with pytest.raises(ValueError, match="initial states"):
+        safe_gym.evaluate(env, "random", episodes=3, initial_states=starts[:1])
     assert math.isfinite(table.rows[0].mean_return)
