@@ -153,7 +153,7 @@ class Certificate:
         fast = getattr(self.value_function, "grad_one", None)
         if fast is not None and self._candidates is not None:
             # The estimator's own rule, argmax <p, f^(x, u)> over its fixed candidates,
-            # in numpy for one state: some 30 us instead of a millisecond through torch.
+            # in numpy for one state: ~0.2 ms here instead of ~1 ms through torch.
             p = fast(state)
             gains = [flow_one(self._box, self.problem, state, u) @ p for u in self._candidates]
             return self._candidates[int(np.argmax(gains))].copy()

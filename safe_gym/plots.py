@@ -41,6 +41,9 @@ def brt_slice(certificate: Certificate, state: Sequence[float], dims: tuple[int,
     lo, hi = np.asarray(data["state_low"]), np.asarray(data["state_high"])
     names = data.get("state_names") or [f"x{i}" for i in range(len(lo))]
     a, b = dims
+    if a == b or not (0 <= a < len(lo) and 0 <= b < len(lo)) or len(state) != len(lo):
+        raise ValueError(f"brt_slice needs two different axes of the {len(lo)}-D state and a state of "
+                         f"{len(lo)} numbers, got dims={dims} and a state of {len(state)}")
     ga, gb = np.linspace(lo[a], hi[a], resolution), np.linspace(lo[b], hi[b], resolution)
     pts = np.tile(np.asarray(state, dtype=np.float64), (resolution * resolution, 1))
     mesh_a, mesh_b = np.meshgrid(ga, gb, indexing="xy")

@@ -95,3 +95,15 @@ def test_single_state_inputs_are_checked(small_certificate):
         for method in (small_certificate.value_at, small_certificate.contains_at, small_certificate.safe_action_at):
             with pytest.raises(ValueError, match="5 finite numbers"):
                 method(bad)
+
+
+def test_brt_slice_draws_and_rejects_bad_axes(small_certificate, tmp_path):
+    from safe_gym.plots import brt_slice
+
+    state = [-3.0, 0.0, 2.0, 0.0, 0.0]
+    brt_slice(small_certificate, state, resolution=21, path=tmp_path / "s.png")
+    assert (tmp_path / "s.png").stat().st_size > 1000
+    with pytest.raises(ValueError, match="two different axes"):
+        brt_slice(small_certificate, state, dims=(0, 0))
+    with pytest.raises(ValueError, match="two different axes"):
+        brt_slice(small_certificate, state[:3])

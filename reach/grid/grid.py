@@ -125,7 +125,7 @@ class Grid:
         return out if channels else out[:, 0]
 
     def interpolate_one(self, values: np.ndarray, x: Sequence[float]):
-        """``interpolate`` for one state, in numpy: ~10 us instead of a batched call's ~1 ms.
+        """``interpolate`` for one state, in numpy: ~30 us here instead of a batched call's ~1 ms.
 
         values: [*shape] or [*shape, k] numpy; x: d floats (the same clamping rule).
         Returns a float, or [k].
