@@ -155,7 +155,9 @@ class Certificate:
             # The estimator's own rule, argmax <p, f^(x, u)> over its fixed candidates,
             # in numpy for one state: ~0.2 ms here instead of ~1 ms through torch.
             p = fast(state)
-            gains = [flow_one(self._box, self.problem, state, u) @ p for u in self._candidates]
+            gains = [float(flow_one(self._box, self.problem, state, u) @ p) for u in self._candidates]
+            if not all(map(math.isfinite, gains)):
+                raise RuntimeError(f"the black box returned non-finite states from {state.tolist()}")
             return self._candidates[int(np.argmax(gains))].copy()
         x = torch.as_tensor(state)[None]
         p = torch.as_tensor(fast(state))[None] if fast else self.value_function.grad(x).to(x.dtype)

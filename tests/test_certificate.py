@@ -107,3 +107,10 @@ def test_brt_slice_draws_and_rejects_bad_axes(small_certificate, tmp_path):
         brt_slice(small_certificate, state, dims=(0, 0))
     with pytest.raises(ValueError, match="two different axes"):
         brt_slice(small_certificate, state[:3])
+
+
+def test_a_black_box_returning_nan_raises_in_the_safe_action(small_certificate, monkeypatch):
+    cert = small_certificate
+    monkeypatch.setattr(cert._box, "step_one", lambda x, u: np.full_like(x, np.nan))
+    with pytest.raises(RuntimeError, match="non-finite"):
+        cert.safe_action_at([-3.0, 1.0, 2.0, 0.0, 0.0])
