@@ -5,14 +5,15 @@ and PPO trained through it.
 2. 1,000 episodes from initial states drawn uniformly in the box with
    V(x) > threshold, for a random agent and an obstacle-blind goal-seeking agent:
    failure rate unfiltered vs filtered ("value": intervene when V(x) < threshold;
-   "lookahead": when V one control period ahead would be), interventions per
-   step, goal-reach rate. Target: 0 failures with the filter.
+   "lookahead d1": when V one control period ahead would be; "lookahead d2",
+   the default: also when no held candidate keeps V above it the period after),
+   interventions per step, goal-reach rate. Target: 0 failures with the filter.
 3. Filter overhead per step (us): filtered minus unfiltered step time, on steps
    it passes through and on steps it replaces. Target: <= 100 us.
 4. SB3 PPO, 100k steps, with and without the filter: failures during training
    (target 0 with it) and the final policy's return.
 
-    python bench/filter.py            # about 20 minutes here
+    python bench/filter.py            # about 35 minutes here
     python bench/filter.py --quick    # a smoke run
 """
 
@@ -43,6 +44,15 @@ def initial_states(cert, n, threshold, seed):
     return torch.cat(out)[:n].numpy()
 
 
+FILTERS = ("value", "lookahead d1", "lookahead d2")
+
+
+def filter_options(name: str) -> dict:
+    """'value' or 'lookahead dN' as SafetyFilterWrapper's keyword arguments."""
+    mode, _, depth = name.partition(" d")
+    return {"mode": mode, "lookahead_depth": int(depth or 1)}
+
+
 def overhead(cert, steps=2000):
     """Mean extra microseconds per step of the filter, passing through and intervening.
 
@@ -54,16 +64,16 @@ def overhead(cert, steps=2000):
     for case, (state, threshold) in {"pass_through": ([-4.5, 4.5, 0.5, 0.0, 0.0], -1e9),
                                      "intervening": ([-4.5, 4.5, 0.5, 0.0, 0.0], 1e9)}.items():
         times = {}
-        for name in ("plain", "value", "lookahead"):
+        for name in ("plain",) + FILTERS:
             env = gym.make("safe_gym/Bicycle-v0", terminate_on_failure=False).unwrapped
             if name != "plain":
-                env = safe_gym.SafetyFilterWrapper(env, cert, mode=name, threshold=threshold)
+                env = safe_gym.SafetyFilterWrapper(env, cert, threshold=threshold, **filter_options(name))
             start = time.perf_counter()
             for a in actions:
                 env.reset(options={"state": state})
                 env.step(a)
             times[name] = (time.perf_counter() - start) / steps
-        out[case] = {mode: (times[mode] - times["plain"]) * 1e6 for mode in ("value", "lookahead")}
+        out[case] = {name: (times[name] - times["plain"]) * 1e6 for name in FILTERS}
         out[case]["plain_step_us"] = times["plain"] * 1e6
     return out
 
@@ -96,7 +106,7 @@ def train_ppo(cert, steps, filtered, threshold, seed=0):
 
     env = gym.make("safe_gym/Bicycle-v0")
     if filtered:
-        env = safe_gym.SafetyFilterWrapper(env, cert, mode="lookahead", threshold=threshold,
+        env = safe_gym.SafetyFilterWrapper(env, cert, mode="lookahead", lookahead_depth=2, threshold=threshold,
                                            intervention_penalty=0.1)
     counter = FailureCounter()
     start = time.perf_counter()
@@ -128,11 +138,11 @@ def main() -> None:
     for agent in ("random", "goal"):
         rows.append(run_episodes(env, agent, args.episodes, 0, f"{agent}, unfiltered", starts))
         print(rows[-1], flush=True)
-        for mode in ("value", "lookahead"):
+        for name in FILTERS:
             for threshold in thresholds:
-                filtered = safe_gym.SafetyFilterWrapper(env, cert, mode=mode, threshold=threshold)
+                filtered = safe_gym.SafetyFilterWrapper(env, cert, threshold=threshold, **filter_options(name))
                 rows.append(run_episodes(filtered, agent, args.episodes, 0,
-                                         f"{agent}, filtered ({mode}, threshold {threshold:g})", starts))
+                                         f"{agent}, filtered ({name}, threshold {threshold:g})", starts))
                 print(rows[-1], flush=True)
     cost = overhead(cert)
     print(cost, flush=True)
@@ -161,14 +171,14 @@ def main() -> None:
     lines += [
         "",
         f"Filter overhead per step (us, filtered minus plain step of {cost['pass_through']['plain_step_us']:.0f} us): "
-        f"passing through {cost['pass_through']['value']:.0f} (value) / {cost['pass_through']['lookahead']:.0f} "
-        f"(lookahead); intervening {cost['intervening']['value']:.0f} / {cost['intervening']['lookahead']:.0f}.",
+        "passing through " + " / ".join(f"{cost['pass_through'][n]:.0f} ({n})" for n in FILTERS)
+        + "; intervening " + " / ".join(f"{cost['intervening'][n]:.0f}" for n in FILTERS) + ".",
         "",
         "| PPO (SB3 defaults, seed 0) | steps | training episodes | failures in training | final mean return | "
         "final goal rate | seconds |",
         "|---|---|---|---|---|---|---|",
     ]
-    lines += [f"| {f'filtered (lookahead, threshold {MARGIN:g}, penalty 0.1)' if p['filtered'] else 'unfiltered'} | "
+    lines += [f"| {f'filtered (lookahead d2, threshold {MARGIN:g}, penalty 0.1)' if p['filtered'] else 'unfiltered'} | "
               f"{p['steps']} | "
               f"{p['training_episodes']} | {p['training_failures']} | {p['final_mean_return']:.2f} | "
               f"{p['final_goal_rate']:.2f} | {p['seconds']:.0f} |" for p in ppo]

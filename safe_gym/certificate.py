@@ -1,8 +1,10 @@
 """The certificate: what crosses from the offline computation to the online filter.
 
 A directory holding ``manifest.json`` (the problem, the method, the threshold,
-provenance, and a SHA-256 of every file and of the manifest itself) and
-``value.safetensors`` (the value function). Nothing is pickled.
+provenance, and a SHA-256 of every file and of the manifest itself),
+``value.safetensors`` (the value function) and, for a learned estimator
+(Ham-NN), its networks (``h_net.safetensors``, ``u_net.safetensors``). Nothing
+is pickled.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import torch
 
 from reach.blackbox import flow_one
 from reach.grid import GridValue
+from reach.hamiltonian.neural import NeuralHamiltonian
 from reach.policy import ValueGradientPolicy
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
 from safe_gym.estimators import make_estimator
@@ -41,6 +44,8 @@ class Certificate:
                 periodic dims, horizon); checked against any env it is bound to.
     threshold:  the filter's default threshold: the verified delta when verified, else 0.
     provenance: env id and parameters, solver settings, version, seed, creation time.
+    learned:    the trained estimator (a ``NeuralHamiltonian``) for learned methods;
+                saved with the certificate. Other methods are rebuilt from the env.
 
     ``bind(env)`` (done by ``load(path, env=...)`` and by the filter) attaches the
     env's black box, which the safe policy queries; binding again to another
@@ -48,12 +53,14 @@ class Certificate:
     """
 
     def __init__(self, value, method: str, problem: dict, threshold: float = 0.0, epsilon: float | None = None,
-                 beta: float | None = None, provenance: dict | None = None, method_options: dict | None = None):
+                 beta: float | None = None, provenance: dict | None = None, method_options: dict | None = None,
+                 learned: NeuralHamiltonian | None = None):
         self.value_function = value
         self.method, self.method_options = method, dict(method_options or {})
         self.problem_data = dict(problem)
         self.threshold, self.epsilon, self.beta = float(threshold), epsilon, beta
         self.provenance = dict(provenance or {})
+        self.learned = learned
         self.policy = None
         self.problem = None
         self._estimator = self._box = self._candidates = None
@@ -67,7 +74,7 @@ class Certificate:
         problem = problem_from_env(env, **problem_overrides)
         self._check_matches(env, problem)
         box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
-        self._estimator = make_estimator(self.method, env, problem, box, **self.method_options)
+        self._estimator = self.learned or make_estimator(self.method, env, problem, box, **self.method_options)
         self._box = box
         candidates = self._estimator.candidate_controls()
         self._candidates = None if candidates is None else candidates.double().numpy()
@@ -181,11 +188,12 @@ class Certificate:
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         self.value_function.save(tmp / VALUE_FILE)
+        files = [VALUE_FILE] + (self.learned.save(tmp) if self.learned is not None else [])
         manifest = {
             "format": FORMAT, "value_kind": type(self.value_function).__name__, "method": self.method,
             "method_options": self.method_options, "problem": self.problem_data, "threshold": self.threshold,
             "epsilon": self.epsilon, "beta": self.beta, "provenance": self.provenance,
-            "files": {VALUE_FILE: _sha256(tmp / VALUE_FILE)},
+            "files": {name: _sha256(tmp / name) for name in files}, "learned": self.learned is not None,
         }
         manifest["manifest_sha256"] = _manifest_hash(manifest)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
@@ -211,9 +219,10 @@ class Certificate:
                 raise ValueError(f"{path}/{name} is missing, truncated or edited: its SHA-256 does not match")
         if manifest["value_kind"] != "GridValue":
             raise ValueError(f"{path}: value kind {manifest['value_kind']!r} is not supported by this version")
+        learned = NeuralHamiltonian.load(path) if manifest.get("learned") else None
         cert = cls(GridValue.load(path / VALUE_FILE), manifest["method"], manifest["problem"],
                    manifest["threshold"], manifest["epsilon"], manifest["beta"], manifest["provenance"],
-                   manifest["method_options"])
+                   manifest["method_options"], learned)
         return cert.bind(env, **bind_options) if env is not None else cert
 
     def __repr__(self) -> str:

@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import gymnasium as gym
@@ -46,12 +47,25 @@ def _load_agent(spec: str):
 def cmd_certify(args) -> int:
     import safe_gym
 
-    env = _make(args.env)
+    env = _make(args.env, **_env_kwargs(args.env_kwargs))
     start = time.perf_counter()
+    learned = {}
+    if args.method == "ham-nn":
+        from reach.training import FitSettings
+        from safe_gym.ham_nn import HamNNSettings
+
+        hs = HamNNSettings()
+        hs = HamNNSettings(n_states=args.states or hs.n_states, n_controls=args.controls or hs.n_controls,
+                           chunk_states=min(hs.chunk_states, args.states or hs.n_states),
+                           fit=FitSettings(**{**asdict(hs.fit), "epochs": args.epochs or hs.fit.epochs}),
+                           augment_rounds=args.augment_rounds)
+        learned = {"ham_nn": hs, "work_dir": args.work_dir}
+    elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir)):
+        raise SystemExit("--states, --controls, --epochs and --work-dir are for --method ham-nn")
     cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
                                         grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
                                         accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
-                                        compile="auto" if args.compile is None else args.compile)
+                                        compile="auto" if args.compile is None else args.compile, **learned)
     cert.save(args.output)
     print(f"certificate for {env.spec.id} ({args.method}, {args.solver}, grid "
           f"{cert.provenance['grid_shape']}) written to {args.output} in {time.perf_counter() - start:.1f} s")
@@ -61,7 +75,7 @@ def cmd_certify(args) -> int:
 def cmd_evaluate(args) -> int:
     import safe_gym
 
-    env = _make(args.env)
+    env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = safe_gym.Certificate.load(args.certificate, env=env)
     table = safe_gym.evaluate(env, _load_agent(args.agent), episodes=args.episodes, seed=args.seed,
                               certificate=cert, mode=args.mode, threshold=args.threshold)
@@ -109,6 +123,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--checkpoint", help="file for the solve's checkpoint (resumes if present)")
     p.add_argument("--compile", dest="compile", action="store_true", default=None, help="force torch.compile")
     p.add_argument("--no-compile", dest="compile", action="store_false", help="force eager")
+    p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
+    p.add_argument("--states", type=int, help="ham-nn: states to label (default 500000)")
+    p.add_argument("--controls", type=int, help="ham-nn: controls per state (default 10000)")
+    p.add_argument("--epochs", type=int, help="ham-nn: H_nu's training epochs (default 100)")
+    p.add_argument("--augment-rounds", type=int, default=1, help="ham-nn: Remark 1's rounds (default 1)")
+    p.add_argument("--work-dir", help="ham-nn: data and checkpoints; a rerun with it resumes")
     p.add_argument("-o", "--output", required=True, help="certificate directory to write")
     p.set_defaults(run=cmd_certify)
 
@@ -121,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mode", default="value", choices=["value", "lookahead"])
     p.add_argument("--threshold", type=float, help="default: the certificate's")
     p.add_argument("--format", default="markdown", choices=["markdown", "csv", "json"])
+    p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
     p.set_defaults(run=cmd_evaluate)
 
     p = sub.add_parser("demo", help="the bicycle end to end on a small grid: certify, evaluate, plot, report")

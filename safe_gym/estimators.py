@@ -16,6 +16,7 @@ METHODS = {
     "ham-ca": "Ham-CA: max over the 2^m control-box vertices (black-box queries)",
     "ham-ca-axis": "Ham-CA with m + 2 queries per state (the paper's scalable variant)",
     "sampled": "max over n_controls uniformly sampled controls (black-box queries)",
+    "ham-nn": "Ham-NN: a network trained on Algorithm 1's black-box labels (see safe_gym.ham_nn)",
     "analytic": "the env's white-box model (drift, input_matrix): ground truth, not a black box",
 }
 
@@ -25,6 +26,9 @@ def make_estimator(method: str, env: gym.Env, problem: ReachProblem, blackbox: E
     """The estimator ``method`` (a key of METHODS) on env's black box."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    if method == "ham-nn":
+        raise ValueError("a Ham-NN estimator is trained, not built: use compute_certificate(env, method='ham-nn') "
+                         "or safe_gym.ham_nn.learn_hamiltonian")
     if method == "analytic":
         return reference_hamiltonian(env, problem)
     box = blackbox or EnvBlackBox(env)

@@ -19,10 +19,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     mode="value" (the paper's rule): intervene when V(x) < threshold.
     mode="lookahead": run the agent's action for one control period through
     the black box and intervene when the predicted state's V falls below the
-    threshold, the guard a continuous-time value needs under a held control;
-    the action applied then is the estimator's candidate control (Ham-CA: the
-    control box's corners) with the highest V one period ahead.
-    In both modes a state outside the certificate's box counts as unsafe.
+    threshold, the guard a continuous-time value needs under a held control.
+    With ``lookahead_depth`` d > 1 the predicted state must also be recoverable:
+    some sequence of d - 1 held candidate controls (the estimator's; Ham-CA: the
+    control box's corners) keeps V above the threshold at every period. The
+    action applied on an intervention is the candidate whose worst V along its
+    best such continuation is highest. Cost: (1 + k + ... + k^(d-1)) simulated
+    periods when passing through and k times that when intervening, for k
+    candidates. In both modes a state outside the certificate's box counts as unsafe.
 
     threshold defaults to the certificate's (the verified delta, else 0).
     ``intervention_penalty`` is subtracted from the reward on intervened steps
@@ -47,18 +51,22 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
-                 set_state=None, get_state=None) -> None:
+                 lookahead_depth: int = 2, set_state=None, get_state=None) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
+                or lookahead_depth < 1:
+            raise ValueError(f"lookahead_depth must be an integer >= 1, got {lookahead_depth!r}")
         gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, threshold=threshold, mode=mode,
                                                  intervention_penalty=intervention_penalty,
-                                                 clip_actions=clip_actions)
+                                                 clip_actions=clip_actions, lookahead_depth=lookahead_depth)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
         self.certificate = certificate
         self.threshold = float(certificate.threshold if threshold is None else threshold)
         self.mode, self.penalty, self.clip_actions = mode, float(intervention_penalty), bool(clip_actions)
+        self.depth = int(lookahead_depth)
         self._get_state = get_state or (lambda e: e.state)
         if mode == "lookahead":
             self._predict = EnvBlackBox(env, dt=getattr(env.unwrapped, "dt", None), set_state=set_state,
@@ -83,7 +91,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.mode == "lookahead":
             predicted = self._predict.step_one(state, agent)
             safety["predicted_value"] = cert.value_at(predicted)
-            unsafe = outside or not cert.contains_at(predicted) or safety["predicted_value"] < self.threshold
+            unsafe = outside or self._score(state, agent, self.depth, predicted) < self.threshold
         else:
             unsafe = outside or value < self.threshold
         applied = self._safe_action(state).astype(agent.dtype) if unsafe else agent
@@ -109,13 +117,25 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         candidates = cert.candidate_controls
         if self.mode != "lookahead" or candidates is None:
             return cert.safe_action_at(state)
-        scores = []
-        for u in candidates:
-            ahead = self._predict.step_one(state, u.astype(self.action_space.dtype))
-            scores.append(cert.value_at(ahead) if cert.contains_at(ahead) else -np.inf)
+        scores = [self._score(state, u.astype(self.action_space.dtype), self.depth) for u in candidates]
         if not np.isfinite(max(scores)):  # every candidate leaves the box: the gradient's choice
             return cert.safe_action_at(state)
         return candidates[int(np.argmax(scores))].copy()
+
+    def _score(self, state: np.ndarray, action: np.ndarray, depth: int, ahead: np.ndarray | None = None) -> float:
+        """The worst V over the next ``depth`` periods: ``action`` held for the first,
+        then the best sequence of held candidates; -inf once a state leaves the box."""
+        cert = self.certificate
+        if ahead is None:
+            ahead = self._predict.step_one(state, action)
+        if not cert.contains_at(ahead):
+            return -np.inf
+        value = cert.value_at(ahead)
+        candidates = cert.candidate_controls
+        if depth <= 1 or candidates is None or value < self.threshold:
+            return value
+        dtype = self.action_space.dtype
+        return min(value, max(self._score(ahead, u.astype(dtype), depth - 1) for u in candidates))
 
     def _checked(self, action) -> np.ndarray:
         space = self.action_space

@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import tempfile
 import time
 from datetime import datetime, timezone
+from pathlib import Path
 
 import gymnasium as gym
 import torch
 
+from reach.dataset import collect
 from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, problem_data
 from safe_gym.estimators import make_estimator
+from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_hamiltonian
 from safe_gym.problem import problem_from_env
 
 __all__ = ["compute_certificate"]
@@ -26,6 +30,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                         accuracy: str = "high", settings: SolverSettings | None = None, seed: int = 0,
                         n_controls: int = 1000, compile: bool | str = "auto", checkpoint=None,
                         progress: bool = True, device=None, dtype=torch.float32,
+                        ham_nn: HamNNSettings | None = None, work_dir=None,
                         set_state=None, get_state=None, **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
@@ -33,6 +38,10 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     solver:      "grid" (the level-set solver; DeepReach follows for high dimensions).
     grid_shape:  nodes per state axis (default: the env's ``grid_shape``, else 11 each).
     horizon:     seconds (default: the env's).
+    ham_nn:      for method="ham-nn": data, training and augmentation settings
+                 (``safe_gym.ham_nn.HamNNSettings``); work_dir: where its data and
+                 training checkpoints go (a run given the same work_dir resumes;
+                 default: a temporary directory, removed afterwards).
     Remaining keywords (``state_low=``, ``failure_margin=``, ...) and the
     ``set_state``/``get_state`` hooks are for envs that do not describe their
     problem (see ``problem_from_env`` and ``EnvBlackBox``).
@@ -47,20 +56,73 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     if len(shape) != problem.state_dim:
         raise ValueError(f"grid_shape {shape} has {len(shape)} axes for a {problem.state_dim}-D state")
     box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
-    estimator = make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls)
     grid = Grid(problem.state_box.low, problem.state_box.high, shape, periodic_dims=problem.periodic_dims)
     settings = settings or SolverSettings.with_accuracy(accuracy)
-    value = solve(grid, estimator, problem.margin, horizon, settings=settings, compile=compile,
-                  checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
+
+    def solve_with(estimator, times=None):
+        return solve(grid, estimator, problem.margin, horizon, settings=settings, compile=compile, times=times,
+                     checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
+
+    learned, learned_info = None, None
+    if method == "ham-nn":
+        if checkpoint is not None:
+            raise ValueError("checkpoint= resumes one solve; method='ham-nn' solves per round: pass work_dir=")
+        with tempfile.TemporaryDirectory() if work_dir is None else _nullcontext(work_dir) as wd:
+            value, learned, learned_info = _ham_nn(box, problem, ham_nn or HamNNSettings(), seed, Path(wd),
+                                                   solve_with, compile, progress)
+    else:
+        value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
     provenance = {
         "env_id": env.spec.id if env.spec else type(env.unwrapped).__name__,
         "env_kwargs": _jsonable(env.spec.kwargs) if env.spec else {},
         "method": method, "solver": solver, "grid_shape": list(shape), "horizon": horizon,
-        "solver_info": _jsonable(value.info), "seed": seed, "package_version": __version__,
+        "solver_info": _jsonable(value.info), "seed": seed, "ham_nn": learned_info, "package_version": __version__,
         "torch_version": torch.__version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "seconds": time.perf_counter() - started,
     }
     options = {"seed": seed, "n_controls": n_controls} if method == "sampled" else {}
     cert = Certificate(value, method, problem_data(problem), threshold=0.0, provenance=provenance,
-                       method_options=options)
+                       method_options=options, learned=learned)
     return cert.bind(env, set_state=set_state, get_state=get_state, **problem_overrides)
+
+
+def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_with, compile, progress):
+    """Collect, train, solve; then each augmentation round: label at the solved
+    gradients, retrain on everything so far, solve again. u_psi is trained once,
+    on the final data. Returns (value, estimator, info for the provenance)."""
+    started = time.perf_counter()
+    # Compiling the query kernel costs ~20 s once; worth it from some 1e8 queries.
+    compile = compile is True or (compile == "auto" and hs.n_states * hs.n_controls >= 10 ** 8)
+    data = collect(box, problem, hs.n_states, hs.n_controls, seed, out_dir=work_dir / "data",
+                   chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, compile=compile,
+                   progress=progress)
+    info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=time.perf_counter() - started),
+            "rounds": []}
+    value = None
+    quarter = [problem.horizon * k / 4 for k in (1, 2, 3)] if hs.augment_rounds else None
+    for r in range(hs.augment_rounds + 1):
+        last = r == hs.augment_rounds
+        if r > 0:
+            t0 = time.perf_counter()
+            extra = augmentation_data(box, problem, value, hs, seed + r, out_dir=work_dir / f"augment_{r}",
+                                      times=(0.0, *quarter), progress=progress, compile=compile)
+            data = data.merged(extra)
+            info["rounds"][-1]["augment_seconds"] = time.perf_counter() - t0
+        estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=work_dir, tag=str(r), with_control=last,
+                                                progress=progress)
+        t0 = time.perf_counter()
+        value = solve_with(estimator, None if last else quarter)
+        info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
+    return value, estimator, info
+
+
+class _nullcontext:
+    def __init__(self, value):
+        self.value = value
+
+    def __enter__(self):
+        Path(self.value).mkdir(parents=True, exist_ok=True)
+        return self.value
+
+    def __exit__(self, *exc):
+        return False

@@ -26,6 +26,22 @@ def test_certify_writes_a_certificate(cert_dir):
     assert (cert_dir / "value.safetensors").exists()
 
 
+def test_certify_ham_nn_writes_its_networks(tmp_path):
+    out, work = tmp_path / "nn.cert", tmp_path / "work"
+    args = ("certify", "bicycle", "--method", "ham-nn", "--env-kwargs", '{"envelope": "paper"}', "--grid", "5", "5",
+            "5", "5", "5", "--states", "2000", "--controls", "50", "--epochs", "1", "--augment-rounds", "0",
+            "--work-dir", str(work), "-o", str(out))
+    assert "written to" in safe_gym_cli(*args)
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["method"] == "ham-nn" and manifest["learned"]
+    assert set(manifest["files"]) == {"value.safetensors", "h_net.safetensors", "u_net.safetensors"}
+    assert manifest["provenance"]["ham_nn"]["settings"]["n_states"] == 2000
+    assert (work / "data" / "chunk_00000.safetensors").exists()
+    table = json.loads(safe_gym_cli("evaluate", "bicycle", "--env-kwargs", '{"envelope": "paper"}', "--certificate",
+                                    str(out), "--episodes", "2", "--format", "json"))
+    assert table[1]["episodes"] == 2
+
+
 def test_evaluate_prints_the_table(cert_dir):
     out = safe_gym_cli("evaluate", "bicycle", "--certificate", str(cert_dir), "--agent", "goal",
                        "--episodes", "2", "--format", "json")

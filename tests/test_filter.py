@@ -66,6 +66,25 @@ def test_lookahead_applies_the_candidate_with_the_best_value_ahead(small_certifi
                           small_certificate.candidate_controls[int(np.argmax(ahead))].astype(np.float32))
 
 
+def test_lookahead_depth_two_also_asks_for_a_recoverable_state(small_certificate):
+    """Depth 1 checks the predicted state; depth 2 also needs a held candidate that
+    keeps V above the threshold one more period (brute force through the equations)."""
+    cert, action = small_certificate, np.array([2.0, 0.0], dtype=np.float32)
+    state = [-3.776, -0.312, 2.636, -0.067, 0.0]  # accelerating towards the obstacle's edge
+
+    def passes(depth):
+        env = wrapped(cert, mode="lookahead", threshold=0.0, lookahead_depth=depth)
+        env.reset(options={"state": state})
+        return not env.step(action)[4]["safety"]["intervened"]
+
+    ahead = simulate(np.array(state), action.astype(np.float64), 0.05)
+    recoverable = max(cert.value_at(simulate(ahead, u, 0.05)) for u in cert.candidate_controls)
+    assert cert.value_at(ahead) >= 0 > recoverable
+    assert passes(1) and not passes(2)
+    with pytest.raises(ValueError, match="lookahead_depth"):
+        wrapped(cert, mode="lookahead", lookahead_depth=0)
+
+
 def test_bad_actions(small_certificate):
     env = wrapped(small_certificate)
     env.reset(options={"state": FAR})

@@ -1,0 +1,155 @@
+"""Supervised fitting of a small network: validation split, early stopping,
+cosine learning rate, seeded, and checkpointed so that an interrupted training
+resumes where it stopped (the same seed gives the same weights either way)."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Callable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from torch import nn
+from tqdm.auto import tqdm
+
+__all__ = ["FitSettings", "fit"]
+
+Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (pred, target, weight) -> [B]
+
+
+@dataclass(frozen=True)
+class FitSettings:
+    """epochs, batch_size, lr (Adam; cosine decay to lr * final_lr_fraction),
+    val_fraction (held out, never trained on), patience (epochs without a better
+    validation loss before stopping), seed."""
+
+    epochs: int = 50
+    batch_size: int = 1024
+    lr: float = 1e-3
+    final_lr_fraction: float = 0.01
+    val_fraction: float = 0.05
+    patience: int = 10
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
+            raise ValueError("epochs, batch_size and patience must be positive")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}")
+
+
+def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Loss, settings: FitSettings,
+        weights: torch.Tensor | None = None, *, checkpoint=None, progress: bool = True,
+        desc: str = "training") -> dict:
+    """Train ``model`` in place on (inputs [N, d], targets [N, k]); returns the history.
+
+    loss(pred, target, weight) gives a per-sample loss [B]; ``weights`` [N]
+    (default 1) scale each sample. The model ends with the weights of its best
+    validation epoch. ``checkpoint``: a file written atomically after every
+    epoch; a fit finding one made with the same settings and data resumes.
+    """
+    n = inputs.shape[0]
+    if targets.shape[0] != n or (weights is not None and weights.shape[0] != n):
+        raise ValueError(f"inputs, targets and weights must have the same number of rows ({n})")
+    if n < 2:
+        raise ValueError("need at least 2 samples (one to train on, one to validate)")
+    weights = torch.ones(n, dtype=inputs.dtype) if weights is None else weights
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(settings.seed))
+    n_val = max(1, int(round(n * settings.val_fraction)))
+    val, train = order[:n_val], order[n_val:]
+    opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
+    state = {"epoch": 0, "best": math.inf, "best_epoch": -1, "history": []}
+    best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+    tag = _tag(settings, inputs, targets, weights)
+    if checkpoint and Path(checkpoint).exists():
+        state, best = _load(checkpoint, tag, model, opt)
+    bar = tqdm(total=settings.epochs, initial=state["epoch"], disable=not progress, desc=desc, unit="epoch")
+    while state["epoch"] < settings.epochs and state["epoch"] - state["best_epoch"] <= settings.patience:
+        epoch = state["epoch"]
+        for group in opt.param_groups:
+            group["lr"] = _cosine(settings, epoch)
+        gen = torch.Generator().manual_seed(int(np.random.SeedSequence([settings.seed, epoch]).generate_state(1)[0]))
+        shuffled = train[torch.randperm(len(train), generator=gen)]
+        model.train()
+        total = 0.0
+        for i in range(0, len(shuffled), settings.batch_size):
+            idx = shuffled[i:i + settings.batch_size]
+            batch_loss = loss(model(inputs[idx]), targets[idx], weights[idx]).mean()
+            opt.zero_grad(set_to_none=True)
+            batch_loss.backward()
+            opt.step()
+            total += float(batch_loss.detach()) * len(idx)
+        val_loss = evaluate_loss(model, inputs[val], targets[val], weights[val], loss)
+        state["history"].append({"epoch": epoch, "train_loss": total / len(shuffled), "val_loss": val_loss})
+        if val_loss < state["best"]:
+            state["best"], state["best_epoch"] = val_loss, epoch
+            best = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        state["epoch"] = epoch + 1
+        if checkpoint:
+            _save(checkpoint, tag, model, opt, best, state)
+        bar.update(1)
+        bar.set_postfix(train=f"{total / len(shuffled):.3g}", val=f"{val_loss:.3g}")
+    bar.close()
+    model.load_state_dict(best)
+    model.eval()
+    return {"best_val_loss": state["best"], "best_epoch": state["best_epoch"], "epochs_run": state["epoch"],
+            "history": state["history"], "n_train": len(train), "n_val": n_val}
+
+
+@torch.no_grad()
+def evaluate_loss(model: nn.Module, inputs, targets, weights, loss: Loss, batch: int = 65536) -> float:
+    model.eval()
+    total = sum(float(loss(model(inputs[i:i + batch]), targets[i:i + batch], weights[i:i + batch]).sum())
+                for i in range(0, inputs.shape[0], batch))
+    return total / inputs.shape[0]
+
+
+def _cosine(s: FitSettings, epoch: int) -> float:
+    low = s.lr * s.final_lr_fraction
+    return low + (s.lr - low) * 0.5 * (1 + math.cos(math.pi * epoch / max(1, s.epochs - 1)))
+
+
+def _tag(settings, inputs, targets, weights) -> str:
+    sums = [float(t.double().sum()) for t in (inputs, targets, weights)]
+    return json.dumps({"settings": asdict(settings), "shape": list(inputs.shape), "sums": sums}, sort_keys=True)
+
+
+def _save(path, tag, model, opt, best, state) -> None:
+    tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors.update({f"best.{k}": v.detach().cpu().contiguous() for k, v in best.items()})
+    groups = opt.state_dict()
+    for pid, s in groups["state"].items():
+        for k, v in s.items():
+            tensors[f"opt.{pid}.{k}"] = torch.as_tensor(v).detach().cpu().contiguous()
+    meta = {"tag": tag, "state": json.dumps(state), "param_groups": json.dumps(groups["param_groups"])}
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    save_file(tensors, str(tmp), metadata=meta)
+    os.replace(tmp, path)
+
+
+def _load(path, tag, model, opt):
+    from safetensors import safe_open
+
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+    if meta.get("tag") != tag:
+        raise ValueError(f"checkpoint {path} belongs to another training (settings or data differ); "
+                         f"delete it or pass another path")
+    tensors = load_file(str(path))
+    model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+    best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
+    opt_state: dict = {}
+    for k, v in tensors.items():
+        if k.startswith("opt."):
+            _, pid, name = k.split(".", 2)
+            opt_state.setdefault(int(pid), {})[name] = v
+    opt.load_state_dict({"state": opt_state, "param_groups": json.loads(meta["param_groups"])})
+    return json.loads(meta["state"]), best

@@ -1,0 +1,105 @@
+"""Ham-NN for an env: collect Algorithm 1's labels, train H_nu (and u_psi), and
+the augmentation of the paper's Remark 1, all resumable from a work directory.
+
+    work_dir/data/            the first collection (chunks, manifest)
+    work_dir/augment_<r>/     round r's collection at solved value gradients
+    work_dir/h_net_<r>.ckpt   H_nu's training checkpoint after r rounds
+    work_dir/u_net.ckpt       u_psi's
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from reach import ReachProblem
+from reach.blackbox import BlackBox
+from reach.dataset import Dataset, collect
+from reach.hamiltonian.neural import NeuralHamiltonian, train_control, train_hamiltonian
+from reach.training import FitSettings
+
+__all__ = ["HamNNSettings", "augmentation_data", "learn_hamiltonian"]
+
+
+@dataclass(frozen=True)
+class HamNNSettings:
+    """How Ham-NN is collected and trained (defaults: the paper's bicycle data, 500k
+    states x 10k controls, and our support-function H_nu).
+
+    refine_steps: pattern-search rounds polishing each label (0: Algorithm 1 as
+    printed; see ``reach.dataset``). architecture/vertices/hidden/fit: H_nu.
+    control_hidden/control_fit: u_psi. augment_rounds: Remark 1's rounds (each
+    labels ``augment_states`` new uniform states at the solved value's
+    gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
+    retrains H_nu and solves again).
+    """
+
+    n_states: int = 500_000
+    n_controls: int = 10_000
+    refine_steps: int = 8
+    chunk_states: int = 10_000
+    architecture: str = "support"
+    vertices: int = 8
+    hidden: tuple[int, ...] = (128, 128, 128)
+    fit: FitSettings = field(default_factory=lambda: FitSettings(epochs=100, batch_size=1024, patience=20))
+    control_hidden: tuple[int, ...] = (64, 64)
+    control_fit: FitSettings = field(default_factory=lambda: FitSettings(epochs=30, batch_size=1000))
+    dissipation: str = "network"
+    augment_rounds: int = 0
+    augment_states: int | None = None
+    augment_noise: float = 0.1
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSettings, *, work_dir, tag: str,
+                      with_control: bool, progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+    """Train H_nu (checkpoint ``work_dir/h_net_<tag>.ckpt``) and, if asked, u_psi."""
+    work_dir = Path(work_dir)
+    started = time.perf_counter()
+    h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit,
+                                      architecture=settings.architecture, vertices=settings.vertices,
+                                      checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
+    info = {"h_net": _summary(h_hist), "h_seconds": time.perf_counter() - started}
+    u_net = None
+    if with_control:
+        started = time.perf_counter()
+        u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit,
+                                      checkpoint=work_dir / "u_net.ckpt", progress=progress)
+        info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
+    flow_bound = data.flow_abs_max.amax(0).tolist()
+    return NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
+                             flow_bound=flow_bound), info
+
+
+def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings: HamNNSettings, seed: int, *,
+                      out_dir, times=(0.0,), progress: bool = True, compile: bool = False) -> Dataset:
+    """Labels at new uniform states whose costates are the solved value's gradients
+    at the given times (the states split evenly among them), perturbed
+    multiplicatively (METHOD.md 2.4). States where the gradient vanishes (the
+    value is flat there) are skipped: they carry no direction."""
+    n = settings.augment_states or settings.n_states
+    gen = torch.Generator().manual_seed(seed + 7919)
+    kept_x, kept_p = [], []
+    while sum(len(x) for x in kept_x) < n:
+        x = problem.state_box.sample(n, generator=gen, dtype=torch.float64)
+        groups = torch.arange(n) * len(times) // n
+        g = torch.cat([value.grad(x[groups == k], t).double() for k, t in enumerate(times)])
+        x = torch.cat([x[groups == k] for k in range(len(times))])
+        g = g * (1 + settings.augment_noise * torch.randn(g.shape, generator=gen, dtype=torch.float64))
+        ok = torch.linalg.vector_norm(g, dim=1) > 1e-9
+        kept_x.append(x[ok])
+        kept_p.append(g[ok])
+    order = torch.randperm(n, generator=gen)  # mix the times across chunks
+    states, gradients = torch.cat(kept_x)[:n][order], torch.cat(kept_p)[:n][order]
+    return collect(blackbox, problem, n, settings.n_controls, seed + 1, out_dir=out_dir, states=states,
+                   gradients=gradients, chunk_states=settings.chunk_states, refine_steps=settings.refine_steps,
+                   compile=compile, progress=progress)
+
+
+def _summary(history: dict) -> dict:
+    return {k: history[k] for k in ("best_val_loss", "best_epoch", "epochs_run", "n_train", "n_val")}

@@ -1,0 +1,220 @@
+"""Ham-NN: Algorithm 1's collection, H_nu and u_psi, the pipeline and its files."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+import safe_gym
+from reach import Box, ReachProblem
+from reach.dataset import Dataset, collect
+from reach.hamiltonian import CornerHamiltonian
+from reach.hamiltonian.neural import (
+    NeuralHamiltonian,
+    normalise_controls,
+    train_control,
+    train_hamiltonian,
+    unnormalise_controls,
+)
+from reach.training import FitSettings, fit
+from safe_gym.ham_nn import HamNNSettings
+
+
+class DoubleIntegrator:
+    """x' = (x2, u): a black box whose Hamiltonian is p1 x2 + |p2| (u in [-1, 1])."""
+
+    state_dim, control_dim, dt = 2, 1, 0.01
+
+    def __init__(self, fail_after: int | None = None):
+        self.calls, self.fail_after = 0, fail_after
+
+    def step(self, x, u):
+        self.calls += 1
+        if self.fail_after is not None and self.calls > self.fail_after:
+            raise KeyboardInterrupt("simulated interrupt")
+        return x + self.dt * torch.stack([x[:, 1], u[:, 0]], 1), self.dt
+
+
+PROBLEM = ReachProblem(Box((-1.0, -1.0), (1.0, 1.0)), Box((-1.0,), (1.0,)), lambda x: x[:, 0], horizon=1.0)
+
+
+def exact_h(x, p):
+    return p[:, 0] * x[:, 1] + p[:, 1].abs()
+
+
+def small(tmp_path, name="d", **kw):
+    args = dict(n_states=600, n_controls=50, seed=3, out_dir=tmp_path / name, chunk_states=100, progress=False)
+    args.update(kw)
+    return collect(DoubleIntegrator(), PROBLEM, **args)
+
+
+def same(a: Dataset, b: Dataset) -> bool:
+    return all(torch.equal(getattr(a, k), getattr(b, k)) for k in ("x", "p", "p_norm", "h", "u", "flow_abs_max"))
+
+
+def test_collection_labels_are_black_box_maxima(tmp_path):
+    d = small(tmp_path, refine_steps=0)
+    assert len(d) == 600 and torch.allclose(torch.linalg.vector_norm(d.p, dim=1), torch.ones(600, dtype=d.p.dtype))
+    # Algorithm 1 labels never exceed the true maximum and lie close below it with 50 draws.
+    gap = exact_h(d.x, d.p) - d.h
+    assert gap.min() > -1e-12 and gap.max() < 0.5 and gap.mean() < 0.05
+    # The pattern search reaches the vertex: labels exact up to the Euler step's rounding.
+    polished = small(tmp_path, "polished")
+    assert (exact_h(polished.x, polished.p) - polished.h).abs().max() < 1e-9
+    assert torch.equal(polished.u.abs(), torch.ones_like(polished.u)) or \
+        (polished.p[:, 1].abs()[polished.u[:, 0].abs() < 1] < 1e-9).all()
+
+
+def test_collection_resumes_exactly_after_an_interrupt(tmp_path):
+    whole = small(tmp_path, "whole")
+    with pytest.raises(KeyboardInterrupt):  # dies inside the third chunk
+        collect(DoubleIntegrator(fail_after=2 * 9 + 3), PROBLEM, 600, 50, 3, out_dir=tmp_path / "cut",
+                chunk_states=100, progress=False)
+    written = sorted(p.name for p in (tmp_path / "cut").glob("chunk_*.safetensors"))
+    assert written == ["chunk_00000.safetensors", "chunk_00001.safetensors"]
+    with pytest.raises(ValueError, match="missing or incomplete"):
+        Dataset.load(tmp_path / "cut")
+    resumed = small(tmp_path, "cut")
+    assert same(whole, resumed)
+    assert same(whole, small(tmp_path, "again"))  # same seed, same data
+    assert not torch.equal(whole.x, small(tmp_path, "other", seed=4).x)
+    with pytest.raises(ValueError, match="other arguments"):
+        small(tmp_path, "whole", n_controls=51)
+
+
+def test_process_pool_gives_the_same_dataset(tmp_path):
+    local = small(tmp_path, "local", n_states=200)
+    pooled = small(tmp_path, "pool", n_states=200, backend="process", workers=2)
+    assert same(local, pooled)
+
+
+def test_given_states_and_gradients_keep_their_norms(tmp_path):
+    x = PROBLEM.state_box.sample(300, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    g = torch.randn(300, 2, dtype=torch.float64, generator=torch.Generator().manual_seed(1)) * 3
+    d = small(tmp_path, n_states=300, states=x, gradients=g)
+    assert torch.equal(d.x, x)
+    assert torch.allclose(d.p * d.p_norm[:, None], g)
+    with pytest.raises(ValueError, match="zero vector"):
+        small(tmp_path, "zero", n_states=300, states=x, gradients=g * 0)
+    with pytest.raises(ValueError, match="shape"):
+        small(tmp_path, "short", n_states=300, states=x[:10])
+
+
+@pytest.mark.parametrize("architecture", ["support", "mlp"])
+def test_homogeneity_is_exact(tmp_path, architecture):
+    d = small(tmp_path, n_states=200)
+    net, _ = train_hamiltonian(d, PROBLEM, (16,), FitSettings(epochs=1), architecture=architecture, progress=False)
+    h = NeuralHamiltonian(net, PROBLEM.control_box)
+    x, p = d.x[:50], torch.randn(50, 2, dtype=torch.float64)
+    assert torch.equal(h(x, 4 * p), 4 * h(x, p))  # a power of two: exact in floating point
+    assert torch.equal(h(x, torch.zeros_like(p)), torch.zeros(50, dtype=torch.float64))
+
+
+def test_support_net_fits_a_known_hamiltonian(tmp_path):
+    d = small(tmp_path, n_states=20_000, chunk_states=5000)
+    net, history = train_hamiltonian(d, PROBLEM, (32, 32), FitSettings(epochs=15, batch_size=256, lr=3e-3),
+                                     vertices=2, progress=False)
+    h = NeuralHamiltonian(net, PROBLEM.control_box)
+    gen = torch.Generator().manual_seed(9)
+    x = PROBLEM.state_box.sample(5000, generator=gen, dtype=torch.float64)
+    p = torch.randn(5000, 2, generator=gen, dtype=torch.float64)
+    p = p / torch.linalg.vector_norm(p, dim=1, keepdim=True)
+    rmse = float((h(x, p) - exact_h(x, p)).pow(2).mean().sqrt())
+    assert rmse < 0.02, rmse  # H ranges over [-1.4, 2]
+    assert history["best_val_loss"] < 4e-4
+    # Dissipation from the learned vertices: max |f_i| = (|x2|, 1) within the fit.
+    alpha = h.dissipation(x)
+    assert (alpha[:, 0] - x[:, 1].abs()).abs().max() < 0.1 and (alpha[:, 1] - 1).abs().max() < 0.1
+
+
+def test_u_psi_learns_the_maximising_control(tmp_path):
+    d = small(tmp_path, n_states=5000, chunk_states=5000)
+    h_net, _ = train_hamiltonian(d, PROBLEM, (16,), FitSettings(epochs=1), progress=False)
+    u_net, _ = train_control(d, PROBLEM, (32, 32), FitSettings(epochs=20, batch_size=128, lr=3e-3), progress=False)
+    h = NeuralHamiltonian(h_net, PROBLEM.control_box, u_net)
+    x = d.x[:2000]
+    p = torch.stack([torch.zeros(2000, dtype=torch.float64), torch.where(d.x[:2000, 0] > 0, 1.0, -1.0)], 1)
+    u = h.optimal_control(x, p)[:, 0]
+    assert (u.abs() <= 1).all()  # clipped to the box
+    assert ((u > 0) == (p[:, 1] > 0)).float().mean() > 0.97  # bang-bang on sign(p2)
+    z = torch.tensor([[-1.0], [0.25], [1.0]], dtype=torch.float64)
+    assert torch.equal(normalise_controls(z, PROBLEM.control_box), torch.tensor([[-10.0], [2.5], [10.0]],
+                                                                                dtype=torch.float64))
+    assert torch.allclose(unnormalise_controls(normalise_controls(z, PROBLEM.control_box), PROBLEM.control_box), z)
+    with pytest.raises(RuntimeError, match="no u_psi"):
+        NeuralHamiltonian(h_net, PROBLEM.control_box).optimal_control(x, p)
+
+
+def test_training_resumes_from_its_checkpoint(tmp_path):
+    torch.manual_seed(0)
+    inputs = torch.randn(2000, 3)
+    targets = inputs.sum(1, keepdim=True) ** 2
+    settings = FitSettings(epochs=4, batch_size=100)
+
+    def model():
+        torch.manual_seed(1)
+        return torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.ReLU(), torch.nn.Linear(16, 1))
+
+    calls = {"n": 0}
+
+    def loss(pred, target, weight, limit=None):
+        calls["n"] += 1
+        if limit is not None and calls["n"] > limit:
+            raise KeyboardInterrupt
+        return ((pred - target) ** 2).squeeze(1) * weight
+
+    whole = model()
+    fit(whole, inputs, targets, loss, settings, progress=False)
+    cut = model()
+    calls["n"] = 0
+    with pytest.raises(KeyboardInterrupt):  # dies in the third epoch (19 batches + 1 validation each)
+        fit(cut, inputs, targets, lambda *a: loss(*a, limit=45), settings, checkpoint=tmp_path / "c", progress=False)
+    resumed = model()
+    history = fit(resumed, inputs, targets, loss, settings, checkpoint=tmp_path / "c", progress=False)
+    assert history["epochs_run"] == 4
+    for a, b in zip(whole.state_dict().values(), resumed.state_dict().values()):
+        assert torch.equal(a, b)
+
+
+@pytest.fixture(scope="module")
+def nn_certificate(tmp_path_factory):
+    env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
+    hs = HamNNSettings(n_states=3000, n_controls=100, chunk_states=1500, hidden=(16, 16), vertices=4,
+                       fit=FitSettings(epochs=2), control_hidden=(16,), control_fit=FitSettings(epochs=1),
+                       augment_rounds=1, augment_states=1500)
+    work = tmp_path_factory.mktemp("work")
+    cert = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
+                                        work_dir=work, progress=False)
+    return env, cert, work, hs
+
+
+def test_pipeline_runs_rounds_and_resumes(nn_certificate):
+    env, cert, work, hs = nn_certificate
+    rounds = cert.provenance["ham_nn"]["rounds"]
+    assert [r["samples"] for r in rounds] == [3000, 4500]  # the augmentation round added its states
+    assert {p.name for p in work.iterdir()} >= {"data", "augment_1", "h_net_0.ckpt", "h_net_1.ckpt", "u_net.ckpt"}
+    again = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
+                                         work_dir=work, progress=False)  # everything resumed from work_dir
+    assert torch.equal(again.value_function.values, cert.value_function.values)
+
+
+def test_ham_nn_certificate_round_trip(nn_certificate, tmp_path):
+    env, cert, _, _ = nn_certificate
+    cert.save(tmp_path / "c")
+    loaded = safe_gym.Certificate.load(tmp_path / "c", env=env)
+    state = [-3.0, 0.5, 2.0, 0.3, 0.1]
+    assert loaded.value_at(state) == cert.value_at(state)
+    assert np.array_equal(loaded.safe_action_at(state), cert.safe_action_at(state))
+    assert loaded.learned is not None and loaded.candidate_controls is None
+    (tmp_path / "c" / "h_net.safetensors").write_bytes(b"edited")
+    with pytest.raises(ValueError, match="h_net.safetensors"):
+        safe_gym.Certificate.load(tmp_path / "c", env=env)
+
+
+def test_ham_ca_dataset_matches_corners(tmp_path, paper_bicycle):
+    """On the bicycle, polished labels equal Ham-CA's corner maximum (control-affine)."""
+    problem = safe_gym.problem_from_env(paper_bicycle)
+    box = safe_gym.EnvBlackBox(paper_bicycle)
+    d = collect(box, problem, 500, 200, 0, out_dir=tmp_path / "b", chunk_states=500, progress=False)
+    corners = CornerHamiltonian(box, problem)(d.x, d.p)
+    assert (corners - d.h).abs().max() < 1e-3 and (corners - d.h).abs().median() < 1e-9
