@@ -10,7 +10,19 @@ import torch
 
 
 class _Torch:
-    cos, sin, tan, sqrt, atan = torch.cos, torch.sin, torch.tan, torch.sqrt, torch.atan
+    cos, sin, tan, sqrt, atan, atan2 = torch.cos, torch.sin, torch.tan, torch.sqrt, torch.atan, torch.atan2
+
+    @staticmethod
+    def where(c, a, b):
+        return torch.where(c, a, b)
+
+    @staticmethod
+    def maximum(a, b):
+        return torch.clamp(a, min=b) if not isinstance(b, torch.Tensor) else torch.maximum(a, b)
+
+    @staticmethod
+    def minimum(a, b):
+        return torch.clamp(a, max=b) if not isinstance(b, torch.Tensor) else torch.minimum(a, b)
 
     @staticmethod
     def clip(a, lo, hi):
@@ -18,7 +30,8 @@ class _Torch:
 
 
 class _Numpy:
-    cos, sin, tan, sqrt, atan = np.cos, np.sin, np.tan, np.sqrt, np.arctan
+    cos, sin, tan, sqrt, atan, atan2 = np.cos, np.sin, np.tan, np.sqrt, np.arctan, np.arctan2
+    where, maximum, minimum = staticmethod(np.where), staticmethod(np.maximum), staticmethod(np.minimum)
 
     @staticmethod
     def clip(a, lo, hi):
@@ -26,7 +39,12 @@ class _Numpy:
 
 
 class _Scalar:
-    cos, sin, tan, sqrt, atan = math.cos, math.sin, math.tan, math.sqrt, math.atan
+    cos, sin, tan, sqrt, atan, atan2 = math.cos, math.sin, math.tan, math.sqrt, math.atan, math.atan2
+    maximum, minimum = staticmethod(max), staticmethod(min)
+
+    @staticmethod
+    def where(c, a, b):
+        return a if c else b
 
     @staticmethod
     def clip(a, lo, hi):

@@ -11,6 +11,7 @@ import gymnasium as gym
 
 ENVS = {
     "safe_gym/Bicycle-v0": dict(entry_point="envs.bicycle:BicycleEnv", max_episode_steps=200),
+    "safe_gym/SlipCar-v0": dict(entry_point="envs.slip_car:SlipCarEnv", max_episode_steps=200),
 }
 
 
