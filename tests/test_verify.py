@@ -1,0 +1,91 @@
+"""Conformal verification: the bound, the sample counts, delta on a toy with a known value."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from reach import Box, ReachProblem
+from reach.verify import epsilon_bound, max_violations, rollout_costs, select_delta, zero_violation_samples
+
+
+class Drift:
+    """x' = -1 + 0.5 u, u in [-1, 1]: the best the controller can do is drift left at 0.5 m/s."""
+
+    state_dim, control_dim, dt = 1, 1, 0.01
+
+    def step(self, x, u):
+        return x + self.dt * (-1 + 0.5 * u), self.dt
+
+
+PROBLEM = ReachProblem(Box((-1.0,), (2.0,)), Box((-1.0,), (1.0,)), lambda x: x[:, 0], horizon=1.0)
+
+
+def exact_value(x):
+    return x[:, 0] - 0.5  # min over the horizon of l under u = +1
+
+
+def test_sample_counts_and_worked_numbers():
+    # METHOD.md 6.3's table (beta = 1e-10).
+    assert zero_violation_samples(1e-2, 1e-10) == 2292 and zero_violation_samples(1e-3, 1e-10) == 23015
+    assert max_violations(300_000, 1e-2, 1e-10) == 2659 and max_violations(300_000, 1e-3, 1e-10) == 196
+    assert max_violations(4806, 1e-2, 1e-10) == 10 and max_violations(48052, 1e-3, 1e-10) == 10
+    assert epsilon_bound(2659, 300_000, 1e-10) <= 1e-2 < epsilon_bound(2660, 300_000, 1e-10)
+    assert max_violations(2291, 1e-2, 1e-10) == -1 and max_violations(2292, 1e-2, 1e-10) == 0
+
+
+def test_bound_is_the_binomial_root():
+    from scipy.stats import binom
+
+    for k, n in ((0, 5000), (7, 20_000), (196, 300_000)):
+        eps = float(epsilon_bound(k, n, 1e-6))
+        assert binom.cdf(k, n, eps) == pytest.approx(1e-6, rel=1e-6)
+
+
+def test_rollouts_give_the_known_cost():
+    x = torch.linspace(-1, 2, 301, dtype=torch.float64)[:, None]
+    costs = rollout_costs(Drift(), PROBLEM, lambda s, t: torch.ones_like(s), x)
+    assert torch.allclose(costs, torch.minimum(exact_value(x), x[:, 0]), atol=1e-12)
+
+
+@pytest.mark.parametrize("rule", ["joint", "conditional"])
+def test_delta_keeps_exactly_k_violations(rule):
+    gen = torch.Generator().manual_seed(0)
+    x = PROBLEM.state_box.sample(100_000, generator=gen, dtype=torch.float64)
+    costs = rollout_costs(Drift(), PROBLEM, lambda s, t: torch.ones_like(s), x).numpy()
+    optimistic = exact_value(x).numpy() + 0.2  # calls states up to 0.2 too safe
+    res = select_delta(optimistic, costs, 1e-3, 1e-10, rule=rule)
+    unsafe = np.sort(optimistic[costs <= 0])[::-1]
+    assert res.delta == unsafe[res.k]  # the (k+1)-th largest unsafe value
+    in_s = optimistic > res.delta
+    assert np.sum(in_s & (costs <= 0)) == res.k
+    assert res.epsilon_reached <= 1e-3
+    assert res.mu == pytest.approx(100 * np.mean(~in_s))
+    if rule == "joint":
+        assert res.k == max_violations(100_000, 1e-3, 1e-10) and res.n == 100_000
+    else:  # counted in S only: fewer samples, so fewer violations allowed
+        assert res.n == int(in_s.sum()) and res.k <= max_violations(100_000, 1e-3, 1e-10)
+    # The optimism is found: delta sits near 0.2, where the true value crosses 0.
+    assert 0.15 < res.delta < 0.2
+
+
+def test_exact_value_needs_no_margin():
+    x = torch.linspace(-1, 2, 30_001, dtype=torch.float64)[:, None]
+    costs = rollout_costs(Drift(), PROBLEM, lambda s, t: torch.ones_like(s), x).numpy()
+    res = select_delta(exact_value(x).numpy(), costs, 1e-2, 1e-10)
+    assert -0.02 < res.delta <= 0  # every violation has V <= 0
+    assert res.mu == pytest.approx(50.0, abs=1.0)  # {x <= 0.5} is half of [-1, 2]
+
+
+def test_too_few_samples_certify_nothing_and_bad_input_raises():
+    res = select_delta(np.ones(100), -np.ones(100), 1e-3, 1e-10)
+    assert res.delta == math.inf and res.mu == 100.0
+    safe = select_delta(np.ones(30_000), np.ones(30_000), 1e-3, 1e-10)  # no violations at all
+    assert safe.delta == -math.inf and safe.mu == 0.0
+    with pytest.raises(ValueError, match="rule"):
+        select_delta(np.ones(3), np.ones(3), 1e-3, 1e-10, rule="both")
+    with pytest.raises(ValueError, match="finite"):
+        select_delta(np.array([np.nan]), np.ones(1), 1e-3, 1e-10)
+    with pytest.raises(ValueError, match="epsilon"):
+        max_violations(100, 0.0, 1e-10)
