@@ -130,14 +130,20 @@ def select_delta(values, costs, epsilon: float, beta: float, rule: str = "joint"
 
 @torch.no_grad()
 def rollout_costs(blackbox, problem: ReachProblem, policy, states: torch.Tensor, *, horizon: float | None = None,
-                  time_varying: bool = False, batch_size: int = 65536) -> torch.Tensor:
+                  hold_steps: int = 1, time_varying: bool = False, batch_size: int = 65536,
+                  progress=None) -> torch.Tensor:
     """J = min over the horizon of l(x(t)) under the closed loop u = policy(x, t).
 
-    states: [N, n]; each step holds the policy's control for one black-box step
-    (``blackbox.step``'s dt). ``time_varying``: pass the paper time t = k dt to
-    the policy (a value with time slices); else t = 0, the stationary safe policy
-    the filter applies. Returns [N] in the states' dtype.
+    states: [N, n]. The policy's control is held for ``hold_steps`` black-box
+    steps (``blackbox.step``'s dt each; a safety filter acting once per control
+    period of 0.05 s on a 1 ms black box holds it for 50); l is read after every
+    step. ``time_varying``: pass the paper time t to the policy (a value with
+    time slices); else t = 0, the stationary safe policy the filter applies.
+    ``progress``: an optional callable given the number of states finished.
+    Returns [N] in the states' dtype.
     """
+    if hold_steps < 1:
+        raise ValueError(f"hold_steps must be positive, got {hold_steps}")
     horizon = problem.horizon if horizon is None else float(horizon)
     out = []
     for i in range(0, states.shape[0], batch_size):
@@ -145,13 +151,18 @@ def rollout_costs(blackbox, problem: ReachProblem, policy, states: torch.Tensor,
         cost = problem.margin(x)
         t, steps = 0.0, 0
         while t < horizon - 1e-12:
-            u = policy(x, t if time_varying else 0.0)
-            x, dt = blackbox.step(x, u.to(x.dtype))
-            x = problem.wrap_state(x)
-            cost = torch.minimum(cost, problem.margin(x))
-            steps += 1
-            t = steps * dt
+            u = policy(x, t if time_varying else 0.0).to(x.dtype)
+            for _ in range(hold_steps):
+                x, dt = blackbox.step(x, u)
+                x = problem.wrap_state(x)
+                cost = torch.minimum(cost, problem.margin(x))
+                steps += 1
+                t = steps * dt
+                if t >= horizon - 1e-12:
+                    break
         out.append(cost)
+        if progress is not None:
+            progress(x.shape[0])
     return torch.cat(out)
 
 

@@ -11,6 +11,7 @@ from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 from safe_gym.registration import register_envs
+from safe_gym.verification import verify_certificate
 
 register_envs()
 
@@ -23,4 +24,5 @@ __all__ = [
     "evaluate",
     "problem_from_env",
     "reference_hamiltonian",
+    "verify_certificate",
 ]

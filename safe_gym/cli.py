@@ -1,4 +1,4 @@
-"""The ``safe-gym`` command: certify, evaluate, demo, check."""
+"""The ``safe-gym`` command: certify, verify, evaluate, demo, check."""
 
 from __future__ import annotations
 
@@ -83,6 +83,25 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_verify(args) -> int:
+    import safe_gym
+    from safe_gym.verification import verify_certificate
+
+    env = _make(args.env, **_env_kwargs(args.env_kwargs))
+    cert = safe_gym.Certificate.load(args.certificate, env=env)
+    results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
+                                 seed=args.seed, hold=args.hold)
+    print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
+    print("|---|---|---|---|---|---|")
+    for r in results:
+        print(f"| {r.epsilon:g} | {r.delta:.4g} | {r.k} | {r.n} | {r.epsilon_reached:.4g} | {r.mu:.2f} |")
+    out = args.output or args.certificate
+    cert.save(out)
+    print(f"threshold {cert.threshold:.4g} (epsilon {cert.epsilon:g}, beta {cert.beta:g}, {args.rule}) "
+          f"written to {out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from safe_gym.demo import run_demo
 
@@ -143,6 +162,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", default="markdown", choices=["markdown", "csv", "json"])
     p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
     p.set_defaults(run=cmd_evaluate)
+
+    p = sub.add_parser("verify", help="conformal verification: the threshold delta and the verified BRT volume")
+    p.add_argument("env")
+    p.add_argument("--certificate", required=True)
+    p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
+    p.add_argument("--samples", type=int, default=300_000)
+    p.add_argument("--epsilon", type=float, nargs="+", default=[1e-2, 1e-3])
+    p.add_argument("--beta", type=float, default=1e-10)
+    p.add_argument("--rule", default="joint", choices=["joint", "conditional"])
+    p.add_argument("--hold", default="control_period", choices=["control_period", "step"])
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("-o", "--output", help="certificate directory to write (default: the input, updated)")
+    p.set_defaults(run=cmd_verify)
 
     p = sub.add_parser("demo", help="the bicycle end to end on a small grid: certify, evaluate, plot, report")
     p.add_argument("-o", "--out", "--output", dest="out", default="safe-gym-demo",

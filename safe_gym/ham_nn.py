@@ -27,7 +27,7 @@ __all__ = ["HamNNSettings", "augmentation_data", "learn_hamiltonian"]
 @dataclass(frozen=True)
 class HamNNSettings:
     """How Ham-NN is collected and trained (defaults: the paper's bicycle data, 500k
-    states x 10k controls, and our support-function H_nu).
+    states x 10k controls, our support-function H_nu, one augmentation round).
 
     refine_steps: pattern-search rounds polishing each label (0: Algorithm 1 as
     printed; see ``reach.dataset``). architecture/vertices/hidden/fit: H_nu.
@@ -48,7 +48,7 @@ class HamNNSettings:
     control_hidden: tuple[int, ...] = (64, 64)
     control_fit: FitSettings = field(default_factory=lambda: FitSettings(epochs=30, batch_size=1000))
     dissipation: str = "network"
-    augment_rounds: int = 0
+    augment_rounds: int = 1
     augment_states: int | None = None
     augment_noise: float = 0.1
 

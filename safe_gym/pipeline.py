@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import tempfile
 import time
+from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -30,7 +31,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                         accuracy: str = "high", settings: SolverSettings | None = None, seed: int = 0,
                         n_controls: int = 1000, compile: bool | str = "auto", checkpoint=None,
                         progress: bool = True, device=None, dtype=torch.float32,
-                        ham_nn: HamNNSettings | None = None, work_dir=None,
+                        ham_nn: HamNNSettings | None = None, augment_rounds: int | None = None, work_dir=None,
                         set_state=None, get_state=None, **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
@@ -39,7 +40,8 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     grid_shape:  nodes per state axis (default: the env's ``grid_shape``, else 11 each).
     horizon:     seconds (default: the env's).
     ham_nn:      for method="ham-nn": data, training and augmentation settings
-                 (``safe_gym.ham_nn.HamNNSettings``); work_dir: where its data and
+                 (``safe_gym.ham_nn.HamNNSettings``); ``augment_rounds`` overrides
+                 its number of Remark-1 rounds; work_dir: where its data and
                  training checkpoints go (a run given the same work_dir resumes;
                  default: a temporary directory, removed afterwards).
     Remaining keywords (``state_low=``, ``failure_margin=``, ...) and the
@@ -67,9 +69,11 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     if method == "ham-nn":
         if checkpoint is not None:
             raise ValueError("checkpoint= resumes one solve; method='ham-nn' solves per round: pass work_dir=")
+        hs = ham_nn or HamNNSettings()
+        if augment_rounds is not None:
+            hs = replace(hs, augment_rounds=int(augment_rounds))
         with tempfile.TemporaryDirectory() if work_dir is None else _nullcontext(work_dir) as wd:
-            value, learned, learned_info = _ham_nn(box, problem, ham_nn or HamNNSettings(), seed, Path(wd),
-                                                   solve_with, compile, progress)
+            value, learned, learned_info = _ham_nn(box, problem, hs, seed, Path(wd), solve_with, compile, progress)
     else:
         value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
     provenance = {

@@ -89,3 +89,23 @@ def test_too_few_samples_certify_nothing_and_bad_input_raises():
         select_delta(np.array([np.nan]), np.ones(1), 1e-3, 1e-10)
     with pytest.raises(ValueError, match="epsilon"):
         max_violations(100, 0.0, 1e-10)
+
+
+def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
+    import gymnasium as gym
+
+    import safe_gym
+
+    env = gym.make("safe_gym/Bicycle-v0")
+    cert = safe_gym.Certificate.load(small_certificate.save(tmp_path / "c"), env=env)
+    results = safe_gym.verify_certificate(cert, env, n_samples=3000, epsilons=(1e-2,), progress=False)
+    (r,) = results
+    assert r.n == 3000 and r.k == max_violations(3000, 1e-2, 1e-10) and r.unsafe_samples > r.k
+    assert cert.threshold == r.delta and cert.epsilon == 1e-2 and cert.beta == 1e-10
+    assert math.isfinite(r.delta) and 0 < r.mu < 100
+    # Rollouts from states the grid calls safe mostly stay safe: delta sits near 0.
+    assert -0.5 < r.delta < 1.0
+    cert.save(tmp_path / "verified")
+    loaded = safe_gym.Certificate.load(tmp_path / "verified", env=env)
+    assert loaded.threshold == r.delta and loaded.provenance["verification"]["results"][0]["k"] == r.k
+    assert safe_gym.SafetyFilterWrapper(env, loaded).threshold == r.delta  # the filter's default
