@@ -218,3 +218,23 @@ def test_ham_ca_dataset_matches_corners(tmp_path, paper_bicycle):
     d = collect(box, problem, 500, 200, 0, out_dir=tmp_path / "b", chunk_states=500, progress=False)
     corners = CornerHamiltonian(box, problem)(d.x, d.p)
     assert (corners - d.h).abs().max() < 1e-3 and (corners - d.h).abs().median() < 1e-9
+
+
+@pytest.mark.parametrize("architecture", ["support", "mlp"])
+def test_margin_lowers_h_by_margin_times_norm(tmp_path, architecture):
+    d = small(tmp_path, n_states=200)
+    net, _ = train_hamiltonian(d, PROBLEM, (16,), FitSettings(epochs=1), architecture=architecture, progress=False)
+    plain = NeuralHamiltonian(net, PROBLEM.control_box)
+    shifted = NeuralHamiltonian(net, PROBLEM.control_box, margin=0.25)
+    x, p = d.x[:40], torch.randn(40, 2, dtype=torch.float64)
+    assert torch.allclose(shifted(x, p), plain(x, p) - 0.25 * torch.linalg.vector_norm(p, dim=1), atol=1e-12)
+    assert torch.allclose(shifted.dissipation(x), plain.dissipation(x) + 0.25)
+    frozen = shifted.frozen(x, (4, 10))
+    h = frozen.hamiltonian([q.reshape(4, 10) for q in p.t()]).reshape(-1)
+    assert torch.allclose(h, shifted(x, p), atol=1e-5)
+    alpha = torch.stack([torch.as_tensor(a).expand(4, 10).reshape(-1) for a in frozen.dissipation()], 1)
+    assert torch.allclose(alpha, shifted.dissipation(x), atol=1e-5)
+    shifted.save(tmp_path)
+    assert NeuralHamiltonian.load(tmp_path).margin == 0.25
+    with pytest.raises(ValueError, match="margin"):
+        NeuralHamiltonian(net, PROBLEM.control_box, margin=-1.0)

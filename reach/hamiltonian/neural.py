@@ -20,6 +20,7 @@ Networks see states scaled from the problem's box, periodic coordinates as cos/s
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -61,6 +62,9 @@ class NeuralHamiltonian(Hamiltonian):
     h_net:       a SupportNet of the state (n), or an MLP [x, p^] (2n) -> 1.
     u_net:       MLP [x, p^] (2n) -> m normalised controls, or None (then
                  ``optimal_control`` raises).
+    margin:      a conservative shift, H^ - margin |p| (>= 0; the controller's
+                 Hamiltonian lowered, so the tube can only grow): set it from the
+                 fit's error to keep the learned tube on the safe side.
     dissipation: "network": alpha_i(x) = max(|H_nu(x, e_i)|, |H_nu(x, -e_i)|),
                  which for the true H is exactly max over U of |f_i| (METHOD.md 4);
                  "dataset": the constant ``flow_bound`` [n], the largest |f^_i|
@@ -68,7 +72,11 @@ class NeuralHamiltonian(Hamiltonian):
     """
 
     def __init__(self, h_net: SupportNet | MLP, control_box: Box, u_net: MLP | None = None, *,
-                 dissipation: str = "network", flow_bound: Sequence[float] | None = None) -> None:
+                 dissipation: str = "network", flow_bound: Sequence[float] | None = None,
+                 margin: float = 0.0) -> None:
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+        self.margin = float(margin)
         self.support = isinstance(h_net, SupportNet)
         n2 = 2 * h_net.n if self.support else h_net.config["in_dim"]
         if not self.support and (n2 % 2 or h_net.config["out_dim"] != 1):
@@ -101,6 +109,10 @@ class NeuralHamiltonian(Hamiltonian):
         return self._h(x, p), self._u(x, p)
 
     def _h(self, x, p):
+        h = self._h_net(x, p)
+        return h - self.margin * torch.linalg.vector_norm(p, dim=1) if self.margin else h
+
+    def _h_net(self, x, p):
         if self.support:  # homogeneous by construction: H(x, 0) = 0 exactly
             return self.h_net(x.to(self._dtype), p.to(self._dtype)).to(x.dtype)
         norm = torch.linalg.vector_norm(p, dim=1)
@@ -119,6 +131,9 @@ class NeuralHamiltonian(Hamiltonian):
         return torch.minimum(torch.maximum(u, lo), hi)
 
     def _dissipation(self, x):
+        return self._net_dissipation(x) + self.margin  # |d(margin |p|)/dp_i| <= margin
+
+    def _net_dissipation(self, x):
         if self.dissipation_mode == "dataset":
             return torch.tensor(self.flow_bound, dtype=x.dtype, device=x.device).expand(x.shape[0], -1)
         if self.support:  # max_k |g_k,i|, the same as max(|H(e_i)|, |H(-e_i)|)
@@ -128,7 +143,7 @@ class NeuralHamiltonian(Hamiltonian):
         for i in range(n):
             e = torch.zeros(x.shape[0], n, dtype=x.dtype, device=x.device)
             e[:, i] = 1.0
-            up, down = self._h(x, e), self._h(x, -e)
+            up, down = self._h_net(x, e), self._h_net(x, -e)
             out.append(torch.maximum(up.abs(), down.abs()))
         return torch.stack(out, 1)
 
@@ -145,7 +160,7 @@ class NeuralHamiltonian(Hamiltonian):
         frozen = FrozenCandidates(g.permute(1, 2, 0).contiguous(), shape)
         if self.dissipation_mode == "dataset":
             frozen.alpha = list(self.flow_bound)
-        return frozen
+        return _Shifted(frozen, self.margin) if self.margin else frozen
 
     # -- files ----------------------------------------------------------------------------
 
@@ -153,7 +168,7 @@ class NeuralHamiltonian(Hamiltonian):
         """h_net.safetensors (and u_net.safetensors) in ``directory``; returns the file names."""
         directory = Path(directory)
         meta = {"control_low": list(self.control_box.low), "control_high": list(self.control_box.high),
-                "dissipation": self.dissipation_mode, "flow_bound": self.flow_bound}
+                "dissipation": self.dissipation_mode, "flow_bound": self.flow_bound, "margin": self.margin}
         save_net(self.h_net, directory / "h_net.safetensors", **meta)
         names = ["h_net.safetensors"]
         if self.u_net is not None:
@@ -168,7 +183,21 @@ class NeuralHamiltonian(Hamiltonian):
         u_path = directory / "u_net.safetensors"
         u_net = load_net(u_path, device)[0] if u_path.exists() else None
         box = Box(tuple(meta["control_low"]), tuple(meta["control_high"]))
-        return cls(h_net, box, u_net, dissipation=meta["dissipation"], flow_bound=meta["flow_bound"])
+        return cls(h_net, box, u_net, dissipation=meta["dissipation"], flow_bound=meta["flow_bound"],
+                   margin=meta.get("margin", 0.0))
+
+
+class _Shifted(FrozenHamiltonian):
+    """A frozen H lowered by margin |p| (pure tensor code: it compiles with the stencil)."""
+
+    def __init__(self, inner: FrozenHamiltonian, margin: float):
+        self.inner, self.margin = inner, margin
+
+    def hamiltonian(self, p):
+        return self.inner.hamiltonian(p) - self.margin * torch.sqrt(sum(q * q for q in p))
+
+    def dissipation(self):  # |d(margin |p|)/dp_i| <= margin
+        return [a + self.margin for a in self.inner.dissipation()]
 
 
 class _FrozenNeural(FrozenHamiltonian):
