@@ -9,13 +9,14 @@ is the same at -pi and pi), the rest pass unchanged.
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 
 import torch
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-__all__ = ["MLP", "SupportNet", "load_net", "save_net"]
+__all__ = ["MLP", "SIREN", "SupportNet", "load_net", "save_net"]
 
 ACTIVATIONS = {"relu": nn.ReLU, "silu": nn.SiLU, "tanh": nn.Tanh}
 
@@ -114,6 +115,38 @@ class SupportNet(nn.Module):
         return (self.vertices(x) * p[:, None, :]).sum(-1).amax(-1)
 
 
+class SIREN(nn.Module):
+    """Sine-activated MLP (DeepReach's value network, METHOD.md 5.1).
+
+    in_dim -> width, sin(omega * .), then ``hidden_layers`` more width -> width
+    with sin(omega * .), then a linear width -> 1. Initialisation: every weight
+    U(+-sqrt(6 / fan_in) / omega), the first layer's then U(+-1 / fan_in);
+    biases as torch's Linear. x: [B, in_dim] -> [B].
+    """
+
+    def __init__(self, in_dim: int, width: int = 256, hidden_layers: int = 3, omega: float = 30.0) -> None:
+        super().__init__()
+        if in_dim < 1 or width < 1 or hidden_layers < 0 or not omega > 0:
+            raise ValueError("in_dim and width must be positive, hidden_layers >= 0, omega > 0")
+        self.config = {"kind": "siren", "in_dim": in_dim, "width": width, "hidden_layers": hidden_layers,
+                       "omega": float(omega)}
+        self.omega = float(omega)
+        sizes = [in_dim] + [width] * (hidden_layers + 1)
+        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.out = nn.Linear(width, 1)
+        with torch.no_grad():
+            for layer in [*self.hidden, self.out]:
+                bound = math.sqrt(6 / layer.in_features) / self.omega
+                layer.weight.uniform_(-bound, bound)
+            first = self.hidden[0]
+            first.weight.uniform_(-1 / first.in_features, 1 / first.in_features)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for layer in self.hidden:
+            x = torch.sin(self.omega * layer(x))
+        return self.out(x).squeeze(-1)
+
+
 def save_net(model: MLP | SupportNet, path, **metadata) -> None:
     """Weights as safetensors, the architecture (and any JSON-able metadata) in its header."""
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
@@ -121,7 +154,9 @@ def save_net(model: MLP | SupportNet, path, **metadata) -> None:
                                             "metadata": json.dumps(metadata)})
 
 
-def _build(config: dict) -> MLP | SupportNet:
+def _build(config: dict) -> MLP | SupportNet | SIREN:
+    if config.get("kind") == "siren":
+        return SIREN(config["in_dim"], config["width"], config["hidden_layers"], config["omega"])
     if config.get("kind") == "support":
         mlp = config["mlp"]
         return SupportNet(config["state_dim"], config["vertices"], mlp["hidden"], low=mlp["low"], high=mlp["high"],
