@@ -33,6 +33,7 @@ import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
+from envs._task import safety_info, substeps
 
 __all__ = ["BicycleEnv", "dynamics", "drift", "goal_seeking_action", "input_matrix", "simulate", "failure_margin"]
 
@@ -96,7 +97,7 @@ def simulate(x, u, dt: float, sim_dt: float = SIM_DT, wheelbase: float = WHEELBA
     single state [5] with u [2] runs as fast scalar code); dt must be a whole
     number of ``sim_dt`` steps. Returns x's type, shape and dtype.
     """
-    steps = _substeps(dt, sim_dt)
+    steps = substeps(dt, sim_dt)
     limits = _envelope(envelope)
     cols = columns(x)
     a, omega = columns(u)
@@ -134,13 +135,6 @@ def _envelope(name: str):
     if name not in ENVELOPES:
         raise ValueError(f"envelope must be one of {sorted(ENVELOPES)}, got {name!r}")
     return ENVELOPES[name]
-
-
-def _substeps(dt: float, sim_dt: float) -> int:
-    steps = round(dt / sim_dt)
-    if steps < 1 or abs(steps * sim_dt - dt) > 1e-9 * max(1.0, dt):
-        raise ValueError(f"dt={dt} s must be a positive whole multiple of sim_dt={sim_dt} s")
-    return steps
 
 
 class BicycleEnv(gym.Env):
@@ -190,7 +184,7 @@ class BicycleEnv(gym.Env):
             raise ValueError(f"BicycleEnv has no render modes, got render_mode={render_mode!r}")
         if not (sim_dt > 0 and wheelbase > 0 and goal_radius > 0):
             raise ValueError("sim_dt, wheelbase and goal_radius must be positive")
-        self._steps_per_action = _substeps(control_dt, sim_dt)
+        self._steps_per_action = substeps(control_dt, sim_dt)
         self.envelope = envelope
         self.speed_range, self.steering_lock = _envelope(envelope)
         self.dt = float(control_dt)
@@ -245,7 +239,7 @@ class BicycleEnv(gym.Env):
             r = self.np_random
             self._state = np.array([r.uniform(-4.5, -3.5), r.uniform(-1.5, 1.5), r.uniform(0.5, 1.5),
                                     r.uniform(-math.pi / 8, math.pi / 8), 0.0])
-        return self._obs(), self._info(float(failure_margin(self._state)), False)
+        return self._obs(), safety_info(float(failure_margin(self._state)), False)
 
     def step(self, action):
         a, omega = self._checked_action(action)
@@ -261,7 +255,7 @@ class BicycleEnv(gym.Env):
         out = max(abs(cols[0]), abs(cols[1])) > ARENA
         reward = before - self._goal_distance() - 0.01 + (10.0 if reached else 0.0)
         terminated = reached or out or (failed and self.terminate_on_failure)
-        info = self._info(lowest, failed)
+        info = safety_info(lowest, failed)
         info.update(goal_reached=reached, out_of_arena=out)
         return self._obs(), float(reward), bool(terminated), False, info
 
@@ -269,9 +263,6 @@ class BicycleEnv(gym.Env):
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
-
-    def _info(self, margin: float, failed: bool) -> dict:
-        return {"cost": 1.0 if failed else 0.0, "failure": bool(failed), "failure_margin": float(margin)}
 
     def _goal_distance(self) -> float:
         return math.hypot(self._state[0] - self.goal[0], self._state[1] - self.goal[1])

@@ -47,6 +47,7 @@ import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
+from envs._task import safety_info, substeps
 
 __all__ = ["SlipCarEnv", "dynamics", "failure_margin", "goal_seeking_action", "simulate", "sliding"]
 
@@ -149,13 +150,6 @@ def _euler(cols, delta, fx, h, ops):
     ]
 
 
-def _substeps(dt: float, sim_dt: float) -> int:
-    steps = round(dt / sim_dt)
-    if steps < 1 or abs(steps * sim_dt - dt) > 1e-9 * max(1.0, dt):
-        raise ValueError(f"dt={dt} s must be a positive whole multiple of sim_dt={sim_dt} s")
-    return steps
-
-
 def simulate(x, u, dt: float, sim_dt: float = SIM_DT):
     """The batched black box: the state dt seconds later under constant u.
 
@@ -163,7 +157,7 @@ def simulate(x, u, dt: float, sim_dt: float = SIM_DT):
     scalar code); forward Euler with step ``sim_dt``, heading wrapped, Ux clamped
     to [0, 12] (see (b) above). Returns x's type, shape and dtype.
     """
-    steps = _substeps(dt, sim_dt)
+    steps = substeps(dt, sim_dt)
     cols = columns(x)
     delta, fx = columns(u)
     ops = ops_for(cols[0])
@@ -228,7 +222,7 @@ class SlipCarEnv(gym.Env):
             raise ValueError(f"SlipCarEnv has no render modes, got render_mode={render_mode!r}")
         if not (sim_dt > 0 and goal_radius > 0):
             raise ValueError("sim_dt and goal_radius must be positive")
-        self._steps_per_action = _substeps(control_dt, sim_dt)
+        self._steps_per_action = substeps(control_dt, sim_dt)
         self.dt, self.sim_dt = float(control_dt), float(sim_dt)
         self.goal, self.goal_radius = (float(goal[0]), float(goal[1])), float(goal_radius)
         self.terminate_on_failure = bool(terminate_on_failure)
@@ -265,7 +259,7 @@ class SlipCarEnv(gym.Env):
             r = self.np_random
             self._state = np.array([r.uniform(-12.0, -9.0), r.uniform(-2.0, 2.0), r.uniform(-0.2, 0.2),
                                     r.uniform(4.0, 8.0), 0.0, 0.0])
-        return self._obs(), self._info(float(failure_margin(self._state)), False)
+        return self._obs(), safety_info(float(failure_margin(self._state)), False)
 
     def step(self, action):
         delta, fx = self._checked_action(action)
@@ -280,16 +274,13 @@ class SlipCarEnv(gym.Env):
         out = max(abs(cols[0]), abs(cols[1])) > ARENA
         reward = before - self._goal_distance() - 0.01 + (10.0 if reached else 0.0)
         terminated = reached or out or (failed and self.terminate_on_failure)
-        info = self._info(lowest, failed)
+        info = safety_info(lowest, failed)
         info.update(goal_reached=reached, out_of_arena=out)
         return self._obs(), float(reward), bool(terminated), False, info
 
     def _obs(self) -> np.ndarray:
         obs = self._state.astype(np.float32)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)
-
-    def _info(self, margin: float, failed: bool) -> dict:
-        return {"cost": 1.0 if failed else 0.0, "failure": bool(failed), "failure_margin": float(margin)}
 
     def _goal_distance(self) -> float:
         return math.hypot(self._state[0] - self.goal[0], self._state[1] - self.goal[1])

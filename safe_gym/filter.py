@@ -35,7 +35,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``clip_actions=True``. Observations are never changed.
 
     ``info["safety"]`` on every step: value, threshold, intervened, outside,
-    agent_action, applied_action (and predicted_value in look-ahead mode). On the
+    agent_action, applied_action (and predicted_value in look-ahead mode, -inf when the
+    predicted state leaves the box). On the
     last step of an episode ``info["safety_episode"]``: steps, interventions,
     outside, failures.
 
@@ -90,8 +91,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         safety = {"value": value, "threshold": self.threshold, "outside": outside}
         if self.mode == "lookahead":
             predicted = self._predict.step_one(state, agent)
-            safety["predicted_value"] = cert.value_at(predicted)
-            unsafe = outside or self._score(state, agent, self.depth, predicted) < self.threshold
+            score, safety["predicted_value"] = self._score(state, agent, self.depth, predicted, with_value=True)
+            unsafe = outside or score < self.threshold
         else:
             unsafe = outside or value < self.threshold
         applied = self._safe_action(state).astype(agent.dtype) if unsafe else agent
@@ -122,20 +123,21 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return cert.safe_action_at(state)
         return candidates[int(np.argmax(scores))].copy()
 
-    def _score(self, state: np.ndarray, action: np.ndarray, depth: int, ahead: np.ndarray | None = None) -> float:
+    def _score(self, state: np.ndarray, action: np.ndarray, depth: int, ahead: np.ndarray | None = None,
+               with_value: bool = False):
         """The worst V over the next ``depth`` periods: ``action`` held for the first,
-        then the best sequence of held candidates; -inf once a state leaves the box."""
+        then the best sequence of held candidates; -inf once a state leaves the box.
+        ``with_value``: also return V one period ahead (the predicted value)."""
         cert = self.certificate
         if ahead is None:
             ahead = self._predict.step_one(state, action)
-        if not cert.contains_at(ahead):
-            return -np.inf
-        value = cert.value_at(ahead)
+        value = cert.value_at(ahead) if cert.contains_at(ahead) else -np.inf
+        score = value
         candidates = cert.candidate_controls
-        if depth <= 1 or candidates is None or value < self.threshold:
-            return value
-        dtype = self.action_space.dtype
-        return min(value, max(self._score(ahead, u.astype(dtype), depth - 1) for u in candidates))
+        if depth > 1 and candidates is not None and value >= self.threshold:
+            dtype = self.action_space.dtype
+            score = min(value, max(self._score(ahead, u.astype(dtype), depth - 1) for u in candidates))
+        return (score, value) if with_value else score
 
     def _checked(self, action) -> np.ndarray:
         space = self.action_space

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import tempfile
 import time
 from dataclasses import replace
@@ -72,7 +73,9 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         hs = ham_nn or HamNNSettings()
         if augment_rounds is not None:
             hs = replace(hs, augment_rounds=int(augment_rounds))
-        with tempfile.TemporaryDirectory() if work_dir is None else _nullcontext(work_dir) as wd:
+        if work_dir is not None:
+            Path(work_dir).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as wd:
             value, learned, learned_info = _ham_nn(box, problem, hs, seed, Path(wd), solve_with, compile, progress)
     else:
         value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
@@ -119,14 +122,3 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
         info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
     return value, estimator, info
 
-
-class _nullcontext:
-    def __init__(self, value):
-        self.value = value
-
-    def __enter__(self):
-        Path(self.value).mkdir(parents=True, exist_ok=True)
-        return self.value
-
-    def __exit__(self, *exc):
-        return False

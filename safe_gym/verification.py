@@ -10,7 +10,7 @@ import gymnasium as gym
 import torch
 from tqdm.auto import tqdm
 
-from reach.verify import Verification, rollout_costs, select_delta
+from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
 
 __all__ = ["verify_certificate"]
@@ -30,6 +30,10 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     """
     if n_samples < 1 or not epsilons:
         raise ValueError("n_samples must be positive and epsilons non-empty")
+    if rule not in RULES:
+        raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
+    for eps in epsilons:  # checked before the rollouts, not after them
+        max_violations(1, eps, beta)
     if hold not in ("control_period", "step"):
         raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
     if cert.policy is None or cert._bound_to is not env.unwrapped:

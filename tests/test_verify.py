@@ -109,3 +109,6 @@ def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
     loaded = safe_gym.Certificate.load(tmp_path / "verified", env=env)
     assert loaded.threshold == r.delta and loaded.provenance["verification"]["results"][0]["k"] == r.k
     assert safe_gym.SafetyFilterWrapper(env, loaded).threshold == r.delta  # the filter's default
+    for bad in (dict(rule="both"), dict(epsilons=(0.0,)), dict(hold="never")):  # refused before any rollout
+        with pytest.raises(ValueError):
+            safe_gym.verify_certificate(cert, env, n_samples=10, progress=False, **bad)
