@@ -22,6 +22,7 @@ also FN, the other way. Times: data collection, training, solves.
 from __future__ import annotations
 
 import argparse
+import copy
 import tempfile
 import time
 
@@ -30,8 +31,10 @@ import torch
 from _report import command, machine, write
 
 import safe_gym
+from reach.grid import solve
 from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
+from safe_gym.problem import problem_from_env
 
 PAPER = {"ham-nn": {"mse": 4.45e-4, "fp": 4.1e-4, "minutes": {"data": 5, "training": 20, "solve": 45}},
          "ham-ca": {"mse": 1e-12, "fp": 0.0, "minutes": {"solve": 90}}}
@@ -51,7 +54,8 @@ def certify(env, method, grid, **kw):
     return cert, time.perf_counter() - start
 
 
-def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0) -> dict:
+def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0, unshifted=False) -> dict:
+    """Ham-NN's row; with ``unshifted``, also the same networks solved with margin 0."""
     with tempfile.TemporaryDirectory() as wd:
         cert, seconds = certify(env, "ham-nn", grid, ham_nn=hs, work_dir=wd, seed=seed)
     info = cert.provenance["ham_nn"]
@@ -62,6 +66,14 @@ def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0) -> dict:
                first_collection=info["collect"],
                training_seconds=sum(r["h_seconds"] + r.get("u_seconds", 0) for r in rounds),
                solve_seconds=sum(r["solve_seconds"] for r in rounds), rounds=rounds, settings=info["settings"])
+    if unshifted and hs.margin > 0:
+        estimator = copy.copy(cert.learned)
+        estimator.margin = 0.0
+        start = time.perf_counter()
+        problem = problem_from_env(env)
+        value = solve(cert.value_function.grid, estimator, problem.margin, problem.horizon, compile=True,
+                      progress=True)
+        row["unshifted"] = dict(compare(value.values, truth), solve_seconds=time.perf_counter() - start)
     return row
 
 
@@ -72,6 +84,9 @@ def main() -> None:
     ap.add_argument("--controls", type=int, default=10_000)
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--augment-rounds", type=int, default=1)
+    ap.add_argument("--margin", type=float, default=0.02,
+                    help="Ham-NN's conservative shift H_nu - margin |p| (chosen on a 21x21x15x31x9 grid)")
+    ap.add_argument("--face-fraction", type=float, default=0.3)
     ap.add_argument("--mlp", action="store_true", help="also the paper's MLP H_nu")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
@@ -88,12 +103,13 @@ def main() -> None:
     print("ham-ca", rows["ham-ca"], flush=True)
     fit = FitSettings(epochs=args.epochs, batch_size=1024, patience=20)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, fit=fit, augment_rounds=args.augment_rounds,
-                       chunk_states=min(10_000, args.states))
-    rows["ham-nn"] = ham_nn_row(env, grid, hs, truth)
+                       chunk_states=min(10_000, args.states), margin=args.margin, face_fraction=args.face_fraction)
+    rows["ham-nn"] = ham_nn_row(env, grid, hs, truth, unshifted=True)
     print("ham-nn", {k: v for k, v in rows["ham-nn"].items() if k != "rounds"}, flush=True)
     if args.mlp:
         mlp = HamNNSettings(n_states=args.states, n_controls=args.controls, architecture="mlp", hidden=(64, 64),
-                            fit=fit, augment_rounds=0, chunk_states=min(10_000, args.states))
+                            fit=fit, augment_rounds=0, chunk_states=min(10_000, args.states), margin=0.0,
+                            face_fraction=0.0)
         rows["ham-nn (paper's MLP)"] = ham_nn_row(env, grid, mlp, truth)
     info = machine()
     result = {"machine": info, "command": command(), "grid": args.grid, "ground_truth_seconds": truth_s,
@@ -111,9 +127,14 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        lines.append(f"| {name} | {r['mse']:.2e} | {r['fp']:.2e} | {r['fn']:.2e} | {r['max_abs']:.2e} | "
+        label = f"{name} (margin {args.margin:g})" if name == "ham-nn" and args.margin else name
+        lines.append(f"| {label} | {r['mse']:.2e} | {r['fp']:.2e} | {r['fn']:.2e} | {r['max_abs']:.2e} | "
                      f"{r.get('data_seconds', 0):.0f} | {r.get('training_seconds', 0):.0f} | "
                      f"{r['solve_seconds']:.0f} |")
+        if "unshifted" in r:
+            u = r["unshifted"]
+            lines.append(f"| {name}, same networks, margin 0 | {u['mse']:.2e} | {u['fp']:.2e} | {u['fn']:.2e} | "
+                         f"{u['max_abs']:.2e} | | | {u['solve_seconds']:.0f} |")
     lines += [
         "| Ham-NN, paper (RTX 3090) | 4.45e-04 | 4.1e-04 | | | 300 | 1200 | 2700 |",
         "| Ham-CA, paper | 1e-12 | 0 | | | | | 5400 |",
@@ -121,8 +142,11 @@ def main() -> None:
         f"Ham-NN: {args.states:,} states x {args.controls:,} controls per state, first collection "
         f"{first['seconds']:.0f} s ({first.get('queries_per_second') or 0:.3g} black-box queries/s, labels polished "
         f"by 8 pattern-search rounds); H_nu = support function of 8 learned velocity vectors, MLP 3x128 on the "
-        f"state, {args.epochs} epochs; {args.augment_rounds} augmentation round(s) of {args.states:,} states at "
-        "the solved gradients (x (1 + 0.1 N(0,1))), trained on the union; u_psi 2x64, MAE.",
+        f"state, {args.epochs} epochs; {args.face_fraction:.0%} of the states drawn near the box's faces; "
+        f"{args.augment_rounds} augmentation round(s) of {args.states:,} states at "
+        "the solved gradients (x (1 + 0.1 N(0,1))), trained on the union; u_psi 2x64, MAE. "
+        f"Margin: H_nu - {args.margin:g} |p| in every solve, a conservative shift (chosen on a 21x21x15x31x9 grid, "
+        "where 0.01 left 3 false positives and 0.02 none); the margin-0 row solves the same networks unshifted.",
     ]
     markdown = "\n".join(lines)
     print(markdown)

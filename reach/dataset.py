@@ -18,6 +18,14 @@ Samples are written in chunks (``chunk_00000.safetensors``, ...), each written
 atomically (a temporary file, then a rename) and seeded by (seed, chunk index)
 alone, so an interrupted collection resumes where it stopped and gives the same
 dataset as an uninterrupted one.
+
+``face_fraction`` > 0 moves that share of the uniform states towards the box's
+faces: in each such state every non-periodic coordinate, with probability 1/2,
+is redrawn within ``face_depth`` (a fraction of the box's width) of its lower or
+upper bound. Uniform draws leave the faces, edges and corners of the box
+thinly covered (half the density of the interior at a face, a quarter at an
+edge), and a grid solve reads H there as much as anywhere: the network's
+errors concentrate where its data thins out.
 """
 
 from __future__ import annotations
@@ -42,9 +50,10 @@ from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.problem import ReachProblem
 
-__all__ = ["Dataset", "collect"]
+__all__ = ["Dataset", "collect", "toward_faces"]
 
 FORMAT = "safe-gym/hamiltonian-dataset/1"
+FACE_DEPTH = 0.05
 FIELDS = ("x", "p", "p_norm", "h", "u", "flow_abs_max")
 
 
@@ -95,14 +104,17 @@ class Dataset:
 
 def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls: int, seed: int = 0, *,
             out_dir, states: torch.Tensor | None = None, gradients: torch.Tensor | None = None,
-            chunk_states: int = 10_000, refine_steps: int = 8, backend: str = "local", workers: int = 2,
-            compile: bool = False, progress: bool = True) -> Dataset:
+            chunk_states: int = 10_000, refine_steps: int = 8, face_fraction: float = 0.0,
+            face_depth: float = FACE_DEPTH, backend: str = "local", workers: int = 2, compile: bool = False,
+            progress: bool = True) -> Dataset:
     """Run Algorithm 1 into ``out_dir`` (resuming what is there) and return the dataset.
 
     states:     optional [n_states, n] states to label instead of uniform draws.
     gradients:  optional [n_states, n] costates (value gradients, say) instead of
                 uniform unit draws; normalised, their norms kept in ``p_norm``.
-    chunk_states: samples per chunk file; refine_steps: see the module's note.
+    chunk_states: samples per chunk file; refine_steps, face_fraction,
+                face_depth: see the module's note (the face share applies to
+                drawn states only).
     backend:    "local" (one process, batched queries; ``compile`` runs them
                 through torch.compile) or "process" (``workers`` processes,
                 one chunk each at a time, for black boxes that step one state
@@ -112,6 +124,9 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
     n = problem.state_dim
     if n_states < 1 or n_controls < 1 or chunk_states < 1 or refine_steps < 0:
         raise ValueError("n_states, n_controls and chunk_states must be positive and refine_steps >= 0")
+    if not (0.0 <= face_fraction <= 1.0 and 0.0 < face_depth <= 0.5):
+        raise ValueError(f"face_fraction must be in [0, 1] and face_depth in (0, 0.5], got {face_fraction}, "
+                         f"{face_depth}")
     if backend not in ("local", "process"):
         raise ValueError(f"backend must be 'local' or 'process', got {backend!r}")
     for name, given in (("states", states), ("gradients", gradients)):
@@ -120,7 +135,8 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
     if gradients is not None and bool((torch.linalg.vector_norm(gradients.double(), dim=1) == 0).any()):
         raise ValueError("gradients contain a zero vector, which has no direction to label")
     settings = {"n_states": n_states, "n_controls": n_controls, "seed": seed, "chunk_states": chunk_states,
-                "refine_steps": refine_steps, "state_box": [list(problem.state_box.low), list(problem.state_box.high)],
+                "refine_steps": refine_steps, "face_fraction": face_fraction, "face_depth": face_depth,
+                "state_box": [list(problem.state_box.low), list(problem.state_box.high)],
                 "control_box": [list(problem.control_box.low), list(problem.control_box.high)],
                 "periodic_dims": list(problem.periodic_dims), "dt": getattr(blackbox, "dt", None),
                 "states": _digest(states), "gradients": _digest(gradients)}
@@ -176,7 +192,12 @@ class _Job:
         s, problem = self.settings, self.problem
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([s["seed"], i]).generate_state(1)[0]))
         n, m = problem.state_dim, problem.control_dim
-        x = problem.state_box.sample(rows, generator=gen, dtype=torch.float64) if states is None else states
+        if states is None:
+            x = problem.state_box.sample(rows, generator=gen, dtype=torch.float64)
+            if s["face_fraction"] > 0:
+                x = toward_faces(x, problem, s["face_fraction"], s["face_depth"], gen)
+        else:
+            x = states
         g = (2 * torch.rand(rows, n, generator=gen, dtype=torch.float64) - 1) if gradients is None else gradients
         norm = torch.linalg.vector_norm(g, dim=1)
         p = g / norm[:, None]
@@ -216,6 +237,20 @@ class _Job:
         if self._kernel is None:
             self._kernel = ProjectedFlowMax(self.blackbox, self.problem, compile=self.compile)
         return self._kernel
+
+
+def toward_faces(x: torch.Tensor, problem: ReachProblem, fraction: float, depth: float,
+                  gen: torch.Generator) -> torch.Tensor:
+    """A ``fraction`` of the rows with each non-periodic coordinate, w.p. 1/2, near a face."""
+    lo, hi = problem.state_box.tensors(dtype=torch.float64)
+    rows, n = x.shape
+    chosen = torch.rand(rows, 1, generator=gen, dtype=torch.float64) < fraction
+    moved = chosen & (torch.rand(rows, n, generator=gen, dtype=torch.float64) < 0.5)
+    moved[:, list(problem.periodic_dims)] = False
+    upper = torch.rand(rows, n, generator=gen, dtype=torch.float64) < 0.5
+    offset = torch.rand(rows, n, generator=gen, dtype=torch.float64) * depth * (hi - lo)
+    near = torch.where(upper, hi - offset, lo + offset)
+    return torch.where(moved, near, x)
 
 
 def _draw_controls(problem: ReachProblem, rows: int, k: int, gen: torch.Generator) -> torch.Tensor:

@@ -17,7 +17,7 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm.auto import tqdm
 
-__all__ = ["FitSettings", "fit"]
+__all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint"]
 
 Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (pred, target, weight) -> [B]
 
@@ -69,7 +69,7 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     best = {k: v.detach().clone() for k, v in model.state_dict().items()}
     tag = _tag(settings, inputs, targets, weights)
     if checkpoint and Path(checkpoint).exists():
-        state, best = _load(checkpoint, tag, model, opt)
+        state, best = load_checkpoint(checkpoint, tag, model, opt)
     bar = tqdm(total=settings.epochs, initial=state["epoch"], disable=not progress, desc=desc, unit="epoch")
     while state["epoch"] < settings.epochs and state["epoch"] - state["best_epoch"] <= settings.patience:
         epoch = state["epoch"]
@@ -93,7 +93,7 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
             best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         state["epoch"] = epoch + 1
         if checkpoint:
-            _save(checkpoint, tag, model, opt, best, state)
+            save_checkpoint(checkpoint, tag, model, opt, state, best)
         bar.update(1)
         bar.set_postfix(train=f"{total / len(shuffled):.3g}", val=f"{val_loss:.3g}")
     bar.close()
@@ -121,9 +121,12 @@ def _tag(settings, inputs, targets, weights) -> str:
     return json.dumps({"settings": asdict(settings), "shape": list(inputs.shape), "sums": sums}, sort_keys=True)
 
 
-def _save(path, tag, model, opt, best, state) -> None:
+def save_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer, state: dict,
+                    extra: dict[str, torch.Tensor] | None = None) -> None:
+    """Model, optimiser, a JSON-able ``state`` and ``extra`` tensors in one
+    safetensors file, written atomically; ``tag`` names the training it belongs to."""
     tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    tensors.update({f"best.{k}": v.detach().cpu().contiguous() for k, v in best.items()})
+    tensors.update({f"extra.{k}": v.detach().cpu().contiguous() for k, v in (extra or {}).items()})
     groups = opt.state_dict()
     for pid, s in groups["state"].items():
         for k, v in s.items():
@@ -135,7 +138,9 @@ def _save(path, tag, model, opt, best, state) -> None:
     os.replace(tmp, path)
 
 
-def _load(path, tag, model, opt):
+def load_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+    """Restore ``save_checkpoint``'s model and optimiser in place; returns (state, extra).
+    Raises ValueError if the file belongs to another training."""
     from safetensors import safe_open
 
     with safe_open(str(path), framework="pt") as f:
@@ -144,12 +149,13 @@ def _load(path, tag, model, opt):
         raise ValueError(f"checkpoint {path} belongs to another training (settings or data differ); "
                          f"delete it or pass another path")
     tensors = load_file(str(path))
+    device = next(model.parameters()).device
     model.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
-    best = {k[5:]: v for k, v in tensors.items() if k.startswith("best.")}
+    extra = {k[6:]: v for k, v in tensors.items() if k.startswith("extra.")}
     opt_state: dict = {}
     for k, v in tensors.items():
         if k.startswith("opt."):
             _, pid, name = k.split(".", 2)
-            opt_state.setdefault(int(pid), {})[name] = v
+            opt_state.setdefault(int(pid), {})[name] = v if name == "step" else v.to(device)
     opt.load_state_dict({"state": opt_state, "param_groups": json.loads(meta["param_groups"])})
-    return json.loads(meta["state"]), best
+    return json.loads(meta["state"]), extra

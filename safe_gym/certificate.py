@@ -22,6 +22,7 @@ import numpy as np
 import torch
 
 from reach.blackbox import flow_one
+from reach.deepreach import NeuralValue
 from reach.grid import GridValue
 from reach.hamiltonian.neural import NeuralHamiltonian
 from reach.policy import ValueGradientPolicy
@@ -33,12 +34,14 @@ __all__ = ["Certificate"]
 
 FORMAT = "safe-gym/certificate/1"
 VALUE_FILE = "value.safetensors"
+VALUE_KINDS = {"GridValue": GridValue, "NeuralValue": NeuralValue}
 
 
 class Certificate:
     """A value function, its safe policy and a threshold, for one env's problem.
 
-    value:      a ``reach.value.ValueFunction`` (a ``GridValue`` from the grid solver).
+    value:      a ``reach.value.ValueFunction``: a ``GridValue`` from the grid solver or a
+                ``NeuralValue`` from DeepReach (which reads l(x) from the bound problem).
     method:     the Hamiltonian estimator the policy maximises (``safe_gym.estimators``).
     problem:    the plain data of the env's problem (state box, control box,
                 periodic dims, horizon); checked against any env it is bound to.
@@ -83,6 +86,8 @@ class Certificate:
         self._margin_one = own if own is not None and "failure_margin" not in problem_overrides else (
             lambda s: float(problem.failure_margin(s[None])[0]))
         self.problem = problem
+        if isinstance(self.value_function, NeuralValue):  # V = l + tau c O needs this problem's l
+            self.value_function.failure_margin = problem.margin
         self.policy = ValueGradientPolicy(self.value_function, self._estimator)
         self._bound_to = env.unwrapped
         return self
@@ -217,10 +222,11 @@ class Certificate:
         for name, digest in manifest["files"].items():
             if not (path / name).exists() or _sha256(path / name) != digest:
                 raise ValueError(f"{path}/{name} is missing, truncated or edited: its SHA-256 does not match")
-        if manifest["value_kind"] != "GridValue":
+        kind = VALUE_KINDS.get(manifest["value_kind"])
+        if kind is None:
             raise ValueError(f"{path}: value kind {manifest['value_kind']!r} is not supported by this version")
         learned = NeuralHamiltonian.load(path) if manifest.get("learned") else None
-        cert = cls(GridValue.load(path / VALUE_FILE), manifest["method"], manifest["problem"],
+        cert = cls(kind.load(path / VALUE_FILE), manifest["method"], manifest["problem"],
                    manifest["threshold"], manifest["epsilon"], manifest["beta"], manifest["provenance"],
                    manifest["method_options"], learned)
         return cert.bind(env, **bind_options) if env is not None else cert

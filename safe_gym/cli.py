@@ -62,13 +62,26 @@ def cmd_certify(args) -> int:
         learned = {"ham_nn": hs, "work_dir": args.work_dir}
     elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir)):
         raise SystemExit("--states, --controls, --epochs and --work-dir are for --method ham-nn")
+    given = {k: getattr(args, k) for k in ("iterations", "width", "points")}
+    if args.solver == "deepreach":
+        from reach.deepreach import DeepReachSettings
+
+        d = DeepReachSettings()
+        iterations = given["iterations"] or d.iterations
+        pretrain = min(d.pretrain_iters, iterations // 10)
+        learned["deepreach"] = DeepReachSettings(
+            width=given["width"] or d.width, numpoints=given["points"] or d.numpoints, iterations=iterations,
+            pretrain_iters=pretrain, counter_end=max(1, iterations - pretrain))
+    elif any(v is not None for v in given.values()):
+        raise SystemExit("--iterations, --width and --points are for --solver deepreach")
     cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
                                         grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
                                         accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
                                         compile="auto" if args.compile is None else args.compile, **learned)
     cert.save(args.output)
-    print(f"certificate for {env.spec.id} ({args.method}, {args.solver}, grid "
-          f"{cert.provenance['grid_shape']}) written to {args.output} in {time.perf_counter() - start:.1f} s")
+    where = f"grid {cert.provenance['grid_shape']}" if args.solver == "grid" else "DeepReach"
+    print(f"certificate for {env.spec.id} ({args.method}, {where}) written to {args.output} in "
+          f"{time.perf_counter() - start:.1f} s")
     return 0
 
 
@@ -134,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("certify", help="compute a certificate for an env")
     p.add_argument("env", help="env id or alias (bicycle)")
     p.add_argument("--method", default="ham-ca", choices=sorted(METHODS))
-    p.add_argument("--solver", default="grid", choices=["grid"])
+    p.add_argument("--solver", default="grid", choices=["grid", "deepreach"])
     p.add_argument("--grid", type=int, nargs="+", help="nodes per state axis (default: the env's)")
     p.add_argument("--horizon", type=float, help="seconds (default: the env's)")
     p.add_argument("--accuracy", default="high", choices=["low", "medium", "high", "very_high"])
@@ -148,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="ham-nn: H_nu's training epochs (default 100)")
     p.add_argument("--augment-rounds", type=int, default=1, help="ham-nn: Remark 1's rounds (default 1)")
     p.add_argument("--work-dir", help="ham-nn: data and checkpoints; a rerun with it resumes")
+    p.add_argument("--iterations", type=int, help="deepreach: training iterations (default 101000; the first "
+                   "1000 or a tenth at tau = 0, the rest under the curriculum)")
+    p.add_argument("--width", type=int, help="deepreach: SIREN width (default 256)")
+    p.add_argument("--points", type=int, help="deepreach: states per iteration (default 10000)")
     p.add_argument("-o", "--output", required=True, help="certificate directory to write")
     p.set_defaults(run=cmd_certify)
 

@@ -17,7 +17,7 @@ import torch
 
 from reach import ReachProblem
 from reach.blackbox import BlackBox
-from reach.dataset import Dataset, collect
+from reach.dataset import FACE_DEPTH, Dataset, collect, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, train_control, train_hamiltonian
 from reach.training import FitSettings
 
@@ -30,7 +30,9 @@ class HamNNSettings:
     states x 10k controls, our support-function H_nu, one augmentation round).
 
     refine_steps: pattern-search rounds polishing each label (0: Algorithm 1 as
-    printed; see ``reach.dataset``). architecture/vertices/hidden/fit: H_nu.
+    printed; see ``reach.dataset``). face_fraction: the share of drawn states
+    moved near the box's faces (``reach.dataset``). margin: the conservative
+    shift H_nu - margin |p| of ``NeuralHamiltonian``. architecture/vertices/hidden/fit: H_nu.
     control_hidden/control_fit: u_psi. augment_rounds: Remark 1's rounds (each
     labels ``augment_states`` new uniform states at the solved value's
     gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
@@ -40,6 +42,8 @@ class HamNNSettings:
     n_states: int = 500_000
     n_controls: int = 10_000
     refine_steps: int = 8
+    face_fraction: float = 0.3
+    margin: float = 0.0
     chunk_states: int = 10_000
     architecture: str = "support"
     vertices: int = 8
@@ -73,7 +77,7 @@ def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSetti
         info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
     flow_bound = data.flow_abs_max.amax(0).tolist()
     return NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
-                             flow_bound=flow_bound), info
+                             flow_bound=flow_bound, margin=settings.margin), info
 
 
 def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings: HamNNSettings, seed: int, *,
@@ -87,6 +91,8 @@ def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings
     kept_x, kept_p = [], []
     while sum(len(x) for x in kept_x) < n:
         x = problem.state_box.sample(n, generator=gen, dtype=torch.float64)
+        if settings.face_fraction > 0:
+            x = toward_faces(x, problem, settings.face_fraction, FACE_DEPTH, gen)
         groups = torch.arange(n) * len(times) // n
         g = torch.cat([value.grad(x[groups == k], t).double() for k, t in enumerate(times)])
         x = torch.cat([x[groups == k] for k in range(len(times))])

@@ -13,6 +13,7 @@ import gymnasium as gym
 import torch
 
 from reach.dataset import collect
+from reach.deepreach import DeepReachSettings, train_value
 from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
@@ -23,7 +24,7 @@ from safe_gym.problem import problem_from_env
 
 __all__ = ["compute_certificate"]
 
-SOLVERS = ("grid",)
+SOLVERS = ("grid", "deepreach")
 DEFAULT_NODES = 11  # per axis, for envs that suggest no grid
 
 
@@ -33,12 +34,17 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                         n_controls: int = 1000, compile: bool | str = "auto", checkpoint=None,
                         progress: bool = True, device=None, dtype=torch.float32,
                         ham_nn: HamNNSettings | None = None, augment_rounds: int | None = None, work_dir=None,
-                        set_state=None, get_state=None, **problem_overrides) -> Certificate:
+                        deepreach: DeepReachSettings | None = None, set_state=None, get_state=None,
+                        **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
     method:      a Hamiltonian estimator of ``safe_gym.estimators.METHODS`` ("ham-ca", ...).
-    solver:      "grid" (the level-set solver; DeepReach follows for high dimensions).
-    grid_shape:  nodes per state axis (default: the env's ``grid_shape``, else 11 each).
+    solver:      "grid" (the level-set solver) or "deepreach" (the neural solver,
+                 for state spaces too large for a grid; ``deepreach`` holds its
+                 ``reach.deepreach.DeepReachSettings``, and its training resumes
+                 from ``checkpoint`` (one file) or, with method="ham-nn", from
+                 ``work_dir``).
+    grid_shape:  nodes per state axis (default: the env's ``grid_shape``, else 11 each; grid only).
     horizon:     seconds (default: the env's).
     ham_nn:      for method="ham-nn": data, training and augmentation settings
                  (``safe_gym.ham_nn.HamNNSettings``); ``augment_rounds`` overrides
@@ -62,7 +68,11 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     grid = Grid(problem.state_box.low, problem.state_box.high, shape, periodic_dims=problem.periodic_dims)
     settings = settings or SolverSettings.with_accuracy(accuracy)
 
-    def solve_with(estimator, times=None):
+    def solve_with(estimator, times=None, tag=None):
+        if solver == "deepreach":
+            ckpt = checkpoint if tag is None else Path(tag).with_suffix(".deepreach.ckpt")
+            return train_value(replace(problem, horizon=horizon), estimator, deepreach, checkpoint=ckpt,
+                               device=device, progress=progress)
         return solve(grid, estimator, problem.margin, horizon, settings=settings, compile=compile, times=times,
                      checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
 
@@ -82,7 +92,9 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     provenance = {
         "env_id": env.spec.id if env.spec else type(env.unwrapped).__name__,
         "env_kwargs": _jsonable(env.spec.kwargs) if env.spec else {},
-        "method": method, "solver": solver, "grid_shape": list(shape), "horizon": horizon,
+        "method": method, "solver": solver, "grid_shape": list(shape) if solver == "grid" else None,
+        "deepreach": _jsonable((deepreach or DeepReachSettings()).__dict__) if solver == "deepreach" else None,
+        "horizon": horizon,
         "solver_info": _jsonable(value.info), "seed": seed, "ham_nn": learned_info, "package_version": __version__,
         "torch_version": torch.__version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "seconds": time.perf_counter() - started,
@@ -101,7 +113,8 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
     # Compiling the query kernel costs ~20 s once; worth it from some 1e8 queries.
     compile = compile is True or (compile == "auto" and hs.n_states * hs.n_controls >= 10 ** 8)
     data = collect(box, problem, hs.n_states, hs.n_controls, seed, out_dir=work_dir / "data",
-                   chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, compile=compile,
+                   chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, face_fraction=hs.face_fraction,
+                   compile=compile,
                    progress=progress)
     info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=time.perf_counter() - started),
             "rounds": []}
@@ -118,7 +131,7 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
         estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=work_dir, tag=str(r), with_control=last,
                                                 progress=progress)
         t0 = time.perf_counter()
-        value = solve_with(estimator, None if last else quarter)
+        value = solve_with(estimator, None if last else quarter, tag=work_dir / f"value_{r}")
         info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
     return value, estimator, info
 

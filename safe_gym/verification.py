@@ -13,7 +13,31 @@ from tqdm.auto import tqdm
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
 
-__all__ = ["verify_certificate"]
+__all__ = ["rollout_samples", "verify_certificate"]
+
+
+def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
+                    progress: bool = True) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
+    V the certificate's value, J the smallest l along the safe policy's rollout
+    (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
+    read the same samples."""
+    if hold not in ("control_period", "step"):
+        raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
+    if cert.policy is None or cert._bound_to is not env.unwrapped:
+        cert.bind(env)
+    problem, box = cert.problem, cert._box
+    hold_steps = 1
+    if hold == "control_period":
+        period = getattr(env.unwrapped, "dt", None)
+        hold_steps = max(1, round(period / box.dt)) if period else 1
+    gen = torch.Generator().manual_seed(seed)
+    states = problem.state_box.sample(n_samples, generator=gen, dtype=torch.float64)
+    values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
+    with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
+        costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
+                              progress=bar.update)
+    return values, costs.double(), hold_steps
 
 
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
@@ -36,20 +60,8 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
         max_violations(1, eps, beta)
     if hold not in ("control_period", "step"):
         raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
-    if cert.policy is None or cert._bound_to is not env.unwrapped:
-        cert.bind(env)
-    problem, box = cert.problem, cert._box
-    hold_steps = 1
-    if hold == "control_period":
-        period = getattr(env.unwrapped, "dt", None)
-        hold_steps = max(1, round(period / box.dt)) if period else 1
     started = time.perf_counter()
-    gen = torch.Generator().manual_seed(seed)
-    states = problem.state_box.sample(n_samples, generator=gen, dtype=torch.float64)
-    values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
-    with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-        costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
-                              progress=bar.update)
+    values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress)
     results = [select_delta(values.numpy(), costs.numpy(), eps, beta, rule) for eps in epsilons]
     strictest = min(results, key=lambda r: r.epsilon)
     cert.threshold, cert.epsilon, cert.beta = float(strictest.delta), strictest.epsilon, beta

@@ -42,6 +42,21 @@ def test_certify_ham_nn_writes_its_networks(tmp_path):
     assert table[1]["episodes"] == 2
 
 
+def test_certify_with_deepreach_then_evaluate(tmp_path):
+    out = tmp_path / "dr.cert"
+    printed = safe_gym_cli("certify", "bicycle", "--solver", "deepreach", "--iterations", "20", "--width", "16",
+                           "--points", "100", "-o", str(out))
+    assert "DeepReach" in printed
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["value_kind"] == "NeuralValue" and manifest["provenance"]["deepreach"]["pretrain_iters"] == 2
+    table = json.loads(safe_gym_cli("evaluate", "bicycle", "--certificate", str(out), "--episodes", "1",
+                                    "--format", "json"))
+    assert table[1]["episodes"] == 1
+    done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "certify", "bicycle", "--iterations", "5", "-o",
+                           str(tmp_path / "x")], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "--solver deepreach" in done.stderr
+
+
 def test_evaluate_prints_the_table(cert_dir):
     out = safe_gym_cli("evaluate", "bicycle", "--certificate", str(cert_dir), "--agent", "goal",
                        "--episodes", "2", "--format", "json")

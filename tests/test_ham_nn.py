@@ -82,6 +82,26 @@ def test_collection_resumes_exactly_after_an_interrupt(tmp_path):
         small(tmp_path, "whole", n_controls=51)
 
 
+def test_face_fraction_moves_states_towards_the_faces(tmp_path):
+    def near_a_face(x, depth=0.05):  # within depth * width (2) of -1 or 1 in some coordinate
+        return ((1 - x.abs()) <= depth * 2 + 1e-12).any(dim=1).double().mean()
+
+    uniform = small(tmp_path, "uniform", n_states=2000, chunk_states=500)
+    faces = small(tmp_path, "faces", n_states=2000, chunk_states=500, face_fraction=0.5)
+    # uniform: 1 - 0.9^2 = 19 % near a face; half the states moved (3/4 of those in at least one coordinate)
+    assert abs(float(near_a_face(uniform.x)) - 0.19) < 0.03
+    assert abs(float(near_a_face(faces.x)) - (0.5 * 0.19 + 0.5 * (0.75 + 0.25 * 0.19))) < 0.04
+    assert bool(((faces.x >= -1) & (faces.x <= 1)).all())
+    assert torch.equal(faces.x[:500], small(tmp_path, "faces2", n_states=500, chunk_states=500,
+                                            face_fraction=0.5).x)  # seeded by (seed, chunk) like the rest
+    periodic = ReachProblem(Box((-1.0, -1.0), (1.0, 1.0)), Box((-1.0,), (1.0,)), lambda x: x[:, 0], horizon=1.0,
+                            periodic_dims=(1,))
+    d = collect(DoubleIntegrator(), periodic, 2000, 10, 0, out_dir=tmp_path / "p", face_fraction=1.0, progress=False)
+    assert abs(float(((1 - d.x[:, 1].abs()) <= 0.1).double().mean()) - 0.1) < 0.03  # a periodic axis has no faces
+    with pytest.raises(ValueError, match="face_fraction"):
+        small(tmp_path, "bad", face_fraction=1.5)
+
+
 def test_process_pool_gives_the_same_dataset(tmp_path):
     local = small(tmp_path, "local", n_states=200)
     pooled = small(tmp_path, "pool", n_states=200, backend="process", workers=2)

@@ -1,0 +1,132 @@
+"""Table I's car row on this machine: Ham-NN and Ham-CA with DeepReach, verified.
+
+For each method: DeepReach on the slip-wheel car (6-D, horizon 1.5 s) with the
+method's Hamiltonian estimator, then conformal verification (``safe-gym
+verify``): N uniform states of the box, the certificate's safe policy rolled out
+through the black box for the horizon (each safe action held for the env's
+control period, 0.05 s, as the filter deploys it), and the verified BRT volume
+mu_eps = % of the box outside S = {V > delta} at eps = 1e-2 and 1e-3, beta =
+1e-10, with the paper code's joint rule (the one that reproduces Table I; the
+conditional rule's figures are written beside it).
+
+The paper's sizes (SIREN 3x256, 10k points, 100k+ iterations; 1M states x 10k
+controls) are GPU sizes; the defaults here are what two CPU cores afford in
+about an hour, stated in the output.
+
+    python bench/car_table.py                      # both methods, the defaults below
+    python bench/car_table.py --quick              # a smoke run
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+
+import gymnasium as gym
+import torch
+from _report import command, machine, write
+
+import safe_gym
+from reach.deepreach import DeepReachSettings
+from reach.verify import RULES, select_delta
+from reach.training import FitSettings
+from safe_gym.ham_nn import HamNNSettings
+from safe_gym.verification import rollout_samples
+
+PAPER = {"ham-nn": {"mu_1e-2": 3.48, "mu_1e-3": 4.33, "hours": 1.5},
+         "ham-ca": {"mu_1e-2": 3.91, "mu_1e-3": 10.30, "hours": 0.5}}
+EPSILONS = (1e-2, 1e-3)
+
+
+def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, work: str) -> dict:
+    start = time.perf_counter()
+    extra = {"ham_nn": hs, "work_dir": f"{work}/{method}"} if method == "ham-nn" else {
+        "checkpoint": f"{work}/{method}.ckpt"}
+    cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, **extra)
+    train_s = time.perf_counter() - start
+    row = {"training_seconds": train_s, "deepreach_seconds": cert.value_function.info["seconds"],
+           "final_loss": cert.value_function.info["losses"][-1][1]}
+    if method == "ham-nn":
+        info = cert.provenance["ham_nn"]
+        row["data_seconds"] = info["collect"]["seconds"] + sum(r.get("augment_seconds", 0) for r in info["rounds"])
+        row["h_seconds"] = sum(r["h_seconds"] + r.get("u_seconds", 0) for r in info["rounds"])
+        row["h_val_loss"] = info["rounds"][-1]["h_net"]["best_val_loss"]
+    start = time.perf_counter()
+    values, costs, hold_steps = rollout_samples(cert, env, samples)
+    row["verification_seconds"] = time.perf_counter() - start
+    row["hold_steps"] = hold_steps
+    for rule in RULES:
+        results = [select_delta(values.numpy(), costs.numpy(), eps, 1e-10, rule) for eps in EPSILONS]
+        row[rule] = {f"mu_{eps:g}": r.mu for eps, r in zip(EPSILONS, results)}
+        row[rule].update({f"delta_{eps:g}": r.delta for eps, r in zip(EPSILONS, results)},
+                         unsafe_samples=results[0].unsafe_samples)
+    print(method, row, flush=True)
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--methods", nargs="+", default=["ham-ca", "ham-nn"])
+    ap.add_argument("--width", type=int, default=128)
+    ap.add_argument("--layers", type=int, default=3)
+    ap.add_argument("--points", type=int, default=5000)
+    ap.add_argument("--iterations", type=int, default=20_000)
+    ap.add_argument("--lr", type=float, default=1e-4)
+    ap.add_argument("--decay", type=float, default=0.99995)
+    ap.add_argument("--states", type=int, default=200_000)
+    ap.add_argument("--controls", type=int, default=2000)
+    ap.add_argument("--epochs", type=int, default=60)
+    ap.add_argument("--augment-rounds", type=int, default=0)
+    ap.add_argument("--samples", type=int, default=300_000)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--quick", action="store_true")
+    args = ap.parse_args()
+    if args.quick:
+        args.iterations, args.points, args.states, args.controls, args.epochs, args.samples = 200, 500, 5000, 100, 2, \
+            30_000
+    torch.set_num_threads(args.threads)
+    env = gym.make("safe_gym/SlipCar-v0")
+    pretrain = min(1000, args.iterations // 10)
+    dr = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points, pretrain_iters=pretrain,
+                           counter_end=max(1, args.iterations - pretrain), iterations=args.iterations, lr=args.lr,
+                           lr_decay=args.decay, checkpoint_every=500)
+    hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
+                       fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
+                       augment_rounds=args.augment_rounds)
+    rows = {}
+    with tempfile.TemporaryDirectory() as work:
+        for method in args.methods:
+            rows[method] = run(env, method, dr, hs, args.samples, work)
+    info = machine()
+    result = {"machine": info, "command": command(), "deepreach": dr.__dict__,
+              "ham_nn": hs.to_json(), "samples": args.samples, **rows, "paper": PAPER}
+    lines = [
+        "## Table I, car row (slip-wheel car, DeepReach, verified)",
+        "",
+        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
+        f"DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, {args.iterations:,} "
+        f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration. Ham-NN: "
+        f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
+        f"{args.augment_rounds} augmentation round(s). Verification: N = {args.samples:,}, beta = 1e-10, safe "
+        "action held 0.05 s (the paper: re-evaluated every 2.5 ms). mu = % of the box outside the verified safe set.",
+        "",
+        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) | verification (s) |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, r in rows.items():
+        j, c = r["joint"], r["conditional"]
+        lines.append(f"| {name} | {j['mu_0.01']:.2f} % | {j['mu_0.001']:.2f} % | {c['mu_0.01']:.2f} % / "
+                     f"{c['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | {r['verification_seconds']:.0f} |")
+    lines += [
+        "| Ham-NN, paper (GPU) | 3.48 % | 4.33 % | | 5400 | |",
+        "| Ham-CA, paper (GPU) | 3.91 % | 10.30 % | | 1800 | |",
+    ]
+    markdown = "\n".join(lines)
+    print(markdown)
+    if not args.quick:
+        write("car_table", result, markdown)
+
+
+if __name__ == "__main__":
+    main()

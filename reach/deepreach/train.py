@@ -1,0 +1,157 @@
+"""DeepReach: train a NeuralValue on the HJB variational inequality (METHOD.md 5).
+
+In time to go tau, the avoid value satisfies max(dV/dtau - H(x, grad V), V - l) = 0
+(the paper's min{D_t V + H, l - V} = 0 with t = T - tau). Each iteration draws
+``numpoints`` states uniformly in the box and times tau under the curriculum
+(tau = 0 during ``pretrain_iters``, then uniform in [0, T * min((k + 1) /
+counter_end, 1)] at post-pretraining iteration k), and minimises the mean of
+|max(dV/dtau - H(x, grad V), V - l)| (the paper's code sums over the batch;
+under Adam the two differ only through its epsilon). H is any estimator
+(analytic, Ham-CA, Ham-NN); autograd carries the loss through H into the
+costate p = grad V, and the estimator's own parameters stay frozen. Adam, the
+learning rate decayed by ``lr_decay`` every iteration.
+
+Seeded (the sampling generator and the network's initialisation) and
+checkpointed every ``checkpoint_every`` iterations, atomically, with the
+sampling generator's state, so an interrupted training resumes to the same
+weights as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+
+import torch
+from tqdm.auto import tqdm
+
+from reach.deepreach.value import NeuralValue, input_dim
+from reach.hamiltonian.base import Hamiltonian
+from reach.nets import SIREN
+from reach.problem import ReachProblem
+from reach.training import load_checkpoint, save_checkpoint
+
+__all__ = ["DeepReachSettings", "hjb_residual", "train_value"]
+
+
+@dataclass(frozen=True)
+class DeepReachSettings:
+    """The network and the schedule. Defaults: the paper's car (SIREN 3x256,
+    10k points, 1k pretraining iterations, 100k of curriculum, Adam 2e-5).
+
+    iterations counts every iteration, pretraining included. value_scale: c in
+    V = l + tau c O; None takes max |l| over 10k uniform states / 0.02 (the
+    paper's car: 7 / 0.02 = 350), so O stays of order 0.02.
+    """
+
+    width: int = 256
+    hidden_layers: int = 3
+    omega: float = 30.0
+    numpoints: int = 10_000
+    pretrain_iters: int = 1000
+    counter_end: int = 100_000
+    iterations: int = 101_000
+    lr: float = 2e-5
+    lr_decay: float = 0.999995
+    value_scale: float | None = None
+    checkpoint_every: int = 1000
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if min(self.width, self.numpoints, self.counter_end, self.iterations, self.checkpoint_every) < 1:
+            raise ValueError("width, numpoints, counter_end, iterations and checkpoint_every must be positive")
+        if self.pretrain_iters < 0 or self.hidden_layers < 0:
+            raise ValueError("pretrain_iters and hidden_layers must be >= 0")
+        if not (self.lr > 0 and 0 < self.lr_decay <= 1):
+            raise ValueError("lr must be positive and lr_decay in (0, 1]")
+        if self.value_scale is not None and not self.value_scale > 0:
+            raise ValueError("value_scale must be positive")
+
+
+def hjb_residual(value: NeuralValue, hamiltonian: Hamiltonian, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
+    """max(dV/dtau - H(x, grad_x V), V - l) at each (x, tau): [B], differentiable in the weights."""
+    x = x.detach().requires_grad_(True)
+    tau = tau.detach().requires_grad_(True)
+    v = value.raw(x, tau)
+    dv_dx, dv_dtau = torch.autograd.grad(v.sum(), (x, tau), create_graph=True)
+    h = hamiltonian(x, dv_dx)
+    obstacle = v - value.failure_margin(x).to(v.dtype)  # = tau c O
+    return torch.maximum(dv_dtau - h, obstacle)
+
+
+def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepReachSettings | None = None, *,
+                checkpoint=None, device=None, progress: bool = True, callback=None) -> NeuralValue:
+    """Train DeepReach's value network for ``problem`` with the estimator ``hamiltonian``.
+
+    checkpoint: a file path; training resumes from it (and raises ValueError if it
+    belongs to other settings). device: where the network and the sampled states
+    live (the estimator must accept tensors there). callback(iteration, loss), if
+    given, is called after every iteration. Returns the NeuralValue (float32).
+    """
+    s = settings or DeepReachSettings()
+    device = torch.device(device or "cpu")
+    torch.manual_seed(s.seed)  # the network's initialisation
+    net = SIREN(input_dim(problem.state_dim, problem.periodic_dims), s.width, s.hidden_layers, s.omega).to(device)
+    scale = s.value_scale or _auto_scale(problem)
+    value = NeuralValue(net, problem.state_box.low, problem.state_box.high, problem.horizon, scale,
+                        problem.periodic_dims, failure_margin=problem.margin)
+    opt = torch.optim.Adam(net.parameters(), lr=s.lr)
+    gen = torch.Generator(device=device).manual_seed(s.seed)
+    tag = json.dumps({"settings": asdict(s), "value_scale": scale, "box": [problem.state_box.low,
+                      problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
+    state = {"iteration": 0, "losses": [], "seconds": 0.0}
+    if checkpoint is not None and _exists(checkpoint):
+        state, extra = load_checkpoint(checkpoint, tag, net, opt)
+        gen.set_state(extra["generator"].to(gen.get_state().device))
+    lo, hi = problem.state_box.tensors(device, torch.float32)
+    bar = tqdm(total=s.iterations, initial=state["iteration"], disable=not progress, desc="DeepReach", unit="it")
+    started, window = time.perf_counter() - state["seconds"], []
+    while state["iteration"] < s.iterations:
+        k = state["iteration"]
+        for group in opt.param_groups:
+            group["lr"] = s.lr * s.lr_decay ** k
+        x = lo + (hi - lo) * torch.rand(s.numpoints, problem.state_dim, generator=gen, device=device)
+        tau = _curriculum(s, k, problem.horizon, gen, device)
+        if k < s.pretrain_iters:  # tau = 0: drive O(0, x) to 0 (V = l holds by construction)
+            loss = net(value.features(x, tau)).abs().mean()
+        else:
+            loss = hjb_residual(value, hamiltonian, x, tau).abs().mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        state["iteration"] = k + 1
+        window.append(float(loss.detach()))
+        if callback is not None:
+            callback(k, window[-1])
+        bar.update(1)
+        if state["iteration"] % s.checkpoint_every == 0 or state["iteration"] == s.iterations:
+            state["losses"].append([state["iteration"], sum(window) / len(window)])
+            bar.set_postfix_str(f"loss {state['losses'][-1][1]:.3g}")
+            window = []
+            state["seconds"] = time.perf_counter() - started
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, tag, net, opt, state, {"generator": gen.get_state()})
+    bar.close()
+    net.requires_grad_(False)
+    value.info = {"settings": asdict(s), "value_scale": scale, "losses": state["losses"],
+                  "seconds": time.perf_counter() - started}
+    return value
+
+
+def _curriculum(s: DeepReachSettings, k: int, horizon: float, gen, device) -> torch.Tensor:
+    if k < s.pretrain_iters:
+        return torch.zeros(s.numpoints, device=device)
+    reach = horizon * min((k - s.pretrain_iters + 1) / s.counter_end, 1.0)
+    return reach * torch.rand(s.numpoints, generator=gen, device=device)
+
+
+def _auto_scale(problem: ReachProblem) -> float:
+    x = problem.state_box.sample(10_000, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    return float(problem.margin(x).abs().max()) / 0.02
+
+
+def _exists(path) -> bool:
+    from pathlib import Path
+
+    return Path(path).exists()
