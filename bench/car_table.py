@@ -70,10 +70,11 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["ham-ca", "ham-nn"])
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--layers", type=int, default=3)
-    ap.add_argument("--points", type=int, default=5000)
-    ap.add_argument("--iterations", type=int, default=20_000)
+    ap.add_argument("--points", type=int, default=3000)
+    ap.add_argument("--iterations", type=int, default=8000)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--decay", type=float, default=0.99995)
+    ap.add_argument("--value-scale", type=float, default=350.0, help="c in V = l + tau c O (the paper's car: 7 / 0.02)")
     ap.add_argument("--states", type=int, default=200_000)
     ap.add_argument("--controls", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=60)
@@ -90,7 +91,7 @@ def main() -> None:
     pretrain = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points, pretrain_iters=pretrain,
                            counter_end=max(1, args.iterations - pretrain), iterations=args.iterations, lr=args.lr,
-                           lr_decay=args.decay, checkpoint_every=500)
+                           lr_decay=args.decay, value_scale=args.value_scale, checkpoint_every=500)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
                        fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
                        augment_rounds=args.augment_rounds)
@@ -106,7 +107,8 @@ def main() -> None:
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, {args.iterations:,} "
-        f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration. Ham-NN: "
+        f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
+        f"{args.value_scale:g}. Ham-NN: "
         f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
         f"{args.augment_rounds} augmentation round(s). Verification: N = {args.samples:,}, beta = 1e-10, safe "
         "action held 0.05 s (the paper: re-evaluated every 2.5 ms). mu = % of the box outside the verified safe set.",

@@ -6,7 +6,16 @@ DeepReach trains on the same problem with the same analytic Hamiltonian; we
 compare V(x, 0) at every grid node: MSE, max error, and the sign agreement
 (the share of nodes both call safe or both call unsafe).
 
-    python bench/deepreach_bicycle.py                 # the settings below, ~30 min here
+One subtlety decides the comparison: at 5 m/s a trajectory leaves the 10 m box
+within 2 s, and the value at a state depends on where its trajectories go.
+The grid supplies that with its boundary rule (values extrapolated past the
+faces); a network trained on the box alone is not constrained outside it, so
+near outflow faces many values satisfy the residual equally well. Each row of
+``--train-half-widths`` trains DeepReach on positions in [-w, w]^2 (the other
+coordinates on the paper's box) and is compared on the paper's nodes: w = 5
+is the paper's box, w = 15 holds the 10 m a car covers in 2 s at 5 m/s.
+
+    python bench/deepreach_bicycle.py                 # two rows, ~35 min here
     python bench/deepreach_bicycle.py --quick         # a smoke run
 """
 
@@ -24,67 +33,86 @@ from reach.deepreach import DeepReachSettings, train_value
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 
 
+def compare(value, truth) -> dict:
+    grid = truth.grid
+    v = value.value(grid.states(dtype=torch.float64), 0.0).double().cpu()
+    g = truth.values.double().reshape(-1)
+    err = v - g
+    row = {"mse": float((err ** 2).mean()), "max_abs": float(err.abs().max()),
+           "sign_agreement": float(((v > 0) == (g > 0)).double().mean()),
+           "fp": 100 * float(((v > 0) & (g <= 0)).double().mean()),
+           "fn": 100 * float(((v <= 0) & (g > 0)).double().mean())}
+    # where the error lives: the MSE at each speed node
+    per_speed = (err ** 2).reshape(truth.values.shape).mean(dim=(0, 1, 3, 4)).tolist()
+    row["mse_by_speed"] = {f"{s:.2f}": m for s, m in zip(grid.coordinates[2].tolist(), per_speed)}
+    return row
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", type=int, nargs=5, default=[31, 31, 21, 51, 11])
+    ap.add_argument("--train-half-widths", type=float, nargs="+", default=[5.0, 15.0])
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--points", type=int, default=5000)
-    ap.add_argument("--iterations", type=int, default=30_000)
-    ap.add_argument("--pretrain", type=int, default=1000)
-    ap.add_argument("--counter-end", type=int, default=20_000)
+    ap.add_argument("--iterations", type=int, default=10_000)
+    ap.add_argument("--pretrain", type=int, default=500)
+    ap.add_argument("--counter-end", type=int, default=7000)
     ap.add_argument("--lr", type=float, default=1e-4)
-    ap.add_argument("--decay", type=float, default=0.99995)
+    ap.add_argument("--decay", type=float, default=0.9998)
+    ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
         args.grid, args.iterations, args.pretrain, args.counter_end = [11, 11, 7, 13, 5], 300, 50, 200
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
     problem = problem_from_env(env)
     t0 = time.perf_counter()
     truth = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(args.grid), progress=False)
     truth_s = time.perf_counter() - t0
-    grid = truth.value_function.grid
     settings = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points,
                                  pretrain_iters=args.pretrain, counter_end=args.counter_end,
-                                 iterations=args.iterations, lr=args.lr, lr_decay=args.decay)
-    t0 = time.perf_counter()
-    value = train_value(problem, reference_hamiltonian(env, problem), settings, device=args.device)
-    train_s = time.perf_counter() - t0
-    nodes = grid.states(dtype=torch.float64)
-    v = value.value(nodes, 0.0).double().cpu()
-    g = truth.value_function.values.double().reshape(-1)
-    err = v - g
-    row = {"mse": float((err ** 2).mean()), "max_abs": float(err.abs().max()),
-           "sign_agreement": float(((v > 0) == (g > 0)).double().mean()),
-           "fp": 100 * float(((v > 0) & (g <= 0)).double().mean()),
-           "fn": 100 * float(((v <= 0) & (g > 0)).double().mean()),
-           "train_seconds": train_s, "seconds_per_iteration": train_s / args.iterations,
-           "final_loss": value.info["losses"][-1][1]}
-    print(row, flush=True)
+                                 iterations=args.iterations, lr=args.lr, lr_decay=args.decay,
+                                 value_scale=float(problem.margin(torch.tensor([[5.0, 5.0, 0, 0, 0]]))) / 0.02)
+    rows = {}
+    for w in args.train_half_widths:
+        low, high = list(problem.state_box.low), list(problem.state_box.high)
+        low[:2], high[:2] = [-w, -w], [w, w]
+        wide = problem_from_env(env, state_low=low, state_high=high)
+        t0 = time.perf_counter()
+        value = train_value(wide, reference_hamiltonian(env, wide), settings, device=args.device)
+        row = dict(compare(value, truth.value_function), train_seconds=time.perf_counter() - t0,
+                   final_loss=value.info["losses"][-1][1])
+        row["seconds_per_iteration"] = row["train_seconds"] / args.iterations
+        rows[f"{w:g}"] = row
+        print(w, row, flush=True)
     info = machine()
+    g = truth.value_function.values
     result = {"machine": info, "command": command(), "grid": args.grid, "truth_seconds": truth_s,
-              "settings": settings.__dict__, "value_scale": value.value_scale, "device": args.device, **row,
-              "target_mse": 1e-3, "losses": value.info["losses"]}
-    markdown = "\n".join([
+              "settings": settings.__dict__, "device": args.device, "rows": rows, "target_mse": 1e-3}
+    lines = [
         "## DeepReach against the grid (bicycle, analytic H)",
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}, "
         f"device {args.device}. Truth: our grid solver on {'x'.join(map(str, args.grid))}, horizon 2 s "
         f"({truth_s:.0f} s). DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, "
         f"{args.iterations:,} iterations ({args.pretrain:,} at tau = 0, curriculum over {args.counter_end:,}), "
-        f"Adam {args.lr:g} decayed x{args.decay} per iteration, value scale c = {value.value_scale:.0f}. "
-        f"Compared at all {g.numel():,} grid nodes, t = 0.",
+        f"Adam {args.lr:g} decayed x{args.decay} per iteration, c = {settings.value_scale:.0f}. "
+        f"Compared at all {g.numel():,} nodes of the paper's box, t = 0.",
         "",
-        "| MSE | max abs error | sign agreement | FP (%) | FN (%) | training (s) | s / iteration |",
+        "| trained on positions | MSE | max abs error | sign agreement | FP (%) | FN (%) | training (s) |",
         "|---|---|---|---|---|---|---|",
-        f"| {row['mse']:.2e} | {row['max_abs']:.3f} | {100 * row['sign_agreement']:.3f} % | {row['fp']:.3f} | "
-        f"{row['fn']:.3f} | {train_s:.0f} | {row['seconds_per_iteration']:.3f} |",
-        "",
-        "Target (issue 6): MSE <= 1e-3.",
-    ])
+    ]
+    for w, r in rows.items():
+        lines.append(f"| [-{w}, {w}]^2 | {r['mse']:.2e} | {r['max_abs']:.3f} | {100 * r['sign_agreement']:.2f} % | "
+                     f"{r['fp']:.2f} | {r['fn']:.2f} | {r['train_seconds']:.0f} |")
+    for w, r in rows.items():
+        lines += ["", f"MSE by speed, [-{w}, {w}]^2 (m/s: MSE): "
+                  + ", ".join(f"{k}: {m:.1e}" for k, m in r["mse_by_speed"].items()) + "."]
+    lines += ["", "Target (issue 6): MSE <= 1e-3."]
+    markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
         write("deepreach_bicycle", result, markdown)

@@ -58,10 +58,10 @@ def cmd_certify(args) -> int:
         hs = HamNNSettings(n_states=args.states or hs.n_states, n_controls=args.controls or hs.n_controls,
                            chunk_states=min(hs.chunk_states, args.states or hs.n_states),
                            fit=FitSettings(**{**asdict(hs.fit), "epochs": args.epochs or hs.fit.epochs}),
-                           augment_rounds=args.augment_rounds)
+                           augment_rounds=args.augment_rounds, margin=args.margin or 0.0)
         learned = {"ham_nn": hs, "work_dir": args.work_dir}
-    elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir)):
-        raise SystemExit("--states, --controls, --epochs and --work-dir are for --method ham-nn")
+    elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir, args.margin)):
+        raise SystemExit("--states, --controls, --epochs, --margin and --work-dir are for --method ham-nn")
     given = {k: getattr(args, k) for k in ("iterations", "width", "points")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
@@ -161,6 +161,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="ham-nn: H_nu's training epochs (default 100)")
     p.add_argument("--augment-rounds", type=int, default=1, help="ham-nn: Remark 1's rounds (default 1)")
     p.add_argument("--work-dir", help="ham-nn: data and checkpoints; a rerun with it resumes")
+    p.add_argument("--margin", type=float, help="ham-nn: solve with H_nu - margin |p|, a conservative shift "
+                   "(default 0)")
     p.add_argument("--iterations", type=int, help="deepreach: training iterations (default 101000; the first "
                    "1000 or a tenth at tau = 0, the rest under the curriculum)")
     p.add_argument("--width", type=int, help="deepreach: SIREN width (default 256)")
