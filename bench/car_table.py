@@ -29,8 +29,8 @@ from _report import command, machine, write
 
 import safe_gym
 from reach.deepreach import DeepReachSettings
-from reach.verify import RULES, select_delta
 from reach.training import FitSettings
+from reach.verify import RULES, select_delta
 from safe_gym.ham_nn import HamNNSettings
 from safe_gym.verification import rollout_samples
 
@@ -113,7 +113,8 @@ def main() -> None:
         f"{args.augment_rounds} augmentation round(s). Verification: N = {args.samples:,}, beta = 1e-10, safe "
         "action held 0.05 s (the paper: re-evaluated every 2.5 ms). mu = % of the box outside the verified safe set.",
         "",
-        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) | verification (s) |",
+        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) "
+        "| verification (s) |",
         "|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():

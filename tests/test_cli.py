@@ -29,8 +29,8 @@ def test_certify_writes_a_certificate(cert_dir):
 def test_certify_ham_nn_writes_its_networks(tmp_path):
     out, work = tmp_path / "nn.cert", tmp_path / "work"
     args = ("certify", "bicycle", "--method", "ham-nn", "--env-kwargs", '{"envelope": "paper"}', "--grid", "5", "5",
-            "5", "5", "5", "--states", "2000", "--controls", "50", "--epochs", "1", "--augment-rounds", "0", "--margin", "0.01",
-            "--work-dir", str(work), "-o", str(out))
+            "5", "5", "5", "--states", "2000", "--controls", "50", "--epochs", "1", "--augment-rounds", "0",
+            "--margin", "0.01", "--work-dir", str(work), "-o", str(out))
     assert "written to" in safe_gym_cli(*args)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["method"] == "ham-nn" and manifest["learned"]
