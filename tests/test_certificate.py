@@ -85,7 +85,7 @@ def test_compute_certificate_rejects_bad_arguments(bicycle):
     with pytest.raises(ValueError, match="unknown method"):
         safe_gym.compute_certificate(bicycle, method="magic", progress=False)
     with pytest.raises(ValueError, match="unknown solver"):
-        safe_gym.compute_certificate(bicycle, solver="deepreach", progress=False)
+        safe_gym.compute_certificate(bicycle, solver="magic", progress=False)
     with pytest.raises(ValueError, match="axes for a 5-D state"):
         safe_gym.compute_certificate(bicycle, grid_shape=(9, 9), progress=False)
 
