@@ -22,6 +22,7 @@ from __future__ import annotations
 import json
 import time
 from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import torch
 from tqdm.auto import tqdm
@@ -101,7 +102,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     tag = json.dumps({"settings": asdict(s), "value_scale": scale, "box": [problem.state_box.low,
                       problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
     state = {"iteration": 0, "losses": [], "seconds": 0.0}
-    if checkpoint is not None and _exists(checkpoint):
+    if checkpoint is not None and Path(checkpoint).exists():
         state, extra = load_checkpoint(checkpoint, tag, net, opt)
         gen.set_state(extra["generator"].to(gen.get_state().device))
     lo, hi = problem.state_box.tensors(device, torch.float32)
@@ -150,8 +151,3 @@ def _auto_scale(problem: ReachProblem) -> float:
     x = problem.state_box.sample(10_000, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     return float(problem.margin(x).abs().max()) / 0.02
 
-
-def _exists(path) -> bool:
-    from pathlib import Path
-
-    return Path(path).exists()
