@@ -36,6 +36,7 @@ from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
 from safe_gym.problem import problem_from_env
 
+STATE_NAMES = ("x", "y", "v", "theta", "delta")
 PAPER = {"ham-nn": {"mse": 4.45e-4, "fp": 4.1e-4, "minutes": {"data": 5, "training": 20, "solve": 45}},
          "ham-ca": {"mse": 1e-12, "fp": 0.0, "minutes": {"solve": 90}}}
 
@@ -61,12 +62,12 @@ def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0, unshifted=False) -> 
     info = cert.provenance["ham_nn"]
     rounds = info["rounds"]
     row = compare(cert.value_function.values, truth)
-    row.update(seconds=seconds, data_seconds=info["collect"]["seconds"] + sum(r.get("augment_seconds", 0)
-                                                                              for r in rounds),
+    data_seconds = info["collect"]["seconds"] + sum(r.get("augment_seconds", 0) for r in rounds)
+    row.update(seconds=seconds, margin=cert.learned.margin, data_seconds=data_seconds,
                first_collection=info["collect"],
                training_seconds=sum(r["h_seconds"] + r.get("u_seconds", 0) for r in rounds),
                solve_seconds=sum(r["solve_seconds"] for r in rounds), rounds=rounds, settings=info["settings"])
-    if unshifted and hs.margin > 0:
+    if unshifted and (hs.margin > 0 or hs.calibrated_margin > 0):
         estimator = copy.copy(cert.learned)
         estimator.margin = 0.0
         start = time.perf_counter()
@@ -84,8 +85,11 @@ def main() -> None:
     ap.add_argument("--controls", type=int, default=10_000)
     ap.add_argument("--epochs", type=int, default=100)
     ap.add_argument("--augment-rounds", type=int, default=1)
-    ap.add_argument("--margin", type=float, default=0.02,
-                    help="Ham-NN's conservative shift H_nu - margin |p| (chosen on a 21x21x15x31x9 grid)")
+    ap.add_argument("--calibrated-margin", type=float, default=4.5,
+                    help="Ham-NN's shift H_nu - sum_i c_i |p_i|, c = this factor x the per-coordinate bound of 99.9%% "
+                         "of H_nu's held-out overestimates (chosen on a 21x21x15x31x9 grid)")
+    ap.add_argument("--margin", type=float, default=0.0,
+                    help="instead, a uniform shift H_nu - margin |p| (give --calibrated-margin 0)")
     ap.add_argument("--face-fraction", type=float, default=0.3)
     ap.add_argument("--mlp", action="store_true", help="also the paper's MLP H_nu")
     ap.add_argument("--quick", action="store_true")
@@ -103,7 +107,8 @@ def main() -> None:
     print("ham-ca", rows["ham-ca"], flush=True)
     fit = FitSettings(epochs=args.epochs, batch_size=1024, patience=20)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, fit=fit, augment_rounds=args.augment_rounds,
-                       chunk_states=min(10_000, args.states), margin=args.margin, face_fraction=args.face_fraction)
+                       chunk_states=min(10_000, args.states), margin=args.margin,
+                       calibrated_margin=args.calibrated_margin, face_fraction=args.face_fraction)
     rows["ham-nn"] = ham_nn_row(env, grid, hs, truth, unshifted=True)
     print("ham-nn", {k: v for k, v in rows["ham-nn"].items() if k != "rounds"}, flush=True)
     if args.mlp:
@@ -127,7 +132,11 @@ def main() -> None:
         "|---|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        label = f"{name} (margin {args.margin:g})" if name == "ham-nn" and args.margin else name
+        label = name
+        if name == "ham-nn" and args.margin:
+            label = f"{name} (margin {args.margin:g})"
+        elif name == "ham-nn" and args.calibrated_margin:
+            label = f"{name} (calibrated margin x{args.calibrated_margin:g})"
         lines.append(f"| {label} | {r['mse']:.2e} | {r['fp']:.2e} | {r['fn']:.2e} | {r['max_abs']:.2e} | "
                      f"{r.get('data_seconds', 0):.0f} | {r.get('training_seconds', 0):.0f} | "
                      f"{r['solve_seconds']:.0f} |")
@@ -145,13 +154,25 @@ def main() -> None:
         f"state, {args.epochs} epochs; {args.face_fraction:.0%} of the states drawn near the box's faces; "
         f"{args.augment_rounds} augmentation round(s) of {args.states:,} states at "
         "the solved gradients (x (1 + 0.1 N(0,1))), trained on the union; u_psi 2x64, MAE. "
-        f"Margin: H_nu - {args.margin:g} |p| in every solve, a conservative shift (chosen on a 21x21x15x31x9 grid, "
-        "where 0.01 left 3 false positives and 0.02 none); the margin-0 row solves the same networks unshifted.",
+        + _margin_sentence(args, rows["ham-nn"]["margin"]),
     ]
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
         write("bicycle_table", result, markdown)
+
+
+def _margin_sentence(args, margin) -> str:
+    if args.margin:
+        return (f"Margin: H_nu - {args.margin:g} |p| in every solve, a uniform conservative shift; the margin-0 row "
+                "solves the same networks unshifted.")
+    if not args.calibrated_margin:
+        return "No margin: H_nu as trained."
+    weights = ", ".join(f"{c:.2g}" for c in margin)
+    return (f"Margin: H_nu - sum_i c_i |p_i| with c = {args.calibrated_margin:g} x the per-coordinate bound that "
+            "covers 99.9 % of H_nu's overestimates on the held-out samples, refitted after each training; in the "
+            f"last solve c = ({weights}) for ({', '.join(STATE_NAMES)}). The factor was chosen on a 21x21x15x31x9 "
+            "grid (x3: 1 false positive, x4: none, x4.5: none); the margin-0 row solves the same networks unshifted.")
 
 
 if __name__ == "__main__":

@@ -61,9 +61,8 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     if n < 2:
         raise ValueError("need at least 2 samples (one to train on, one to validate)")
     weights = torch.ones(n, dtype=inputs.dtype) if weights is None else weights
-    order = torch.randperm(n, generator=torch.Generator().manual_seed(settings.seed))
-    n_val = max(1, int(round(n * settings.val_fraction)))
-    val, train = order[:n_val], order[n_val:]
+    val, train = validation_split(n, settings)
+    n_val = len(val)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     state = {"epoch": 0, "best": math.inf, "best_epoch": -1, "history": []}
     best = {k: v.detach().clone() for k, v in model.state_dict().items()}
@@ -101,6 +100,13 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     model.eval()
     return {"best_val_loss": state["best"], "best_epoch": state["best_epoch"], "epochs_run": state["epoch"],
             "history": state["history"], "n_train": len(train), "n_val": n_val}
+
+
+def validation_split(n: int, settings: FitSettings) -> tuple[torch.Tensor, torch.Tensor]:
+    """(held-out, trained-on) row indices of ``fit`` on n samples: a seeded shuffle."""
+    order = torch.randperm(n, generator=torch.Generator().manual_seed(settings.seed))
+    n_val = max(1, int(round(n * settings.val_fraction)))
+    return order[:n_val], order[n_val:]
 
 
 @torch.no_grad()

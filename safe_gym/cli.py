@@ -54,14 +54,19 @@ def cmd_certify(args) -> int:
         from reach.training import FitSettings
         from safe_gym.ham_nn import HamNNSettings
 
+        if args.margin and args.calibrated_margin:
+            raise SystemExit("give --margin or --calibrated-margin, not both")
         hs = HamNNSettings()
         hs = HamNNSettings(n_states=args.states or hs.n_states, n_controls=args.controls or hs.n_controls,
                            chunk_states=min(hs.chunk_states, args.states or hs.n_states),
                            fit=FitSettings(**{**asdict(hs.fit), "epochs": args.epochs or hs.fit.epochs}),
-                           augment_rounds=args.augment_rounds, margin=args.margin or 0.0)
+                           augment_rounds=args.augment_rounds, margin=args.margin or 0.0,
+                           calibrated_margin=args.calibrated_margin or 0.0)
         learned = {"ham_nn": hs, "work_dir": args.work_dir}
-    elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir, args.margin)):
-        raise SystemExit("--states, --controls, --epochs, --margin and --work-dir are for --method ham-nn")
+    elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir, args.margin,
+                                     args.calibrated_margin)):
+        raise SystemExit("--states, --controls, --epochs, --margin, --calibrated-margin and --work-dir are for "
+                         "--method ham-nn")
     given = {k: getattr(args, k) for k in ("iterations", "width", "points")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
@@ -163,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--work-dir", help="ham-nn: data and checkpoints; a rerun with it resumes")
     p.add_argument("--margin", type=float, help="ham-nn: solve with H_nu - margin |p|, a conservative shift "
                    "(default 0)")
+    p.add_argument("--calibrated-margin", type=float, help="ham-nn: solve with H_nu - sum_i c_i |p_i|, c = this "
+                   "factor x the per-coordinate bound of 99.9%% of H_nu's held-out overestimates (not with --margin)")
     p.add_argument("--iterations", type=int, help="deepreach: training iterations (default 101000; the first "
                    "1000 or a tenth at tau = 0, the rest under the curriculum)")
     p.add_argument("--width", type=int, help="deepreach: SIREN width (default 256)")

@@ -18,7 +18,7 @@ import torch
 from reach import ReachProblem
 from reach.blackbox import BlackBox
 from reach.dataset import FACE_DEPTH, Dataset, collect, toward_faces
-from reach.hamiltonian.neural import NeuralHamiltonian, train_control, train_hamiltonian
+from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
 from reach.training import FitSettings
 
 __all__ = ["HamNNSettings", "augmentation_data", "learn_hamiltonian"]
@@ -31,8 +31,12 @@ class HamNNSettings:
 
     refine_steps: pattern-search rounds polishing each label (0: Algorithm 1 as
     printed; see ``reach.dataset``). face_fraction: the share of drawn states
-    moved near the box's faces (``reach.dataset``). margin: the conservative
-    shift H_nu - margin |p| of ``NeuralHamiltonian``. architecture/vertices/hidden/fit: H_nu.
+    moved near the box's faces (``reach.dataset``). margin: a uniform conservative
+    shift H_nu - margin |p| of ``NeuralHamiltonian``; calibrated_margin: instead, a
+    shift per coordinate, H_nu - sum_i c_i |p_i| with c = calibrated_margin x the
+    bound that covers a ``margin_quantile`` share of H_nu's overestimates on the
+    held-out samples (``calibrate_margin``; refitted after every training).
+    architecture/vertices/hidden/fit: H_nu.
     control_hidden/control_fit: u_psi. augment_rounds: Remark 1's rounds (each
     labels ``augment_states`` new uniform states at the solved value's
     gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
@@ -44,6 +48,8 @@ class HamNNSettings:
     refine_steps: int = 8
     face_fraction: float = 0.3
     margin: float = 0.0
+    calibrated_margin: float = 0.0
+    margin_quantile: float = 0.999
     chunk_states: int = 10_000
     architecture: str = "support"
     vertices: int = 8
@@ -55,6 +61,14 @@ class HamNNSettings:
     augment_rounds: int = 1
     augment_states: int | None = None
     augment_noise: float = 0.1
+
+    def __post_init__(self) -> None:
+        if self.margin < 0 or self.calibrated_margin < 0:
+            raise ValueError("margin and calibrated_margin must be >= 0")
+        if self.margin and self.calibrated_margin:
+            raise ValueError("give a uniform margin or a calibrated_margin, not both")
+        if not 0 < self.margin_quantile < 1:
+            raise ValueError(f"margin_quantile must be in (0, 1), got {self.margin_quantile}")
 
     def to_json(self) -> dict:
         return asdict(self)
@@ -76,8 +90,13 @@ def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSetti
                                       checkpoint=work_dir / "u_net.ckpt", progress=progress)
         info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
     flow_bound = data.flow_abs_max.amax(0).tolist()
-    return NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
-                             flow_bound=flow_bound, margin=settings.margin), info
+    estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
+                                  flow_bound=flow_bound, margin=settings.margin)
+    if settings.calibrated_margin:
+        estimator.margin = calibrate_margin(estimator, data, settings.fit, settings.margin_quantile,
+                                            settings.calibrated_margin)
+        info["margin"] = estimator.margin
+    return estimator, info
 
 
 def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings: HamNNSettings, seed: int, *,

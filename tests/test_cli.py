@@ -26,6 +26,13 @@ def test_certify_writes_a_certificate(cert_dir):
     assert (cert_dir / "value.safetensors").exists()
 
 
+def test_certify_refuses_two_kinds_of_margin(tmp_path):
+    done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "certify", "bicycle", "--method", "ham-nn",
+                           "--margin", "0.01", "--calibrated-margin", "4", "-o", str(tmp_path / "x")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "not both" in done.stderr and not (tmp_path / "x").exists()
+
+
 def test_certify_ham_nn_writes_its_networks(tmp_path):
     out, work = tmp_path / "nn.cert", tmp_path / "work"
     args = ("certify", "bicycle", "--method", "ham-nn", "--env-kwargs", '{"envelope": "paper"}', "--grid", "5", "5",

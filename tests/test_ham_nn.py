@@ -11,13 +11,14 @@ from reach.dataset import Dataset, collect
 from reach.hamiltonian import CornerHamiltonian
 from reach.hamiltonian.neural import (
     NeuralHamiltonian,
+    margin_weights,
     normalise_controls,
     train_control,
     train_hamiltonian,
     unnormalise_controls,
 )
-from reach.training import FitSettings, fit
-from safe_gym.ham_nn import HamNNSettings
+from reach.training import FitSettings, fit, validation_split
+from safe_gym.ham_nn import HamNNSettings, learn_hamiltonian
 
 
 class DoubleIntegrator:
@@ -258,3 +259,56 @@ def test_margin_lowers_h_by_margin_times_norm(tmp_path, architecture):
     assert NeuralHamiltonian.load(tmp_path).margin == 0.25
     with pytest.raises(ValueError, match="margin"):
         NeuralHamiltonian(net, PROBLEM.control_box, margin=-1.0)
+
+
+@pytest.mark.parametrize("architecture", ["support", "mlp"])
+def test_margin_per_coordinate_lowers_h_by_a_weighted_l1_norm(tmp_path, architecture):
+    d = small(tmp_path, n_states=200)
+    net, _ = train_hamiltonian(d, PROBLEM, (16,), FitSettings(epochs=1), architecture=architecture, progress=False)
+    plain = NeuralHamiltonian(net, PROBLEM.control_box)
+    shifted = NeuralHamiltonian(net, PROBLEM.control_box, margin=[0.25, 0.05])
+    x, p = d.x[:40], torch.randn(40, 2, dtype=torch.float64)
+    expected = plain(x, p) - 0.25 * p[:, 0].abs() - 0.05 * p[:, 1].abs()
+    assert torch.allclose(shifted(x, p), expected, atol=1e-12)
+    assert torch.allclose(shifted.dissipation(x), plain.dissipation(x) + torch.tensor([0.25, 0.05]).double())
+    frozen = shifted.frozen(x, (4, 10))
+    h = frozen.hamiltonian([q.reshape(4, 10) for q in p.t()]).reshape(-1)
+    assert torch.allclose(h, expected, atol=1e-5)
+    alpha = torch.stack([torch.as_tensor(a).expand(4, 10).reshape(-1) for a in frozen.dissipation()], 1)
+    assert torch.allclose(alpha, shifted.dissipation(x), atol=1e-5)
+    shifted.save(tmp_path)
+    assert NeuralHamiltonian.load(tmp_path).margin == [0.25, 0.05]
+    for bad in ([0.1], [0.1, -0.1], [0.1, float("nan")]):
+        with pytest.raises(ValueError, match="per coordinate"):
+            NeuralHamiltonian(net, PROBLEM.control_box, margin=bad)
+
+
+def test_margin_weights_recover_a_linear_quantile():
+    """Residuals (|p| . c) U with U ~ U[0, 1]: the q-quantile given |p| is (|p| . q c) exactly."""
+    gen = torch.Generator().manual_seed(0)
+    p_abs = torch.rand(40_000, 3, generator=gen, dtype=torch.float64)
+    c = torch.tensor([0.02, 0.005, 0.0], dtype=torch.float64)
+    residuals = (p_abs @ c) * torch.rand(40_000, generator=gen, dtype=torch.float64)
+    weights = torch.tensor(margin_weights(residuals, p_abs, quantile=0.95), dtype=torch.float64)
+    assert torch.allclose(weights, 0.95 * c, atol=1e-3)
+    covered = float((residuals <= p_abs @ weights).double().mean())
+    assert abs(covered - 0.95) < 0.01
+    with pytest.raises(ValueError, match="quantile"):
+        margin_weights(residuals, p_abs, quantile=1.0)
+    with pytest.raises(ValueError, match="share N"):
+        margin_weights(residuals[:5], p_abs)
+
+
+def test_calibrated_margin_covers_the_held_out_overestimates(tmp_path):
+    d = small(tmp_path, n_states=4000, chunk_states=1000)
+    fit = FitSettings(epochs=3, val_fraction=0.1)
+    hs = HamNNSettings(hidden=(16,), fit=fit, calibrated_margin=1.0, margin_quantile=0.9)
+    estimator, info = learn_hamiltonian(d, PROBLEM, hs, work_dir=tmp_path, tag="t", with_control=False,
+                                        progress=False)
+    assert isinstance(estimator.margin, list) and len(estimator.margin) == 2 and info["margin"] == estimator.margin
+    assert min(estimator.margin) >= 0 and max(estimator.margin) > 0
+    held_out, _ = validation_split(len(d), fit)
+    covered = (estimator(d.x[held_out], d.p[held_out]) <= d.h[held_out] + 1e-9).double().mean()
+    assert 0.8 <= float(covered) <= 0.97
+    with pytest.raises(ValueError, match="not both"):
+        HamNNSettings(margin=0.01, calibrated_margin=1.0)

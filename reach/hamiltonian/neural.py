@@ -31,13 +31,13 @@ from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian
 from reach.hamiltonian.sampled import FrozenCandidates
 from reach.nets import MLP, SupportNet, load_net, save_net
 from reach.problem import Box, ReachProblem
-from reach.training import FitSettings, fit
+from reach.training import FitSettings, fit, validation_split
 
 if TYPE_CHECKING:
     from reach.dataset import Dataset
 
-__all__ = ["ARCHITECTURES", "NeuralHamiltonian", "normalise_controls", "train_control", "train_hamiltonian",
-           "unnormalise_controls"]
+__all__ = ["ARCHITECTURES", "NeuralHamiltonian", "calibrate_margin", "margin_weights", "normalise_controls",
+           "train_control", "train_hamiltonian", "unnormalise_controls"]
 
 TINY = 1e-12  # |p| below this is p = 0, where H = 0 (the bicycle's l has p = 0 at the origin)
 DISSIPATION = ("network", "dataset")
@@ -62,9 +62,11 @@ class NeuralHamiltonian(Hamiltonian):
     h_net:       a SupportNet of the state (n), or an MLP [x, p^] (2n) -> 1.
     u_net:       MLP [x, p^] (2n) -> m normalised controls, or None (then
                  ``optimal_control`` raises).
-    margin:      a conservative shift, H^ - margin |p| (>= 0; the controller's
-                 Hamiltonian lowered, so the tube can only grow): set it from the
-                 fit's error to keep the learned tube on the safe side.
+    margin:      a conservative shift (the controller's Hamiltonian lowered, so
+                 the tube can only grow), to keep the learned tube on the safe
+                 side of the fit's error: a number c >= 0 gives H^ - c |p|, a
+                 sequence of n numbers c_i >= 0 gives H^ - sum_i c_i |p_i| (one
+                 bound per coordinate, as ``calibrate_margin`` fits them).
     dissipation: "network": alpha_i(x) = max(|H_nu(x, e_i)|, |H_nu(x, -e_i)|),
                  which for the true H is exactly max over U of |f_i| (METHOD.md 4);
                  "dataset": the constant ``flow_bound`` [n], the largest |f^_i|
@@ -73,15 +75,13 @@ class NeuralHamiltonian(Hamiltonian):
 
     def __init__(self, h_net: SupportNet | MLP, control_box: Box, u_net: MLP | None = None, *,
                  dissipation: str = "network", flow_bound: Sequence[float] | None = None,
-                 margin: float = 0.0) -> None:
-        if not (math.isfinite(margin) and margin >= 0):
-            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
-        self.margin = float(margin)
+                 margin: float | Sequence[float] = 0.0) -> None:
         self.support = isinstance(h_net, SupportNet)
         n2 = 2 * h_net.n if self.support else h_net.config["in_dim"]
         if not self.support and (n2 % 2 or h_net.config["out_dim"] != 1):
             raise ValueError(f"h_net must map [x, p] (2n inputs) to 1 output, got {n2} -> {h_net.config['out_dim']}")
         super().__init__(n2 // 2, control_box.dim)
+        self.margin = _check_margin(margin, self.state_dim)
         if u_net is not None and (u_net.config["in_dim"] != n2 or u_net.config["out_dim"] != control_box.dim):
             raise ValueError(f"u_net must map {n2} inputs to {control_box.dim} controls")
         if dissipation not in DISSIPATION:
@@ -110,6 +110,8 @@ class NeuralHamiltonian(Hamiltonian):
 
     def _h(self, x, p):
         h = self._h_net(x, p)
+        if isinstance(self.margin, list):
+            return h - p.abs() @ torch.tensor(self.margin, dtype=p.dtype, device=p.device)
         return h - self.margin * torch.linalg.vector_norm(p, dim=1) if self.margin else h
 
     def _h_net(self, x, p):
@@ -130,8 +132,9 @@ class NeuralHamiltonian(Hamiltonian):
         lo, hi = self.control_box.tensors(x.device, x.dtype)
         return torch.minimum(torch.maximum(u, lo), hi)
 
-    def _dissipation(self, x):
-        return self._net_dissipation(x) + self.margin  # |d(margin |p|)/dp_i| <= margin
+    def _dissipation(self, x):  # |d(c |p|)/dp_i| <= c, |d(sum c_j |p_j|)/dp_i| <= c_i
+        margin = torch.tensor(self.margin, dtype=x.dtype, device=x.device)
+        return self._net_dissipation(x) + margin
 
     def _net_dissipation(self, x):
         if self.dissipation_mode == "dataset":
@@ -187,17 +190,32 @@ class NeuralHamiltonian(Hamiltonian):
                    margin=meta.get("margin", 0.0))
 
 
-class _Shifted(FrozenHamiltonian):
-    """A frozen H lowered by margin |p| (pure tensor code: it compiles with the stencil)."""
+def _check_margin(margin, n: int) -> float | list[float]:
+    if isinstance(margin, (int, float)):
+        if not (math.isfinite(margin) and margin >= 0):
+            raise ValueError(f"margin must be a finite number >= 0, got {margin}")
+        return float(margin)
+    values = [float(c) for c in margin]
+    if len(values) != n or not all(math.isfinite(c) and c >= 0 for c in values):
+        raise ValueError(f"a margin per coordinate must be {n} finite numbers >= 0, got {values}")
+    return values
 
-    def __init__(self, inner: FrozenHamiltonian, margin: float):
+
+class _Shifted(FrozenHamiltonian):
+    """A frozen H lowered by c |p| or by sum_i c_i |p_i| (pure tensor code: it
+    compiles with the stencil)."""
+
+    def __init__(self, inner: FrozenHamiltonian, margin: float | list[float]):
         self.inner, self.margin = inner, margin
 
     def hamiltonian(self, p):
+        if isinstance(self.margin, list):
+            return self.inner.hamiltonian(p) - sum(c * q.abs() for c, q in zip(self.margin, p))
         return self.inner.hamiltonian(p) - self.margin * torch.sqrt(sum(q * q for q in p))
 
-    def dissipation(self):  # |d(margin |p|)/dp_i| <= margin
-        return [a + self.margin for a in self.inner.dissipation()]
+    def dissipation(self):
+        per_axis = self.margin if isinstance(self.margin, list) else [self.margin] * len(self.inner.dissipation())
+        return [a + c for a, c in zip(self.inner.dissipation(), per_axis)]
 
 
 class _FrozenNeural(FrozenHamiltonian):
@@ -295,3 +313,44 @@ def train_control(data: Dataset, problem: ReachProblem, hidden: Sequence[int] = 
     history = fit(net, _inputs(data), target, per_sample, settings, None, checkpoint=checkpoint, progress=progress,
                   desc="u_psi")
     return net, history
+
+
+def margin_weights(residuals: torch.Tensor, p_abs: torch.Tensor, quantile: float = 0.999,
+                   iterations: int = 2000) -> list[float]:
+    """The c >= 0 (one per coordinate) of the bound  residual <= sum_i c_i |p_i|
+    that holds for a ``quantile`` share of the samples: a quantile regression
+    (pinball loss, full-batch Adam, deterministic) of residuals [N] on |p| [N, n].
+
+    An overestimate of a support-type H is <p, e> for the error e of the
+    velocity vector it picked, at most sum_i |e_i| |p_i|; weights per coordinate
+    follow coordinates whose flow is learned well (a control rate, say) with a
+    smaller shift than a uniform c |p| would."""
+    if not 0 < quantile < 1:
+        raise ValueError(f"quantile must be in (0, 1), got {quantile}")
+    if residuals.ndim != 1 or p_abs.ndim != 2 or p_abs.shape[0] != residuals.shape[0]:
+        raise ValueError(f"residuals [N] and p_abs [N, n] must share N, got {tuple(residuals.shape)} and "
+                         f"{tuple(p_abs.shape)}")
+    r, a = residuals.detach().double(), p_abs.detach().double()
+    scale = max(float(r.abs().max()), 1e-12)  # the weights' natural size, for a well-scaled search
+    raw = torch.zeros(a.shape[1], dtype=torch.float64, requires_grad=True)
+    opt = torch.optim.Adam([raw], lr=0.05)
+    with torch.enable_grad():
+        for _ in range(iterations):
+            excess = r - a @ (torch.nn.functional.softplus(raw) * scale)
+            loss = torch.maximum(quantile * excess, (quantile - 1) * excess).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    return (torch.nn.functional.softplus(raw.detach()) * scale).tolist()
+
+
+def calibrate_margin(estimator: NeuralHamiltonian, data: Dataset, fit_settings: FitSettings,
+                     quantile: float = 0.999, scale: float = 1.0) -> list[float]:
+    """``scale`` x the per-coordinate margin covering a ``quantile`` share of the
+    overestimates H_nu(x, p) - H_bar on the samples ``fit`` held out (unit costates;
+    an unshifted ``estimator`` trained with ``fit_settings`` on ``data``)."""
+    held_out, _ = validation_split(len(data), fit_settings)
+    x, p = data.x[held_out], data.p[held_out]
+    with torch.no_grad():
+        h = torch.cat([estimator._h_net(x[i:i + 65536], p[i:i + 65536]) for i in range(0, len(x), 65536)])
+    return [scale * c for c in margin_weights(h.double() - data.h[held_out].double(), p.abs(), quantile)]
