@@ -1,0 +1,3 @@
+"""The quadruped: Gymnasium's MuJoCo Ant walking under a command-tracking policy
+(``body``: the model as arrays; ``locomotion``: the env the low-level policy is
+trained in; ``policy``: the shipped policy; ``train_policy``: its training)."""

@@ -1,0 +1,92 @@
+"""The env the low-level policy is trained in: track a twist command.
+
+Observation: the body's proprioception (``Body.proprioception``) and the command
+(v_x^c, yaw_rate^c). Action: the 8 joint torques in [-1, 1], held for one policy
+step (5 x 0.01 s). A new command is drawn every ``command_period`` seconds,
+uniform in the command box (and with probability 0.1 exactly zero: standing
+still is a command too). The episode ends when the body falls (torso below
+0.26 m or above 1 m, or tipped past ~73 degrees) and is truncated after
+``max_steps`` policy steps.
+
+Reward per step: 2 for staying up, less the tracking errors |v_x - v_x^c| +
+0.5 |v_y| + 0.5 |r - r^c| and small penalties on the vertical and tilting
+velocities, the torques and their changes; falling costs 10. The errors enter as
+absolute values, not through the exp(-e^2 / sigma^2) kernels of legged-locomotion
+work: from a standing start a kernel is flat (a first trial with it stood still
+for 450k steps, earning the yaw term), an absolute error pulls towards the command
+from anywhere. The bonus for staying up must outweigh what a flailing body pays
+per step, or the policy learns to fall early (a second trial, with 1, did).
+"""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM, Body
+
+__all__ = ["COMMAND_HIGH", "COMMAND_LOW", "LocomotionEnv", "tracking_reward"]
+
+# The command box the policy is trained on: forward speed [m/s], yaw rate [rad/s].
+COMMAND_LOW = (0.0, -1.0)
+COMMAND_HIGH = (1.5, 1.0)
+FALL_PENALTY = 10.0
+ALIVE = 2.0
+
+
+def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action) -> float:
+    vx, vy, yaw_rate = twist
+    error = abs(vx - command[0]) + 0.5 * abs(vy) + 0.5 * abs(yaw_rate - command[1])
+    return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
+                 - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
+
+
+class LocomotionEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
+                 max_steps: int = 400, frame_skip: int = 5) -> None:
+        self.body = Body(frame_skip)
+        self.command_low = np.asarray(command_low, dtype=np.float64)
+        self.command_high = np.asarray(command_high, dtype=np.float64)
+        self.command_steps = max(1, round(command_period / self.body.policy_dt))
+        self.max_steps = int(max_steps)
+        self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.observation_space = spaces.Box(-np.inf, np.inf, (PROPRIO_DIM + 2,), np.float32)
+        self.command = np.zeros(2)
+        self._steps = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        self.body.stand(self.np_random)
+        self._steps = 0
+        self._draw_command()
+        return self._obs(), {"command": self.command.copy()}
+
+    def step(self, action):
+        previous = self.body.last_action.copy()
+        self.body.apply(action)
+        self._steps += 1
+        fallen = self.body.fallen()
+        rot = self.body.rotation()
+        angular_world = rot @ self.body.data.qvel[3:6]
+        reward = tracking_reward(self.body.twist(), self.command, self.body.data.qvel[2],
+                                 float(angular_world[0] ** 2 + angular_world[1] ** 2), self.body.last_action,
+                                 previous)
+        if fallen:
+            reward -= FALL_PENALTY
+        if self._steps % self.command_steps == 0:
+            self._draw_command()
+        info = {"command": self.command.copy(), "twist": np.array(self.body.twist())}
+        return self._obs(), reward, fallen, self._steps >= self.max_steps, info
+
+    def _draw_command(self) -> None:
+        if self.np_random.random() < 0.1:
+            self.command = np.zeros(2)
+        else:
+            self.command = self.np_random.uniform(self.command_low, self.command_high)
+        self.body.last_command = self.command.copy()
+
+    def _obs(self) -> np.ndarray:
+        return np.concatenate([self.body.proprioception(), self.command]).astype(np.float32)

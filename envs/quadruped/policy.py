@@ -1,0 +1,104 @@
+"""The shipped low-level policy: proprioception + command -> joint torques.
+
+A PPO policy trained by ``envs.quadruped.train_policy`` and exported as one
+safetensors file (no pickle): the observation normaliser's mean and variance,
+the actor's layers, and a JSON header (activation, clip, command box, how it was
+trained, its measured tracking error). It runs in numpy: one observation costs
+a few microseconds, which matters in the black box's worker processes.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+__all__ = ["POLICY_FILE", "LowLevelPolicy", "tracking_error"]
+
+POLICY_FILE = Path(__file__).with_name("data") / "policy.safetensors"
+
+
+class LowLevelPolicy:
+    """Deterministic actor: a = clip(W_k tanh(... tanh(W_1 norm(obs) + b_1) ...) + b_k, -1, 1)."""
+
+    def __init__(self, mean, var, weights, biases, *, clip_obs: float = 10.0, epsilon: float = 1e-8,
+                 meta: dict | None = None) -> None:
+        self.mean, self.scale = np.asarray(mean, np.float64), 1.0 / np.sqrt(np.asarray(var, np.float64) + epsilon)
+        self.weights = [np.asarray(w, np.float64) for w in weights]
+        self.biases = [np.asarray(b, np.float64) for b in biases]
+        self.clip_obs, self.epsilon, self.meta = float(clip_obs), float(epsilon), dict(meta or {})
+        self._var = np.asarray(var, np.float64)
+
+    @property
+    def obs_dim(self) -> int:
+        return self.weights[0].shape[1]
+
+    def act(self, obs) -> np.ndarray:
+        """[obs_dim] or [B, obs_dim] -> actions in [-1, 1]."""
+        h = np.clip((np.asarray(obs, np.float64) - self.mean) * self.scale, -self.clip_obs, self.clip_obs)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            h = np.tanh(h @ w.T + b)
+        return np.clip(h @ self.weights[-1].T + self.biases[-1], -1.0, 1.0)
+
+    def save(self, path) -> None:
+        tensors = {"obs_mean": self.mean, "obs_var": self._var}
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
+        header = {"clip_obs": self.clip_obs, "epsilon": self.epsilon, "layers": len(self.weights), **self.meta}
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(tmp),
+                  metadata={"meta": json.dumps(header)})
+        tmp.replace(path)
+
+    @classmethod
+    def load(cls, path=None) -> LowLevelPolicy:
+        """The packaged policy by default."""
+        path = Path(path or POLICY_FILE)
+        if not path.exists():
+            raise FileNotFoundError(f"no low-level policy at {path}: train one with "
+                                    "python -m envs.quadruped.train_policy")
+        from safetensors import safe_open
+
+        with safe_open(str(path), "np") as f:
+            header = json.loads(f.metadata()["meta"])
+        t = load_file(str(path))
+        n = header.pop("layers")
+        return cls(t["obs_mean"], t["obs_var"], [t[f"layer{i}.weight"] for i in range(n)],
+                   [t[f"layer{i}.bias"] for i in range(n)], clip_obs=header.pop("clip_obs"),
+                   epsilon=header.pop("epsilon"), meta=header)
+
+
+def tracking_error(policy: LowLevelPolicy, commands, seconds: float = 4.0, settle: float = 1.0,
+                   seed: int = 0) -> dict:
+    """Hold each command for ``seconds`` from a standing start; after ``settle``
+    seconds, the mean |v_x - v_x^c| and |r - r^c|, and the falls, per command and overall."""
+    from envs.quadruped.locomotion import LocomotionEnv
+
+    env = LocomotionEnv(command_period=1e9, max_steps=10 ** 9)
+    rows = []
+    for k, command in enumerate(np.asarray(commands, np.float64)):
+        env.reset(seed=seed + k)
+        env.command = command.copy()
+        env.body.last_command = command.copy()
+        obs = env._obs()
+        steps, settle_steps = round(seconds / env.body.policy_dt), round(settle / env.body.policy_dt)
+        dv, dr, fell = [], [], False
+        for i in range(steps):
+            obs, _, fallen, _, info = env.step(policy.act(obs))
+            if fallen:
+                fell = True
+                break
+            if i >= settle_steps:
+                vx, _, r = info["twist"]
+                dv.append(abs(vx - command[0]))
+                dr.append(abs(r - command[1]))
+        rows.append({"command": command.tolist(), "fell": fell, "v_error": float(np.mean(dv)) if dv else None,
+                     "yaw_rate_error": float(np.mean(dr)) if dr else None})
+    ok = [r for r in rows if not r["fell"]]
+    return {"per_command": rows, "falls": len(rows) - len(ok),
+            "v_error": float(np.mean([r["v_error"] for r in ok])) if ok else None,
+            "yaw_rate_error": float(np.mean([r["yaw_rate_error"] for r in ok])) if ok else None}

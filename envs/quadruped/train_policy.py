@@ -1,0 +1,176 @@
+"""Train the quadruped's low-level policy with Stable-Baselines3 PPO, and ship it.
+
+    python -m envs.quadruped.train_policy --steps 3000000 --work-dir runs/quadruped_policy
+    python -m envs.quadruped.train_policy --work-dir runs/quadruped_policy \
+        --export envs/quadruped/data/policy.safetensors
+
+Seeded; checkpointed atomically every ``--checkpoint-every`` rollouts into the
+work directory (the policy and value networks, Adam's state, the observation and
+return normalisers, the step count: safetensors + JSON, no pickle). A rerun with
+the same work directory resumes from the last checkpoint (the environments are
+reseeded from the seed and the step count, so a resumed run is seeded but not
+bit-identical to an uninterrupted one). ``--export`` writes the actor as a
+``LowLevelPolicy`` file with its measured tracking error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+from tqdm import tqdm
+
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, LocomotionEnv
+from envs.quadruped.policy import LowLevelPolicy, tracking_error
+
+CHECKPOINT = "checkpoint.safetensors"
+SETTINGS = dict(n_steps=256, batch_size=256, n_epochs=10, learning_rate=3e-4, gamma=0.99, gae_lambda=0.95,
+                clip_range=0.2, ent_coef=0.0, max_grad_norm=0.5)
+NET = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-0.5)
+
+
+def make_model(n_envs: int, seed: int, vec: str):
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
+
+    kind = SubprocVecEnv if vec == "subproc" else DummyVecEnv
+    venv = VecNormalize(VecMonitor(kind([LocomotionEnv for _ in range(n_envs)])), clip_obs=10.0,
+                        gamma=SETTINGS["gamma"])
+    venv.seed(seed)
+    return PPO("MlpPolicy", venv, policy_kwargs=NET, seed=seed, verbose=0, device="cpu", **SETTINGS)
+
+
+def save_checkpoint(path: Path, model, meta: dict) -> None:
+    """Networks, Adam's state and the normalisers in one safetensors file, atomically."""
+    tensors = {f"policy.{k}": v.detach().clone() for k, v in model.policy.state_dict().items()}
+    opt = model.policy.optimizer.state_dict()
+    for pid, state in opt["state"].items():
+        for k, v in state.items():
+            tensors[f"opt.{pid}.{k}"] = torch.as_tensor(v).detach().clone()
+    norm = model.get_env()
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        tensors[f"{name}.mean"] = torch.as_tensor(np.asarray(rms.mean, np.float64))
+        tensors[f"{name}.var"] = torch.as_tensor(np.asarray(rms.var, np.float64))
+        tensors[f"{name}.count"] = torch.tensor([float(rms.count)], dtype=torch.float64)
+    header = {"meta": json.dumps({**meta, "num_timesteps": int(model.num_timesteps)}),
+              "param_groups": json.dumps(opt["param_groups"])}
+    tmp = path.with_name(path.name + ".tmp")
+    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=header)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: Path, model, meta: dict) -> None:
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        header = f.metadata()
+    saved = json.loads(header["meta"])
+    mismatch = {k: (saved.get(k), v) for k, v in meta.items() if saved.get(k) != v}
+    if mismatch:
+        raise ValueError(f"{path} was made with other settings {mismatch}: use another --work-dir")
+    t = load_file(str(path))
+    model.policy.load_state_dict({k[7:]: v for k, v in t.items() if k.startswith("policy.")})
+    groups = json.loads(header["param_groups"])
+    state: dict = {}
+    for k, v in t.items():
+        if k.startswith("opt."):
+            _, pid, name = k.split(".", 2)
+            state.setdefault(int(pid), {})[name] = v
+    model.policy.optimizer.load_state_dict({"state": state, "param_groups": groups})
+    norm = model.get_env()
+    for name in ("obs_rms", "ret_rms"):
+        rms = getattr(norm, name)
+        rms.mean = t[f"{name}.mean"].numpy().astype(np.float64).reshape(np.shape(rms.mean))
+        rms.var = t[f"{name}.var"].numpy().astype(np.float64).reshape(np.shape(rms.var))
+        rms.count = float(t[f"{name}.count"][0])
+    model.num_timesteps = int(saved["num_timesteps"])
+
+
+def actor(model) -> LowLevelPolicy:
+    """The deterministic actor of an SB3 PPO model as a LowLevelPolicy."""
+    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
+    layers.append(model.policy.action_net)
+    norm = model.get_env()
+    return LowLevelPolicy(norm.obs_rms.mean, norm.obs_rms.var, [m.weight.detach().double().numpy() for m in layers],
+                          [m.bias.detach().double().numpy() for m in layers], clip_obs=norm.clip_obs,
+                          epsilon=norm.epsilon)
+
+
+def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
+    v, r = np.meshgrid(np.linspace(low[0], high[0], n), np.linspace(low[1], high[1], n), indexing="ij")
+    return np.stack([v.ravel(), r.ravel()], 1)
+
+
+def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
+          checkpoint_every: int = 10, progress: bool = True):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    work_dir.mkdir(parents=True, exist_ok=True)
+    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET)}
+    model = make_model(n_envs, seed, vec)
+    ckpt = work_dir / CHECKPOINT
+    if ckpt.exists():
+        load_checkpoint(ckpt, model, meta)
+        model.get_env().seed(seed + model.num_timesteps)
+    started, done = time.perf_counter(), model.num_timesteps
+    bar = tqdm(total=steps, initial=done, disable=not progress, unit="step", desc="PPO")
+
+    class Checkpoints(BaseCallback):
+        rollouts = 0
+
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_end(self) -> None:
+            bar.update(self.model.num_timesteps - bar.n)
+            episodes = self.model.ep_info_buffer
+            if episodes:
+                bar.set_postfix(ep_return=f"{np.mean([e['r'] for e in episodes]):.1f}",
+                                ep_length=f"{np.mean([e['l'] for e in episodes]):.0f}")
+            Checkpoints.rollouts += 1
+            if Checkpoints.rollouts % checkpoint_every == 0:
+                save_checkpoint(ckpt, self.model, meta)
+
+    if steps > done:
+        model.learn(steps - done, callback=Checkpoints(), reset_num_timesteps=False)
+        save_checkpoint(ckpt, model, meta)
+    bar.close()
+    seconds = time.perf_counter() - started
+    return model, {"steps": int(model.num_timesteps), "seconds_this_run": seconds,
+                   "steps_per_second_this_run": (model.num_timesteps - done) / max(seconds, 1e-9)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--steps", type=int, default=3_000_000, help="environment steps in all (default 3M)")
+    ap.add_argument("--work-dir", default="runs/quadruped_policy")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--envs", type=int, default=8)
+    ap.add_argument("--vec", choices=("dummy", "subproc"), default="dummy")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
+    ap.add_argument("--checkpoint-every", type=int, default=10, help="rollouts between checkpoints")
+    ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    work_dir = Path(args.work_dir)
+    model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every)
+    print(json.dumps(info))
+    if args.export:
+        policy = actor(model)
+        report = tracking_error(policy, command_grid())
+        policy.meta.update(trained=info, command_low=list(COMMAND_LOW), command_high=list(COMMAND_HIGH),
+                           frame_skip=5, tracking={k: report[k] for k in ("v_error", "yaw_rate_error", "falls")})
+        policy.save(args.export)
+        (work_dir / "tracking.json").write_text(json.dumps(report, indent=1))
+        print(json.dumps({k: report[k] for k in ("v_error", "yaw_rate_error", "falls")}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,168 @@
+"""The quadruped's body and the env its low-level policy is trained in."""
+
+import numpy as np
+import pytest
+
+mujoco = pytest.importorskip("mujoco")
+
+from envs.quadruped.body import FULL_DIM, PROPRIO_DIM, Body, heading_frame_velocity, yaw_of  # noqa: E402
+from envs.quadruped.locomotion import LocomotionEnv  # noqa: E402
+from envs.quadruped.policy import LowLevelPolicy  # noqa: E402
+
+
+def test_set_step_read_is_reproducible_bit_for_bit():
+    body = Body()
+    body.stand(np.random.default_rng(0))
+    for _ in range(10):
+        body.apply(np.sin(np.arange(8.0)))
+    start = body.get_full()
+    assert start.shape == (FULL_DIM,)
+    actions = np.random.default_rng(1).uniform(-1, 1, (20, 8))
+    runs = []
+    for _ in range(2):
+        other = Body()
+        other.set_full(start)
+        for a in actions:
+            other.apply(a)
+        runs.append(other.get_full())
+    assert np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[0], start)
+    np.testing.assert_array_equal(runs[0][-10:-2], actions[-1])  # the policy's memory travels with the state
+
+
+def test_set_full_rejects_bad_states():
+    body = Body()
+    with pytest.raises(ValueError, match="39"):
+        body.set_full(np.zeros(5))
+    bad = np.zeros(FULL_DIM)
+    bad[0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        body.set_full(bad)
+
+
+def test_frames_yaw_and_heading_velocity():
+    yaw = 0.7
+    quat = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+    assert yaw_of(quat) == pytest.approx(yaw)
+    vx, vy = heading_frame_velocity(yaw, np.cos(yaw) * 2.0, np.sin(yaw) * 2.0)
+    assert vx == pytest.approx(2.0) and vy == pytest.approx(0.0, abs=1e-12)
+    body = Body()
+    full = np.zeros(FULL_DIM)
+    full[:15] = [0, 0, 0.55, *quat, 0, 1, 0, -1, 0, -1, 0, 1]
+    full[15:18] = [np.cos(yaw) * 0.5, np.sin(yaw) * 0.5, 0.0]  # 0.5 m/s along the heading
+    full[20] = 0.3  # body-z angular velocity = yaw rate for an upright torso
+    body.set_full(full)
+    twist = body.twist()
+    assert twist == pytest.approx((0.5, 0.0, 0.3))
+    assert body.proprioception().shape == (PROPRIO_DIM,) and not body.fallen()
+
+
+def test_the_body_falls_when_tipped_over():
+    body = Body()
+    full = np.zeros(FULL_DIM)
+    full[:15] = [0, 0, 0.55, 0.0, 1.0, 0.0, 0.0, 0, 1, 0, -1, 0, -1, 0, 1]  # upside down
+    body.set_full(full)
+    assert body.fallen()
+
+
+def test_locomotion_env_passes_the_checkers():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(LocomotionEnv(), skip_render_check=True)
+    sb3_check_env(LocomotionEnv())
+
+
+def test_rest_on_a_zero_command_earns_the_full_reward_and_a_fall_ends_the_episode():
+    env = LocomotionEnv()
+    env.reset(seed=0)
+    env.command = np.zeros(2)
+    for _ in range(40):  # the reset drops the body onto its legs: let it settle
+        env.step(np.zeros(8))
+    total = sum(env.step(np.zeros(8))[1] for _ in range(20))
+    assert 38 < total <= 40  # near 2 a step for a body at rest on a zero command
+    full = env.body.get_full()
+    full[3:7] = [0.0, 1.0, 0.0, 0.0]
+    env.body.set_full(full)
+    _, reward, terminated, _, _ = env.step(np.zeros(8))
+    assert terminated and reward < -5
+
+
+def test_policy_file_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    weights, biases = [rng.normal(size=(6, 4)), rng.normal(size=(2, 6))], [rng.normal(size=6), rng.normal(size=2)]
+    policy = LowLevelPolicy(rng.normal(size=4), rng.uniform(0.5, 2, 4), weights, biases, meta={"note": "x"})
+    policy.save(tmp_path / "p.safetensors")
+    loaded = LowLevelPolicy.load(tmp_path / "p.safetensors")
+    obs = rng.normal(size=(5, 4))
+    np.testing.assert_array_equal(loaded.act(obs), policy.act(obs))
+    assert loaded.meta == {"note": "x"} and np.all(np.abs(loaded.act(obs)) <= 1)
+    with pytest.raises(FileNotFoundError, match="train_policy"):
+        LowLevelPolicy.load(tmp_path / "missing.safetensors")
+
+
+def random_policy(path, seed=0):
+    """A small untrained actor of the right shape (no training in the tests)."""
+    from envs.quadruped.body import ACTION_DIM
+
+    rng = np.random.default_rng(seed)
+    n = PROPRIO_DIM + 2
+    LowLevelPolicy(np.zeros(n), np.ones(n), [0.3 * rng.normal(size=(16, n)), 0.3 * rng.normal(size=(ACTION_DIM, 16))],
+                   [np.zeros(16), np.zeros(ACTION_DIM)]).save(path)
+    return path
+
+
+def test_pool_transitions_equal_in_process_ones(tmp_path):
+    from envs.quadruped.walker import Walker, transitions
+
+    path = random_policy(tmp_path / "p.safetensors")
+    walker = Walker(LowLevelPolicy.load(path))
+    rng = np.random.default_rng(0)
+    starts, commands = [], rng.uniform([0, -1], [1.5, 1], (6, 2))
+    for _ in range(6):
+        walker.body.stand(rng)
+        walker.walk([0.5, 0.0], 4)
+        starts.append(walker.body.get_full())
+    here = np.stack([walker.transition(f, c, walker.policy_steps(0.1)) for f, c in zip(starts, commands)])
+    there = transitions(np.stack(starts), commands, 0.1, workers=2, policy_path=path)
+    np.testing.assert_array_equal(here, there)
+    with pytest.raises(ValueError, match="commands"):
+        transitions(np.stack(starts), commands[:2], policy_path=path)
+
+
+def test_visits_resume_to_the_same_collection(tmp_path):
+    from envs.quadruped.visits import COMMANDS, collect_visits, load_visits
+
+    path = random_policy(tmp_path / "p.safetensors")
+    args = dict(n_chunks=2, runs_per_chunk=1, steps_per_run=4, seed=1, workers=2, policy_path=path, progress=False)
+    first = collect_visits(tmp_path / "v", **args)
+    (tmp_path / "v" / "visits_00001.safetensors").unlink()  # an interrupted collection
+    again = collect_visits(tmp_path / "v", **args)
+    assert all(np.array_equal(first[k], again[k]) for k in first)
+    assert first["next"].shape[1:] == (len(COMMANDS), FULL_DIM) and len(first["full"]) == len(first["command"])
+    with pytest.raises(ValueError, match="other settings"):
+        collect_visits(tmp_path / "v", **{**args, "seed": 2})
+    assert len(load_visits(tmp_path / "v")["full"]) == len(first["full"])
+
+
+def test_condensed_state_reads_the_torso_and_the_autoencoder_trains(tmp_path):
+    from envs.quadruped.latent import Autoencoder, condensed, features, rigid_part, train_autoencoder
+
+    body = Body()
+    rng = np.random.default_rng(0)
+    fulls = []
+    for _ in range(30):
+        body.stand(rng)
+        for _ in range(3):
+            body.apply(rng.uniform(-1, 1, 8))
+        fulls.append(body.get_full())
+    for f, rigid in zip(fulls, rigid_part(np.stack(fulls))):
+        body.set_full(f)
+        assert rigid[:2] == pytest.approx(f[:2]) and rigid[2] == pytest.approx(body.yaw())
+        assert rigid[3:] == pytest.approx(body.twist())
+    x = np.stack([features(body, f) for f in fulls])
+    model, info = train_autoencoder(x, x[:, None, :].repeat(2, 1), epochs=40, batch=10, progress=False)
+    assert info["loss"][-1] < info["loss"][2]  # it learns once the joints come in
+    model.save(tmp_path / "ae.safetensors", trained_on=len(x))
+    loaded = Autoencoder.load(tmp_path / "ae.safetensors")
+    np.testing.assert_array_equal(loaded.encode(x), model.encode(x))
+    assert loaded.meta == {"trained_on": 30} and condensed(body, loaded, fulls[0]).shape == (8,)
