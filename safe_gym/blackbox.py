@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import copy
+import pickle
 from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 import gymnasium as gym
 import numpy as np
@@ -48,10 +51,16 @@ class EnvBlackBox:
 
     Controls are cast to the action space's dtype on the copies path, exactly
     what an agent's action would be; states travel as float64.
+
+    ``workers`` > 1 spreads a batch on the copies path over that many worker
+    processes, each with its own copy of the env (for simulators that step one
+    state at a time, MuJoCo's): the same transitions, every core busy. The hooks
+    must then be module-level functions (they travel to the workers by pickle,
+    inside this process's own pipes); ``close()`` ends the workers.
     """
 
     def __init__(self, env: gym.Env, *, dt: float | None = None, path: str = "auto",
-                 set_state: SetState | None = None, get_state: GetState | None = None) -> None:
+                 set_state: SetState | None = None, get_state: GetState | None = None, workers: int = 1) -> None:
         if path not in ("auto", "simulate", "copies"):
             raise ValueError(f"path must be 'auto', 'simulate' or 'copies', got {path!r}")
         space = env.action_space
@@ -81,6 +90,10 @@ class EnvBlackBox:
                 raise ValueError(f"the env steps {env_dt} s at a time; on the copies path dt cannot be {dt}")
             self.dt = _step_length(base, env_dt if env_dt is not None else dt)
             self.state_dim = len(np.asarray(self._get(self._copy), dtype=np.float64).reshape(-1))
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        self.workers = int(workers) if path == "copies" else 1
+        self._pool: ProcessPoolExecutor | None = None
 
     def step(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, float]:
         """x: [B, n], u: [B, m] -> (x_next [B, n] in x's dtype and device, dt [s])."""
@@ -88,12 +101,30 @@ class EnvBlackBox:
             return self.env.unwrapped.simulate(x, u.to(x.dtype), self.dt), self.dt
         xs = x.detach().cpu().to(torch.float64).numpy()
         us = u.detach().cpu().numpy().astype(self._action_dtype)
-        out = np.empty_like(xs)
-        for i in range(xs.shape[0]):
-            self._set(self._copy, xs[i].copy())
-            self._copy.step(us[i])
-            out[i] = np.asarray(self._get(self._copy), dtype=np.float64).reshape(-1)
+        if self.workers > 1 and len(xs) >= 2 * self.workers:
+            out = self._pool_step(xs, us)
+        else:
+            out = _step_copies(self._copy, self._set, self._get, xs, us)
         return torch.from_numpy(out).to(device=x.device, dtype=x.dtype), self.dt
+
+    def _pool_step(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        if self._pool is None:
+            payload = pickle.dumps((self._copy, self._set, self._get))
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=get_context("spawn"), initializer=_pool_init,
+                                             initargs=(payload,))
+        parts = np.array_split(np.arange(len(xs)), 4 * self.workers)
+        return np.concatenate(list(self._pool.map(_pool_step, [(xs[i], us[i]) for i in parts if len(i)])))
+
+    def close(self) -> None:
+        """End the worker processes (a later batch starts new ones)."""
+        if self._pool is not None:
+            self._pool.shutdown()
+            self._pool = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_pool"] = None  # a copy of the black box starts its own workers
+        return state
 
 
     def step_one(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -108,6 +139,27 @@ class EnvBlackBox:
         self._set(self._copy, x.copy())
         self._copy.step(np.asarray(u).astype(self._action_dtype))
         return np.asarray(self._get(self._copy), dtype=np.float64).reshape(-1)
+
+
+def _step_copies(env, set_state, get_state, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+    out = np.empty_like(xs)
+    for i in range(xs.shape[0]):
+        set_state(env, xs[i].copy())
+        env.step(us[i])
+        out[i] = np.asarray(get_state(env), dtype=np.float64).reshape(-1)
+    return out
+
+
+_WORKER: tuple | None = None
+
+
+def _pool_init(payload: bytes) -> None:
+    global _WORKER
+    _WORKER = pickle.loads(payload)
+
+
+def _pool_step(args) -> np.ndarray:
+    return _step_copies(*_WORKER, *args)
 
 
 def _copy_env(env: gym.Env) -> gym.Env:

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import gymnasium as gym
 
-ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0", "slipcar": "safe_gym/SlipCar-v0"}
+ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0", "slipcar": "safe_gym/SlipCar-v0",
+               "quadruped": "safe_gym/Quadruped-v0"}
 DEMO_GRID = (21, 21, 11, 21, 7)
 
 

@@ -12,6 +12,7 @@ import gymnasium as gym
 ENVS = {
     "safe_gym/Bicycle-v0": dict(entry_point="envs.bicycle:BicycleEnv", max_episode_steps=200),
     "safe_gym/SlipCar-v0": dict(entry_point="envs.slip_car:SlipCarEnv", max_episode_steps=200),
+    "safe_gym/Quadruped-v0": dict(entry_point="envs.quadruped.env:QuadrupedEnv", max_episode_steps=300),
 }
 
 

@@ -77,3 +77,17 @@ def test_bad_arguments():
         safe_gym.EnvBlackBox(gym.make("Pendulum-v1"), path="simulate")
     with pytest.raises(ValueError, match="1-D Box action space"):
         safe_gym.EnvBlackBox(gym.make("CartPole-v1"))
+
+
+def test_worker_processes_give_the_same_transitions(bicycle, bicycle_problem):
+    one = safe_gym.EnvBlackBox(bicycle, path="copies")
+    pool = safe_gym.EnvBlackBox(bicycle, path="copies", workers=2)
+    gen = torch.Generator().manual_seed(0)
+    x = bicycle_problem.state_box.sample(12, generator=gen, dtype=torch.float64)
+    u = bicycle_problem.control_box.sample(12, generator=gen).to(torch.float64)
+    try:
+        assert torch.equal(pool.step(x, u)[0], one.step(x, u)[0])
+    finally:
+        pool.close()
+    with pytest.raises(ValueError, match="workers"):
+        safe_gym.EnvBlackBox(bicycle, path="copies", workers=0)

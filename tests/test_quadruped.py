@@ -166,3 +166,70 @@ def test_condensed_state_reads_the_torso_and_the_autoencoder_trains(tmp_path):
     loaded = Autoencoder.load(tmp_path / "ae.safetensors")
     np.testing.assert_array_equal(loaded.encode(x), model.encode(x))
     assert loaded.meta == {"trained_on": 30} and condensed(body, loaded, fulls[0]).shape == (8,)
+
+
+@pytest.fixture(scope="module")
+def small_env(tmp_path_factory):
+    """Quadruped-v0's env with an untrained policy and autoencoder (no shipped files needed)."""
+    from envs.quadruped.env import QuadrupedEnv
+    from envs.quadruped.latent import Autoencoder
+
+    path = random_policy(tmp_path_factory.mktemp("q") / "p.safetensors")
+    return QuadrupedEnv(policy=LowLevelPolicy.load(path), encoder=Autoencoder().eval())
+
+
+def test_quadruped_env_passes_the_checkers(small_env):
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(small_env, skip_render_check=True)
+    sb3_check_env(small_env, warn=False)
+
+
+def test_quadruped_full_state_set_step_read_is_bit_exact(small_env):
+    small_env.reset(seed=3)
+    for _ in range(3):
+        small_env.step(np.array([1.0, 0.5], np.float32))
+    full = small_env.full_state
+    runs = []
+    for _ in range(2):
+        small_env.reset(options={"full_state": full})
+        obs = [small_env.step(np.array([0.8, -0.3], np.float32))[0] for _ in range(4)]
+        runs.append((np.stack(obs), small_env.full_state))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+
+
+def test_quadruped_state_from_x_c_sets_the_torso_and_failures_are_reported(small_env):
+    x = np.array([1.0, -0.5, 0.7, 0.8, 0.1, -0.3, 0.0, 0.0])
+    obs, _ = small_env.reset(seed=0, options={"state": x})
+    np.testing.assert_allclose(obs[:6], x[:6], atol=1e-6)
+    assert small_env.failure_margin(x) == pytest.approx(np.hypot(1.0, 0.5) - 0.5)
+    inside = np.array([0.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0])
+    small_env.reset(options={"state": inside})
+    _, reward, terminated, _, info = small_env.step(np.zeros(2, np.float32))
+    assert terminated and info["failure"] and info["cost"] == 1.0 and reward < 0
+    with pytest.raises(ValueError, match="8 finite"):
+        small_env.reset(options={"state": np.zeros(3)})
+
+
+def test_quadruped_black_box_over_full_states_in_worker_processes(small_env):
+    import torch
+
+    import safe_gym
+    from envs.quadruped.env import get_full_state, set_full_state
+
+    states = []
+    small_env.reset(seed=1)
+    for k in range(6):
+        small_env.step(np.array([1.0, 0.2 * k - 0.5], np.float32))
+        states.append(small_env.full_state)
+    x = torch.tensor(np.stack(states))
+    u = torch.tensor([[1.2, 0.3]] * 6, dtype=torch.float64)
+    one = safe_gym.EnvBlackBox(small_env, set_state=set_full_state, get_state=get_full_state)
+    pool = safe_gym.EnvBlackBox(small_env, set_state=set_full_state, get_state=get_full_state, workers=2)
+    try:
+        assert one.dt == 0.1 and one.state_dim == FULL_DIM
+        assert torch.equal(one.step(x, u)[0], pool.step(x, u)[0])
+    finally:
+        pool.close()

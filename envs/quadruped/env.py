@@ -1,0 +1,175 @@
+"""safe_gym/Quadruped-v0: walk the Ant to a goal past cylindrical obstacles by twist commands.
+
+Action: a twist command (v_x^c [m/s], yaw_rate^c [rad/s]) in the box the
+low-level policy was trained on; each step holds it for ``control_dt`` = 0.1 s
+(two policy steps of 0.05 s, the policy choosing the joint torques).
+
+State and observation: the condensed state x_c = (p_x, p_y, yaw, v_x, v_y,
+yaw_rate, z_1, z_2) of ``envs.quadruped.latent`` (positions in m, velocities in
+the heading frame, z the autoencoder's summary of the legs). The full MuJoCo
+state (qpos, qvel and the policy's memory, 39 numbers) is ``full_state``, and
+``reset(options={"full_state": f})`` puts the body in it exactly. A condensed
+state cannot fix the legs: ``reset(options={"state": x_c})`` sets the torso's
+position, heading and velocities from x_c and draws the legs as the paper's
+verification does (standing pose, joint angles scaled by U[0.5, 1.5] and kept
+in the joints' ranges, joint rates zero); z then is what the autoencoder reads from them, not x_c's z.
+
+Failure: inside any obstacle (the torso's centre within ``obstacle_radius`` of
+an obstacle's axis, l(x) = min_k |p - c_k| - r) or fallen (torso below 0.26 m,
+above 1 m, or tipped past ~73 degrees). l sees only the obstacles: a fall is not
+a function of x_c; ``info["fell"]`` reports it. The episode ends on a failure
+or at the goal (within 0.3 m); the reward is the progress towards the goal, less
+``info["cost"]``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from envs._task import safety_info
+from envs.quadruped.body import FULL_DIM, NQ
+from envs.quadruped.latent import CONDENSED_NAMES, Autoencoder, condensed
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
+from envs.quadruped.policy import LowLevelPolicy
+from envs.quadruped.walker import Walker
+
+__all__ = ["QuadrupedEnv", "failure_margin", "get_full_state", "goal_seeking_action", "set_full_state"]
+
+OBSTACLE_RADIUS = 0.5
+HORIZON = 1.0
+# The reach box of x_c (the paper's positions and lateral speed; our command box's speeds).
+STATE_LOW = (-2.0, -2.0, -math.pi, -0.25, -0.5, -1.5, -0.3, -0.3)
+STATE_HIGH = (2.0, 2.0, math.pi, 1.75, 0.5, 1.5, 0.3, 0.3)
+GOAL_RADIUS = 0.3
+LEG_SCALE = (0.5, 1.5)  # joint angles of a state set from x_c: standing pose x U[0.5, 1.5]
+
+
+def failure_margin(x, obstacles=((0.0, 0.0),), radius: float = OBSTACLE_RADIUS):
+    """l(x) = min_k |p - c_k| - r over obstacles, for x [..., 8] numpy or torch."""
+    if isinstance(x, torch.Tensor):
+        c = torch.as_tensor(obstacles, dtype=x.dtype, device=x.device)
+        d = torch.linalg.vector_norm(x[..., None, :2] - c, dim=-1)
+        return d.amin(-1) - radius
+    x = np.asarray(x, dtype=np.float64)
+    d = np.linalg.norm(x[..., None, :2] - np.asarray(obstacles, dtype=np.float64), axis=-1)
+    return d.min(-1) - radius
+
+
+def goal_seeking_action(state, goal, speed: float = COMMAND_HIGH[0], gain: float = 2.0) -> np.ndarray:
+    """A PD-like goal seeker: turn towards the goal (yaw rate = gain x heading error),
+    walk at ``speed`` x max(cos(error), 0)."""
+    error = math.atan2(goal[1] - state[1], goal[0] - state[0]) - state[2]
+    error = (error + math.pi) % (2 * math.pi) - math.pi
+    return np.array([speed * max(math.cos(error), 0.0), np.clip(gain * error, COMMAND_LOW[1], COMMAND_HIGH[1])],
+                    dtype=np.float32)
+
+
+class QuadrupedEnv(gym.Env):
+    metadata = {"render_modes": []}
+
+    def __init__(self, control_dt: float = 0.1, obstacles=((0.0, 0.0),), obstacle_radius: float = OBSTACLE_RADIUS,
+                 goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0), policy: LowLevelPolicy | None = None,
+                 encoder: Autoencoder | None = None) -> None:
+        self.walker = Walker(policy)
+        self.encoder = encoder or Autoencoder.load()
+        self.policy_steps = self.walker.policy_steps(control_dt)
+        self.dt = self.sim_dt = float(control_dt)
+        self.obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
+        self.obstacle_radius = float(obstacle_radius)
+        self.goal = np.asarray(goal, dtype=np.float64)
+        self.start_low, self.start_high = np.asarray(start_low, float), np.asarray(start_high, float)
+        self.state_low, self.state_high = STATE_LOW, STATE_HIGH
+        self.state_names, self.periodic_dims, self.horizon = CONDENSED_NAMES, (2,), HORIZON
+        self.action_space = spaces.Box(np.array(COMMAND_LOW, np.float32), np.array(COMMAND_HIGH, np.float32))
+        big = np.array([50, 50, math.pi, 10, 10, 20, 20, 20], np.float32)
+        self.observation_space = spaces.Box(-big, big)
+        self._x = np.zeros(8)
+
+    # -- the safety problem as data -------------------------------------------------
+
+    @property
+    def state(self) -> np.ndarray:
+        return self._x.copy()
+
+    @property
+    def full_state(self) -> np.ndarray:
+        return self.walker.body.get_full()
+
+    def failure_margin(self, x):
+        return failure_margin(x, self.obstacles, self.obstacle_radius)
+
+    def goal_seeking_action(self) -> np.ndarray:
+        return goal_seeking_action(self._x, self.goal)
+
+    # -- gymnasium ----------------------------------------------------------------------
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        body = self.walker.body
+        if "full_state" in options:
+            body.set_full(options["full_state"])
+        elif "state" in options:
+            body.set_full(self._lift(np.asarray(options["state"], dtype=np.float64)))
+        else:
+            p = self.np_random.uniform(self.start_low, self.start_high)
+            towards = math.atan2(self.goal[1] - p[1], self.goal[0] - p[0])
+            x = np.array([p[0], p[1], towards + self.np_random.uniform(-0.3, 0.3), 0, 0, 0, 0, 0])
+            body.set_full(self._lift(x))
+            self.walker.walk(np.zeros(2), self.walker.policy_steps(1.0))  # settle onto the legs
+        self._x = self._read()
+        return self._obs(), {"full_state": body.get_full()}
+
+    def step(self, action):
+        command = np.clip(np.asarray(action, dtype=np.float64).reshape(2), COMMAND_LOW, COMMAND_HIGH)
+        before = np.linalg.norm(self._x[:2] - self.goal)
+        fell = self.walker.walk(command, self.policy_steps)
+        self._x = self._read()
+        margin = float(self.failure_margin(self._x))
+        failed = fell or margin <= 0
+        distance = float(np.linalg.norm(self._x[:2] - self.goal))
+        at_goal = distance <= GOAL_RADIUS
+        info = {**safety_info(margin, failed), "fell": bool(fell), "goal_reached": bool(at_goal and not failed)}
+        reward = (before - distance) - info["cost"]
+        return self._obs(), float(reward), bool(failed or at_goal), False, info
+
+    # -- internals ------------------------------------------------------------------------
+
+    def _read(self) -> np.ndarray:
+        body = self.walker.body
+        return condensed(body, self.encoder, body.get_full())
+
+    def _obs(self) -> np.ndarray:
+        return np.clip(self._x, self.observation_space.low, self.observation_space.high).astype(np.float32)
+
+    def _lift(self, x: np.ndarray) -> np.ndarray:
+        """A full state with x's torso position, heading and velocities, and legs drawn
+        as the paper's verification draws them (the torso at the model's initial height)."""
+        if x.shape != (8,) or not np.all(np.isfinite(x)):
+            raise ValueError(f"a quadruped state is 8 finite numbers {CONDENSED_NAMES}, got {x}")
+        model = self.walker.body.model
+        stand = model.numeric("init_qpos").data  # the model's standing pose, torso 0.55 m up
+        full = np.zeros(FULL_DIM)
+        full[:NQ] = stand
+        full[0:2] = x[0:2]
+        full[3:7] = [math.cos(x[2] / 2), 0.0, 0.0, math.sin(x[2] / 2)]
+        legs = stand[7:] * self.np_random.uniform(*LEG_SCALE, NQ - 7)
+        full[7:NQ] = np.clip(legs, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
+        c, s = math.cos(x[2]), math.sin(x[2])
+        full[NQ:NQ + 2] = [c * x[3] - s * x[4], s * x[3] + c * x[4]]
+        full[NQ + 5] = x[5]  # body z = world z for an upright torso
+        return full
+
+
+def set_full_state(env: QuadrupedEnv, full) -> None:
+    """``EnvBlackBox`` hook: black-box states are full MuJoCo states (exact), not x_c."""
+    env.reset(options={"full_state": full})
+
+
+def get_full_state(env: QuadrupedEnv) -> np.ndarray:
+    return env.unwrapped.full_state
