@@ -50,7 +50,7 @@ from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.problem import ReachProblem
 
-__all__ = ["Dataset", "collect", "toward_faces"]
+__all__ = ["Dataset", "collect", "label_transitions", "toward_faces"]
 
 FORMAT = "safe-gym/hamiltonian-dataset/1"
 FACE_DEPTH = 0.05
@@ -237,6 +237,36 @@ class _Job:
         if self._kernel is None:
             self._kernel = ProjectedFlowMax(self.blackbox, self.problem, compile=self.compile)
         return self._kernel
+
+
+def label_transitions(x: torch.Tensor, flows: torch.Tensor, controls: torch.Tensor, costates: int = 1,
+                      seed: int = 0) -> Dataset:
+    """Algorithm 1's labels for a finite control set whose flows were recorded.
+
+    For simulators whose states cannot be drawn from a box (a walking robot's are
+    visited, not chosen), the queries happen while the data is gathered: x [N, n]
+    visited states, flows [N, K, n] the flow under each of the K controls
+    [K, m]. Each state gets ``costates`` unit costates (uniform in [-1, 1]^n,
+    normalised; seeded), each labelled H_bar = max_k <p, f_k> with u* its control.
+    """
+    x, flows, controls = x.double(), flows.double(), controls.double()
+    if x.ndim != 2 or flows.shape != (x.shape[0], controls.shape[0], x.shape[1]) or controls.ndim != 2:
+        raise ValueError(f"need x [N, n], flows [N, K, n] and controls [K, m], got {tuple(x.shape)}, "
+                         f"{tuple(flows.shape)}, {tuple(controls.shape)}")
+    if costates < 1:
+        raise ValueError(f"costates must be >= 1, got {costates}")
+    if not (bool(torch.isfinite(x).all()) and bool(torch.isfinite(flows).all())):
+        raise ValueError("x and flows must be finite")
+    gen = torch.Generator().manual_seed(seed)
+    x = x.repeat_interleave(costates, 0)
+    flows = flows.repeat_interleave(costates, 0)
+    g = 2 * torch.rand(x.shape, generator=gen, dtype=torch.float64) - 1
+    p = g / torch.linalg.vector_norm(g, dim=1, keepdim=True)
+    h, idx = torch.einsum("bkn,bn->bk", flows, p).max(1)
+    return Dataset(x=x, p=p, p_norm=torch.ones(len(x), dtype=torch.float64), h=h, u=controls[idx],
+                   flow_abs_max=flows.abs().amax(1),
+                   settings={"label_transitions": {"states": len(x) // costates, "controls": controls.tolist(),
+                                                   "costates": costates, "seed": seed}})
 
 
 def toward_faces(x: torch.Tensor, problem: ReachProblem, fraction: float, depth: float,

@@ -7,7 +7,7 @@ import torch
 
 import safe_gym
 from reach import Box, ReachProblem
-from reach.dataset import Dataset, collect
+from reach.dataset import Dataset, collect, label_transitions
 from reach.hamiltonian import CornerHamiltonian
 from reach.hamiltonian.neural import (
     NeuralHamiltonian,
@@ -312,3 +312,18 @@ def test_calibrated_margin_covers_the_held_out_overestimates(tmp_path):
     assert 0.8 <= float(covered) <= 0.97
     with pytest.raises(ValueError, match="not both"):
         HamNNSettings(margin=0.01, calibrated_margin=1.0)
+
+
+def test_labels_from_recorded_flows_of_a_finite_control_set():
+    gen = torch.Generator().manual_seed(0)
+    x = torch.rand(50, 2, generator=gen, dtype=torch.float64)
+    controls = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
+    flows = torch.stack([torch.stack([x[:, 1], c.expand(50)], 1) for c in controls[:, 0]], 1)  # double integrator
+    d = label_transitions(x, flows, controls, costates=4, seed=2)
+    assert len(d) == 200 and torch.equal(d.x[:4], x[:1].expand(4, 2))
+    assert torch.allclose(torch.linalg.vector_norm(d.p, dim=1), torch.ones(200, dtype=torch.float64))
+    assert torch.allclose(d.h, exact_h(d.x, d.p)) and torch.equal(d.u[:, 0], torch.sign(d.p[:, 1]))
+    again = label_transitions(x, flows, controls, costates=4, seed=2)
+    assert torch.equal(again.p, d.p)
+    with pytest.raises(ValueError, match="flows"):
+        label_transitions(x, flows[:, :2], controls)
