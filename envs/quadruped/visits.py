@@ -29,7 +29,7 @@ from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import POLICY_FILE, LowLevelPolicy
 from envs.quadruped.walker import Walker
 
-__all__ = ["COMMANDS", "CORNERS", "collect_visits", "load_visits"]
+__all__ = ["COMMANDS", "CORNERS", "collect_visits", "condensed_visits", "load_visits"]
 
 # The paper's six commands (v in {high, 0} x yaw rate in {-high, 0, high}), in our command box.
 COMMANDS = np.array([[COMMAND_HIGH[0], COMMAND_LOW[1]], [COMMAND_HIGH[0], 0.0], [COMMAND_HIGH[0], COMMAND_HIGH[1]],
@@ -121,3 +121,19 @@ def load_visits(out_dir) -> dict:
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     assert out["full"].shape[1] == FULL_DIM
     return out
+
+
+def condensed_visits(visits: dict, encoder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """x_c of the visited states [N, 8], of their successors [N, 6, 8], and the mask
+    [N] of states none of whose branches fell (the ones to learn from)."""
+    from envs.quadruped.body import Body
+    from envs.quadruped.latent import features, rigid_part
+
+    body = Body()
+    full, nxt = visits["full"], visits["next"]
+    feats = np.stack([features(body, f) for f in full])
+    feats_next = np.stack([[features(body, f) for f in row] for row in nxt])
+    x = np.concatenate([rigid_part(full), encoder.encode(feats)], 1)
+    z_next = encoder.encode(feats_next.reshape(-1, feats.shape[1])).reshape(len(full), nxt.shape[1], -1)
+    x_next = np.concatenate([rigid_part(nxt), z_next], 2)
+    return x, x_next, ~visits["fell"].astype(bool).any(1)
