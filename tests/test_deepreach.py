@@ -115,6 +115,11 @@ def test_save_and_load_round_trip(tmp_path):
     assert torch.equal(loaded.value(x, 0.2), v.value(x, 0.2))
     assert torch.equal(loaded.grad(x, 0.2), v.grad(x, 0.2))
     assert loaded.contains(torch.tensor([[0.0, 0.0, 7.0], [3.5, 0.0, 0.0]])).tolist() == [True, False]
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(1)}, str(tmp_path / "bad.safetensors"), metadata={"meta": "{not json"})
+    with pytest.raises(ValueError, match="bad.safetensors is not a saved NeuralValue"):
+        NeuralValue.load(tmp_path / "bad.safetensors")
 
 
 def test_bad_settings_and_times_raise():

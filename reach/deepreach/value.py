@@ -125,8 +125,11 @@ class NeuralValue:
     def load(cls, path, failure_margin: Margin | None = None, device=None) -> NeuralValue:
         with safe_open(str(path), framework="pt") as f:
             header = f.metadata() or {}
-        meta = json.loads(header.get("meta", "{}"))
-        if meta.get("format") != FORMAT:
+        try:
+            meta = json.loads(header.get("meta", "{}"))
+        except json.JSONDecodeError:
+            meta = {}
+        if not isinstance(meta, dict) or meta.get("format") != FORMAT:
             raise ValueError(f"{path} is not a saved NeuralValue")
         c = meta["config"]
         net = SIREN(c["in_dim"], c["width"], c["hidden_layers"], c["omega"])
