@@ -4,16 +4,23 @@ default threshold."""
 
 from __future__ import annotations
 
+import copy
+import pickle
 import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 
 import gymnasium as gym
+import numpy as np
 import torch
 from tqdm.auto import tqdm
 
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
 
-__all__ = ["rollout_samples", "verify_certificate"]
+__all__ = ["env_rollouts", "rollout_samples", "verify_certificate"]
+
+FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
 
 
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
@@ -33,11 +40,87 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         hold_steps = max(1, round(period / box.dt)) if period else 1
     gen = torch.Generator().manual_seed(seed)
     states = problem.state_box.sample(n_samples, generator=gen, dtype=torch.float64)
+    if getattr(env.unwrapped, "partial_state", False):
+        steps = max(1, round(problem.horizon / env.unwrapped.dt))
+        with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
+            starts, costs = env_rollouts(env, cert.policy, problem.margin, states, steps, seed=seed,
+                                         progress=bar.update)
+        values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
+        return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
     with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
         costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
                               progress=bar.update)
     return values, costs.double(), hold_steps
+
+
+def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
+                 workers: int = 2, batch: int = 64, progress=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-loop rollouts through copies of the env itself, for envs whose
+    ``state`` does not determine them (``partial_state``: the quadruped's x_c
+    leaves its legs out, so a black box set from x_c every step would redraw them).
+
+    Each start is put in with ``reset(seed=seed + i, options={"state": x_i})``,
+    then ``steps`` env steps under u = policy(x) (one control per step, the
+    filter's period). Returns (the states the rollouts really started from, as
+    read after the reset [N, n]; J = min of l along each rollout [N], FELL where
+    the env reported a failure l does not see: ``info["fell"]``). ``batch``
+    copies per worker run in lockstep, so the policy sees batches.
+    """
+    states = states.double()
+    parts = [(i, min(i + batch, len(states))) for i in range(0, len(states), batch)]
+    payload = pickle.dumps((env.unwrapped, policy, margin))
+    jobs = [(states[a:b].numpy(), seed + a, steps) for a, b in parts]
+    starts, costs = [], []
+    if workers <= 1 or len(jobs) == 1:
+        _rollout_init(payload)
+        results = map(_rollout_batch, jobs)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_rollout_init,
+                                   initargs=(payload,))
+        results = pool.map(_rollout_batch, jobs)
+    try:
+        for x0, cost in results:
+            starts.append(x0)
+            costs.append(cost)
+            if progress is not None:
+                progress(len(cost))
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    return torch.from_numpy(np.concatenate(starts)), torch.from_numpy(np.concatenate(costs))
+
+
+_ROLLOUT: tuple | None = None
+
+
+def _rollout_init(payload: bytes) -> None:
+    global _ROLLOUT
+    torch.set_num_threads(1)
+    _ROLLOUT = pickle.loads(payload)
+
+
+def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray]:
+    env, policy, margin = _ROLLOUT
+    states, seed, steps = args
+    copies = [copy.deepcopy(env) for _ in range(len(states))]
+    for i, (e, s) in enumerate(zip(copies, states)):
+        e.reset(seed=seed + i, options={"state": s})
+    x = np.stack([e.state for e in copies])
+    start = x.copy()
+    cost = margin(torch.from_numpy(x)).double().numpy()
+    done = np.zeros(len(x), dtype=bool)
+    for _ in range(steps):
+        u = policy(torch.from_numpy(x)).detach().double().numpy()
+        for j, e in enumerate(copies):
+            if done[j]:
+                continue
+            _, _, terminated, _, info = e.step(u[j].astype(e.action_space.dtype))
+            x[j] = e.state
+            cost[j] = FELL if info.get("fell") else min(cost[j], float(margin(torch.from_numpy(x[j:j + 1]))[0]))
+            done[j] = terminated
+    return start, cost
 
 
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,

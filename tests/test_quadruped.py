@@ -233,3 +233,37 @@ def test_quadruped_black_box_over_full_states_in_worker_processes(small_env):
         assert torch.equal(one.step(x, u)[0], pool.step(x, u)[0])
     finally:
         pool.close()
+
+
+class ConstantCommand:
+    """A policy for the rollout test (module level: it travels to worker processes)."""
+
+    control_dim = 2
+
+    def __call__(self, x, t=0.0):
+        import torch
+
+        return torch.tensor([[1.5, 0.0]], dtype=torch.float64).expand(len(x), 2)
+
+
+def test_verification_rollouts_run_through_env_copies(small_env):
+    import torch
+
+    from safe_gym.verification import env_rollouts
+
+    starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0],
+                           [-1.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    margin = small_env.failure_margin
+    x0, cost = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=1, batch=2)
+    x0_pool, cost_pool = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=2, batch=2)
+    assert torch.equal(x0, x0_pool) and torch.equal(cost, cost_pool)
+    np.testing.assert_allclose(x0[:, :6].numpy(), starts[:, :6].numpy(), atol=1e-6)
+    for i, start in enumerate(starts):  # the same rollout by hand
+        small_env.reset(seed=4 + i, options={"state": start.numpy()})
+        lowest = float(margin(small_env.state))
+        for _ in range(5):
+            _, _, done, _, info = small_env.step(np.array([1.5, 0.0], np.float32))
+            lowest = -1e9 if info["fell"] else min(lowest, float(margin(small_env.state)))
+            if done:
+                break
+        assert cost[i].item() == pytest.approx(lowest)

@@ -71,6 +71,9 @@ def goal_seeking_action(state, goal, speed: float = COMMAND_HIGH[0], gain: float
 
 class QuadrupedEnv(gym.Env):
     metadata = {"render_modes": []}
+    # x_c does not determine the body (the legs are summarised by z): rollouts must run
+    # through the env itself, not through a black box set from x_c at every step.
+    partial_state = True
 
     def __init__(self, control_dt: float = 0.1, obstacles=((0.0, 0.0),), obstacle_radius: float = OBSTACLE_RADIUS,
                  goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0), policy: LowLevelPolicy | None = None,
