@@ -327,3 +327,22 @@ def test_labels_from_recorded_flows_of_a_finite_control_set():
     assert torch.equal(again.p, d.p)
     with pytest.raises(ValueError, match="flows"):
         label_transitions(x, flows[:, :2], controls)
+
+
+def test_a_classifier_u_psi_picks_from_a_finite_control_set(tmp_path):
+    gen = torch.Generator().manual_seed(1)
+    x = 2 * torch.rand(2000, 2, generator=gen, dtype=torch.float64) - 1
+    controls = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
+    flows = torch.stack([torch.stack([x[:, 1], c.expand(2000)], 1) for c in controls[:, 0]], 1)
+    d = label_transitions(x, flows, controls, seed=0)
+    net, _ = train_control(d, PROBLEM, (32,), FitSettings(epochs=10, batch_size=100), control_set=controls,
+                           progress=False)
+    h_net, _ = train_hamiltonian(d, PROBLEM, (16,), FitSettings(epochs=1), progress=False)
+    est = NeuralHamiltonian(h_net, PROBLEM.control_box, net, control_set=controls.tolist())
+    u = est.optimal_control(d.x[:500], d.p[:500])
+    assert set(u[:, 0].tolist()) <= {-1.0, 0.0, 1.0}
+    assert float((u[:, 0] == torch.sign(d.p[:500, 1])).double().mean()) > 0.9  # u* = sign(p_2)
+    est.save(tmp_path)
+    assert torch.equal(NeuralHamiltonian.load(tmp_path).optimal_control(d.x[:50], d.p[:50]), u[:50])
+    with pytest.raises(ValueError, match="control_set"):
+        train_control(d, PROBLEM, control_set=[[0.5]], progress=False)

@@ -61,7 +61,9 @@ class NeuralHamiltonian(Hamiltonian):
 
     h_net:       a SupportNet of the state (n), or an MLP [x, p^] (2n) -> 1.
     u_net:       MLP [x, p^] (2n) -> m normalised controls, or None (then
-                 ``optimal_control`` raises).
+                 ``optimal_control`` raises); with ``control_set`` [K, m] (a finite
+                 set, the quadruped's six commands) a classifier [x, p^] -> K
+                 logits whose argmax picks the control.
     margin:      a conservative shift (the controller's Hamiltonian lowered, so
                  the tube can only grow), to keep the learned tube on the safe
                  side of the fit's error: a number c >= 0 gives H^ - c |p|, a
@@ -75,15 +77,19 @@ class NeuralHamiltonian(Hamiltonian):
 
     def __init__(self, h_net: SupportNet | MLP, control_box: Box, u_net: MLP | None = None, *,
                  dissipation: str = "network", flow_bound: Sequence[float] | None = None,
-                 margin: float | Sequence[float] = 0.0) -> None:
+                 margin: float | Sequence[float] = 0.0, control_set: Sequence[Sequence[float]] | None = None) -> None:
         self.support = isinstance(h_net, SupportNet)
         n2 = 2 * h_net.n if self.support else h_net.config["in_dim"]
         if not self.support and (n2 % 2 or h_net.config["out_dim"] != 1):
             raise ValueError(f"h_net must map [x, p] (2n inputs) to 1 output, got {n2} -> {h_net.config['out_dim']}")
         super().__init__(n2 // 2, control_box.dim)
         self.margin = _check_margin(margin, self.state_dim)
-        if u_net is not None and (u_net.config["in_dim"] != n2 or u_net.config["out_dim"] != control_box.dim):
-            raise ValueError(f"u_net must map {n2} inputs to {control_box.dim} controls")
+        self.control_set = None if control_set is None else [[float(v) for v in u] for u in control_set]
+        outputs = control_box.dim if control_set is None else len(self.control_set)
+        if control_set is not None and any(len(u) != control_box.dim for u in self.control_set):
+            raise ValueError(f"control_set must hold controls of {control_box.dim} numbers")
+        if u_net is not None and (u_net.config["in_dim"] != n2 or u_net.config["out_dim"] != outputs):
+            raise ValueError(f"u_net must map {n2} inputs to {outputs} outputs")
         if dissipation not in DISSIPATION:
             raise ValueError(f"dissipation must be one of {DISSIPATION}, got {dissipation!r}")
         if dissipation == "dataset" and (flow_bound is None or len(flow_bound) != self.state_dim):
@@ -128,6 +134,8 @@ class NeuralHamiltonian(Hamiltonian):
         norm = torch.linalg.vector_norm(p, dim=1)
         unit = p / torch.clamp(norm, min=TINY)[:, None]
         z = self.u_net(torch.cat([x, unit], dim=1).to(self._dtype)).to(x.dtype)
+        if self.control_set is not None:
+            return torch.tensor(self.control_set, dtype=x.dtype, device=x.device)[z.argmax(1)]
         u = unnormalise_controls(z, self.control_box)
         lo, hi = self.control_box.tensors(x.device, x.dtype)
         return torch.minimum(torch.maximum(u, lo), hi)
@@ -171,7 +179,8 @@ class NeuralHamiltonian(Hamiltonian):
         """h_net.safetensors (and u_net.safetensors) in ``directory``; returns the file names."""
         directory = Path(directory)
         meta = {"control_low": list(self.control_box.low), "control_high": list(self.control_box.high),
-                "dissipation": self.dissipation_mode, "flow_bound": self.flow_bound, "margin": self.margin}
+                "dissipation": self.dissipation_mode, "flow_bound": self.flow_bound, "margin": self.margin,
+                "control_set": self.control_set}
         save_net(self.h_net, directory / "h_net.safetensors", **meta)
         names = ["h_net.safetensors"]
         if self.u_net is not None:
@@ -187,7 +196,7 @@ class NeuralHamiltonian(Hamiltonian):
         u_net = load_net(u_path, device)[0] if u_path.exists() else None
         box = Box(tuple(meta["control_low"]), tuple(meta["control_high"]))
         return cls(h_net, box, u_net, dissipation=meta["dissipation"], flow_bound=meta["flow_bound"],
-                   margin=meta.get("margin", 0.0))
+                   margin=meta.get("margin", 0.0), control_set=meta.get("control_set"))
 
 
 def _check_margin(margin, n: int) -> float | list[float]:
@@ -301,14 +310,28 @@ def train_hamiltonian(data: Dataset, problem: ReachProblem, hidden: Sequence[int
 
 
 def train_control(data: Dataset, problem: ReachProblem, hidden: Sequence[int] = (64, 64),
-                  settings: FitSettings | None = None, *, checkpoint=None, progress: bool = True) -> tuple[MLP, dict]:
-    """Fit u_psi to the maximising controls (normalised to [-10, 10], MAE as in the paper)."""
+                  settings: FitSettings | None = None, *, control_set=None, checkpoint=None,
+                  progress: bool = True) -> tuple[MLP, dict]:
+    """Fit u_psi to the maximising controls (normalised to [-10, 10], MAE as in the
+    paper), or with ``control_set`` [K, m] a classifier of which of the K controls
+    maximises (cross-entropy; every label must be one of them)."""
     settings = settings or FitSettings()
-    net = _net(problem, problem.control_dim, hidden, settings.seed + 1)
-    target = normalise_controls(data.u, problem.control_box).float()
+    if control_set is None:
+        net = _net(problem, problem.control_dim, hidden, settings.seed + 1)
+        target = normalise_controls(data.u, problem.control_box).float()
 
-    def per_sample(pred, target, weight):
-        return (pred - target).abs().sum(1) * weight
+        def per_sample(pred, target, weight):
+            return (pred - target).abs().sum(1) * weight
+    else:
+        options = torch.as_tensor(control_set, dtype=torch.float64)
+        match = (data.u.double()[:, None, :] - options[None]).abs().amax(2) < 1e-9  # [N, K]
+        if not bool(match.any(1).all()):
+            raise ValueError("every label of the dataset must be one of control_set's controls")
+        net = _net(problem, len(options), hidden, settings.seed + 1)
+        target = match.float().argmax(1)[:, None].float()
+
+        def per_sample(pred, target, weight):
+            return torch.nn.functional.cross_entropy(pred, target[:, 0].long(), reduction="none") * weight
 
     history = fit(net, _inputs(data), target, per_sample, settings, None, checkpoint=checkpoint, progress=progress,
                   desc="u_psi")
