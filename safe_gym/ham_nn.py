@@ -17,11 +17,11 @@ import torch
 
 from reach import ReachProblem
 from reach.blackbox import BlackBox
-from reach.dataset import FACE_DEPTH, Dataset, collect, toward_faces
+from reach.dataset import FACE_DEPTH, Dataset, collect, label_transitions, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
 from reach.training import FitSettings
 
-__all__ = ["HamNNSettings", "augmentation_data", "learn_hamiltonian"]
+__all__ = ["HamNNSettings", "augmentation_data", "learn_from_transitions", "learn_hamiltonian"]
 
 
 @dataclass(frozen=True)
@@ -92,6 +92,40 @@ def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSetti
     flow_bound = data.flow_abs_max.amax(0).tolist()
     estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
                                   flow_bound=flow_bound, margin=settings.margin)
+    if settings.calibrated_margin:
+        estimator.margin = calibrate_margin(estimator, data, settings.fit, settings.margin_quantile,
+                                            settings.calibrated_margin)
+        info["margin"] = estimator.margin
+    return estimator, info
+
+
+def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: HamNNSettings, *, work_dir,
+                           corners_only: bool = False, costates: int = 4, seed: int = 0,
+                           progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+    """Ham-NN (or, ``corners_only``, Ham-CA) from recorded flows of a finite control
+    set, for envs whose states are visited rather than drawn (``visited_transitions``:
+    x [N, n], flows [N, K, n], controls [K, m], corners). Each state gets
+    ``costates`` unit costates (``reach.dataset.label_transitions``); H_nu is the
+    support function of K learned velocity vectors (exact for K controls), u_psi a
+    classifier over the controls."""
+    work_dir = Path(work_dir)
+    keep = list(transitions["corners"]) if corners_only else list(range(len(transitions["controls"])))
+    controls = torch.as_tensor(transitions["controls"], dtype=torch.float64)[keep]
+    flows = torch.as_tensor(transitions["flows"], dtype=torch.float64)[:, keep]
+    data = label_transitions(torch.as_tensor(transitions["x"]), flows, controls, costates, seed)
+    tag = "ca" if corners_only else "nn"
+    started = time.perf_counter()
+    h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit, architecture="support",
+                                      vertices=len(keep), checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
+    info = {"samples": len(data), "controls": controls.tolist(), "h_net": _summary(h_hist),
+            "h_seconds": time.perf_counter() - started}
+    started = time.perf_counter()
+    u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=controls,
+                                  checkpoint=work_dir / f"u_net_{tag}.ckpt", progress=progress)
+    info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
+    estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
+                                  flow_bound=data.flow_abs_max.amax(0).tolist(), margin=settings.margin,
+                                  control_set=controls.tolist())
     if settings.calibrated_margin:
         estimator.margin = calibrate_margin(estimator, data, settings.fit, settings.margin_quantile,
                                             settings.calibrated_margin)

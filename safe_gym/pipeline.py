@@ -19,7 +19,7 @@ from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, problem_data
 from safe_gym.estimators import make_estimator
-from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_hamiltonian
+from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_from_transitions, learn_hamiltonian
 from safe_gym.problem import problem_from_env
 
 __all__ = ["compute_certificate"]
@@ -77,7 +77,27 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                      checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
 
     learned, learned_info = None, None
-    if method == "ham-nn":
+    visited = getattr(env.unwrapped, "visited_transitions", None)
+    if visited is not None and method in ("ham-nn", "ham-ca"):
+        # States that cannot be drawn (the quadruped's): learn from visited ones.
+        if checkpoint is not None:
+            raise ValueError(f"method={method!r} on {type(env.unwrapped).__name__} learns from visited states "
+                             "and solves after it: pass work_dir=, not checkpoint=")
+        hs = ham_nn or HamNNSettings()
+        if work_dir is not None:
+            Path(work_dir).mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as wd:
+            t0 = time.perf_counter()
+            transitions = visited(Path(wd) / "transitions", seed=seed, progress=progress)
+            collect_s = time.perf_counter() - t0
+            learned, learned_info = learn_from_transitions(transitions, problem, hs, work_dir=wd,
+                                                           corners_only=method == "ham-ca", seed=seed,
+                                                           progress=progress)
+            learned_info.update(settings=_jsonable(hs.to_json()), collect_seconds=collect_s)
+            t0 = time.perf_counter()
+            value = solve_with(learned, tag=Path(wd) / f"value_{method}")
+            learned_info["solve_seconds"] = time.perf_counter() - t0
+    elif method == "ham-nn":
         if checkpoint is not None:
             raise ValueError("checkpoint= resumes one solve; method='ham-nn' solves per round: pass work_dir=")
         hs = ham_nn or HamNNSettings()

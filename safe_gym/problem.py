@@ -14,6 +14,17 @@ from reach.hamiltonian import ControlAffineHamiltonian
 __all__ = ["problem_from_env", "reference_hamiltonian"]
 
 
+class _AsTensor:
+    """l(x) as a torch tensor, whatever the env's margin returns (a class, not a
+    lambda: a problem must pickle to reach worker processes)."""
+
+    def __init__(self, margin: Callable) -> None:
+        self.margin = margin
+
+    def __call__(self, x):
+        return torch.as_tensor(self.margin(x))
+
+
 def problem_from_env(env: gym.Env, *, state_low: Sequence[float] | None = None,
                      state_high: Sequence[float] | None = None,
                      periodic_dims: Sequence[int] | None = None,
@@ -44,7 +55,7 @@ def problem_from_env(env: gym.Env, *, state_low: Sequence[float] | None = None,
         state_box=Box(tuple(np.asarray(data["state_low"], dtype=float)),
                       tuple(np.asarray(data["state_high"], dtype=float))),
         control_box=Box(tuple(space.low.astype(float)), tuple(space.high.astype(float))),
-        failure_margin=lambda x: torch.as_tensor(margin(x)),
+        failure_margin=_AsTensor(margin),
         horizon=float(data["horizon"]),
         periodic_dims=tuple(data["periodic_dims"] or ()),
         state_names=None if data["state_names"] is None else tuple(data["state_names"]),

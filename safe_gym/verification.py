@@ -43,8 +43,7 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     if getattr(env.unwrapped, "partial_state", False):
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-            starts, costs = env_rollouts(env, cert.policy, problem.margin, states, steps, seed=seed,
-                                         progress=bar.update)
+            starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
@@ -62,7 +61,9 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
 
     Each start is put in with ``reset(seed=seed + i, options={"state": x_i})``,
     then ``steps`` env steps under u = policy(x) (one control per step, the
-    filter's period). Returns (the states the rollouts really started from, as
+    filter's period). ``margin``: l on [B, n] tensors, picklable (it travels to
+    the workers), or None for the env's own ``failure_margin``. Returns (the
+    states the rollouts really started from, as
     read after the reset [N, n]; J = min of l along each rollout [N], FELL where
     the env reported a failure l does not see: ``info["fell"]``). ``batch``
     copies per worker run in lockstep, so the policy sees batches.
@@ -103,6 +104,9 @@ def _rollout_init(payload: bytes) -> None:
 
 def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray]:
     env, policy, margin = _ROLLOUT
+    if margin is None:
+        def margin(x):
+            return torch.as_tensor(np.asarray(env.failure_margin(x.numpy()), dtype=np.float64))
     states, seed, steps = args
     copies = [copy.deepcopy(env) for _ in range(len(states))]
     for i, (e, s) in enumerate(zip(copies, states)):

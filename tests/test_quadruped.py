@@ -175,7 +175,8 @@ def small_env(tmp_path_factory):
     from envs.quadruped.latent import Autoencoder
 
     path = random_policy(tmp_path_factory.mktemp("q") / "p.safetensors")
-    return QuadrupedEnv(policy=LowLevelPolicy.load(path), encoder=Autoencoder().eval())
+    return QuadrupedEnv(policy=LowLevelPolicy.load(path), encoder=Autoencoder().eval(),
+                        visits={"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 15})
 
 
 def test_quadruped_env_passes_the_checkers(small_env):
@@ -267,3 +268,29 @@ def test_verification_rollouts_run_through_env_copies(small_env):
             if done:
                 break
         assert cost[i].item() == pytest.approx(lowest)
+
+
+@pytest.mark.parametrize("method", ["ham-ca", "ham-nn"])
+def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method):
+    import safe_gym
+    from reach.deepreach import DeepReachSettings
+    from reach.training import FitSettings
+    from safe_gym.ham_nn import HamNNSettings
+    from safe_gym.verification import verify_certificate
+
+    fit = FitSettings(epochs=2, batch_size=64)
+    hs = HamNNSettings(hidden=(16,), fit=fit, control_hidden=(16,), control_fit=fit)
+    dr = DeepReachSettings(width=16, numpoints=64, iterations=6, pretrain_iters=2, counter_end=4, checkpoint_every=3)
+    cert = safe_gym.compute_certificate(small_env, method=method, solver="deepreach", ham_nn=hs, deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    info = cert.provenance["ham_nn"]
+    assert len(info["controls"]) == (4 if method == "ham-ca" else 6) and info["samples"] > 0
+    x = np.array([1.0, 1.0, 0.3, 0.5, 0.0, 0.0, 0.0, 0.0])
+    assert np.isfinite(cert.value_at(x))
+    action = cert.safe_action_at(x).tolist()
+    assert action in [list(map(float, c)) for c in info["controls"]]
+    results = verify_certificate(cert, small_env, n_samples=40, epsilons=(0.2,), beta=0.01, progress=False)
+    assert results[0].samples == 40 and cert.provenance["verification"]["hold_steps"] == 1
+    cert.save(tmp_path / "c")
+    loaded = safe_gym.Certificate.load(tmp_path / "c", env=small_env)
+    assert loaded.value_at(x) == pytest.approx(cert.value_at(x))

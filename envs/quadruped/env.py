@@ -25,6 +25,7 @@ or at the goal (within 0.3 m); the reward is the progress towards the goal, less
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -77,7 +78,7 @@ class QuadrupedEnv(gym.Env):
 
     def __init__(self, control_dt: float = 0.1, obstacles=((0.0, 0.0),), obstacle_radius: float = OBSTACLE_RADIUS,
                  goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0), policy: LowLevelPolicy | None = None,
-                 encoder: Autoencoder | None = None) -> None:
+                 encoder: Autoencoder | None = None, visits: dict | None = None) -> None:
         self.walker = Walker(policy)
         self.encoder = encoder or Autoencoder.load()
         self.policy_steps = self.walker.policy_steps(control_dt)
@@ -92,6 +93,8 @@ class QuadrupedEnv(gym.Env):
         big = np.array([50, 50, math.pi, 10, 10, 20, 20, 20], np.float32)
         self.observation_space = spaces.Box(-big, big)
         self._x = np.zeros(8)
+        # How much walking ``visited_transitions`` records (envs.quadruped.visits.collect_visits).
+        self.visit_settings = {"n_chunks": 40, "runs_per_chunk": 5, "steps_per_run": 200, **(visits or {})}
 
     # -- the safety problem as data -------------------------------------------------
 
@@ -108,6 +111,26 @@ class QuadrupedEnv(gym.Env):
 
     def goal_seeking_action(self) -> np.ndarray:
         return goal_seeking_action(self._x, self.goal)
+
+    def visited_transitions(self, out_dir, *, seed: int = 0, progress: bool = True) -> dict:
+        """The data Ham-NN and Ham-CA learn from, for a body whose states are visited,
+        not drawn: x [N, 8] visited x_c, flows [N, 6, 8] = (x_c' - x_c) / dt (yaw
+        wrapped) under each of ``controls`` [6, 2] (the paper's six commands), and
+        ``corners``, the indices of Ham-CA's four. States with a fallen branch are
+        left out. The collection (``envs.quadruped.visits``, sized by the env's
+        ``visits=`` argument) resumes in ``out_dir``."""
+        from envs.quadruped.visits import COMMANDS, CORNERS, collect_visits, condensed_visits
+
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        policy_path = out_dir / "policy.safetensors"
+        self.walker.policy.save(policy_path)  # the policy this env walks with, whatever its origin
+        visits = collect_visits(out_dir / "visits", seed=seed, dt=self.dt, policy_path=policy_path, progress=progress,
+                                **self.visit_settings)
+        x, x_next, ok = condensed_visits(visits, self.encoder)
+        diff = x_next - x[:, None, :]
+        diff[..., 2] = (diff[..., 2] + math.pi) % (2 * math.pi) - math.pi
+        return {"x": x[ok], "flows": diff[ok] / self.dt, "controls": COMMANDS.copy(), "corners": list(CORNERS)}
 
     # -- gymnasium ----------------------------------------------------------------------
 

@@ -9,13 +9,15 @@ still is a command too). The episode ends when the body falls (torso below
 ``max_steps`` policy steps.
 
 Reward per step: 2 for staying up, less the tracking errors |v_x - v_x^c| +
-0.5 |v_y| + 0.5 |r - r^c| and small penalties on the vertical and tilting
+0.5 |v_y| + YAW_WEIGHT |r - r^c| and small penalties on the vertical and tilting
 velocities, the torques and their changes; falling costs 10. The errors enter as
 absolute values, not through the exp(-e^2 / sigma^2) kernels of legged-locomotion
 work: from a standing start a kernel is flat (a first trial with it stood still
 for 450k steps, earning the yaw term), an absolute error pulls towards the command
 from anywhere. The bonus for staying up must outweigh what a flailing body pays
-per step, or the policy learns to fall early (a second trial, with 1, did).
+per step, or the policy learns to fall early (a second trial, with 1, did). The
+yaw weight was 0.5 for the first 1.68M steps of the shipped policy's training,
+which learned to walk forward but not to turn; it is 1.5 from there on.
 """
 
 from __future__ import annotations
@@ -33,11 +35,12 @@ COMMAND_LOW = (0.0, -1.0)
 COMMAND_HIGH = (1.5, 1.0)
 FALL_PENALTY = 10.0
 ALIVE = 2.0
+YAW_WEIGHT = 1.5
 
 
 def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action) -> float:
     vx, vy, yaw_rate = twist
-    error = abs(vx - command[0]) + 0.5 * abs(vy) + 0.5 * abs(yaw_rate - command[1])
+    error = abs(vx - command[0]) + 0.5 * abs(vy) + YAW_WEIGHT * abs(yaw_rate - command[1])
     return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
                  - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
 
