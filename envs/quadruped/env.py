@@ -43,7 +43,8 @@ __all__ = ["QuadrupedEnv", "failure_margin", "get_full_state", "goal_seeking_act
 
 OBSTACLE_RADIUS = 0.5
 HORIZON = 1.0
-# The reach box of x_c (the paper's positions and lateral speed; our command box's speeds).
+# The reach box of x_c (the paper's positions and lateral speed; our command box's speeds;
+# z from the autoencoder file's range of the visited states where it records one).
 STATE_LOW = (-2.0, -2.0, -math.pi, -0.25, -0.5, -1.5, -0.3, -0.3)
 STATE_HIGH = (2.0, 2.0, math.pi, 1.75, 0.5, 1.5, 0.3, 0.3)
 GOAL_RADIUS = 0.3
@@ -88,6 +89,10 @@ class QuadrupedEnv(gym.Env):
         self.goal = np.asarray(goal, dtype=np.float64)
         self.start_low, self.start_high = np.asarray(start_low, float), np.asarray(start_high, float)
         self.state_low, self.state_high = STATE_LOW, STATE_HIGH
+        meta = getattr(self.encoder, "meta", {})
+        if "z_low" in meta:  # the z box: the range the autoencoder gave the visited states
+            self.state_low = (*STATE_LOW[:6], *meta["z_low"])
+            self.state_high = (*STATE_HIGH[:6], *meta["z_high"])
         self.state_names, self.periodic_dims, self.horizon = CONDENSED_NAMES, (2,), HORIZON
         self.action_space = spaces.Box(np.array(COMMAND_LOW, np.float32), np.array(COMMAND_HIGH, np.float32))
         big = np.array([50, 50, math.pi, 10, 10, 20, 20, 20], np.float32)

@@ -30,19 +30,23 @@ def main() -> None:
     ap.add_argument("--steps-per-run", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--epochs", type=int, default=30)
+    ap.add_argument("--batch", type=int, default=512, help="the paper's 10,000 is for its 1M states")
+    ap.add_argument("--policy", help="the low-level policy file (default: the shipped one)")
+    ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--export", required=True)
     args = ap.parse_args()
     torch.set_num_threads(2)
     started = time.perf_counter()
-    visits = collect_visits(args.visits, args.chunks, args.runs_per_chunk, args.steps_per_run, args.seed)
+    visits = collect_visits(args.visits, args.chunks, args.runs_per_chunk, args.steps_per_run, args.seed,
+                            workers=args.workers, policy_path=args.policy)
     collected = time.perf_counter() - started
     body = Body()
     x = np.stack([features(body, f) for f in visits["full"]])
     x_next = np.stack([[features(body, f) for f in row] for row in visits["next"]])
     started = time.perf_counter()
-    model, info = train_autoencoder(x, x_next, epochs=args.epochs, seed=args.seed)
+    model, info = train_autoencoder(x, x_next, epochs=args.epochs, batch=args.batch, seed=args.seed)
     info.update(states=len(x), collect_seconds=collected, train_seconds=time.perf_counter() - started,
-                visits=str(args.visits))
+                visits=str(args.visits), policy=str(args.policy or "shipped"))
     model.save(args.export, **info)
     print(json.dumps({k: v for k, v in info.items() if k != "loss"}))
 
