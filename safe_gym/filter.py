@@ -26,7 +26,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     action applied on an intervention is the candidate whose worst V along its
     best such continuation is highest. Cost: (1 + k + ... + k^(d-1)) simulated
     periods when passing through and k times that when intervening, for k
-    candidates. In both modes a state outside the certificate's box counts as unsafe.
+    candidates. In both modes a state outside the certificate's box counts as
+    unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
+    around the failure set wide enough that leaving them means being far from it
+    (the quadruped's box around its obstacle).
 
     threshold defaults to the certificate's (the verified delta, else 0).
     ``intervention_penalty`` is subtracted from the reward on intervened steps
@@ -52,15 +55,19 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
-                 lookahead_depth: int = 2, set_state=None, get_state=None) -> None:
+                 lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe") -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+        if outside not in ("unsafe", "pass"):
+            raise ValueError(f"outside must be 'unsafe' or 'pass', got {outside!r}")
+        self.outside_rule = outside
         if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
                 or lookahead_depth < 1:
             raise ValueError(f"lookahead_depth must be an integer >= 1, got {lookahead_depth!r}")
         gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, threshold=threshold, mode=mode,
                                                  intervention_penalty=intervention_penalty,
-                                                 clip_actions=clip_actions, lookahead_depth=lookahead_depth)
+                                                 clip_actions=clip_actions, lookahead_depth=lookahead_depth,
+                                                 outside=outside)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -89,7 +96,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         outside = not cert.contains_at(state)
         value = cert.value_at(state)
         safety = {"value": value, "threshold": self.threshold, "outside": outside}
-        if self.mode == "lookahead":
+        if outside and self.outside_rule == "pass":
+            unsafe = False
+        elif self.mode == "lookahead":
             predicted = self._predict.step_one(state, agent)
             score, safety["predicted_value"] = self._score(state, agent, self.depth, predicted, with_value=True)
             unsafe = outside or score < self.threshold

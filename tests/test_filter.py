@@ -44,6 +44,12 @@ def test_outside_the_box_is_unsafe_and_counted(small_certificate):
     env.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})  # px 5.5 > the box's 5
     _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
     assert info["safety"]["outside"] and info["safety"]["intervened"]
+    passing = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="pass")
+    passing.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})
+    _, _, _, _, info = passing.step(np.zeros(2, dtype=np.float32))
+    assert info["safety"]["outside"] and not info["safety"]["intervened"]
+    with pytest.raises(ValueError, match="outside"):
+        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="maybe")
 
 
 def test_lookahead_predicts_one_control_period(small_certificate):
