@@ -53,14 +53,14 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
 
 def episode(env, filtered: bool, max_steps: int) -> dict:
     xs, acted = [], []
-    for k in range(max_steps):
+    while len(xs) < max_steps:
         action = env.unwrapped.goal_seeking_action()
         _, _, terminated, truncated, info = env.step(action)
         xs.append(env.unwrapped.state[:2].copy())
         acted.append(bool(filtered and info["safety"]["intervened"]))
         if terminated or truncated:
             break
-    return {"failed": bool(info["failure"]), "goal": bool(info.get("goal_reached")), "steps": k + 1,
+    return {"failed": bool(info["failure"]), "goal": bool(info.get("goal_reached")), "steps": len(xs),
             "path": np.array(xs), "acted": np.array(acted)}
 
 
@@ -152,7 +152,8 @@ def main() -> None:
     for m, r in rows.items():
         lines.append(f"| {m} | {r['mu_0.01']:.2f} % | {r['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
                      f"{r['verification_seconds']:.0f} |")
-    lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | |", "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | |",
+    lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | |",
+              "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | |",
               "", f"Filter demo ({args.runs} PD runs from starts with V > delta(1e-3)):", "",
               "| | failures | goal rate | mean time to goal (s) |", "|---|---|---|---|"]
     for name, d in demo.items():
