@@ -68,10 +68,15 @@ def filter_demo(cert, runs: int, seed: int, max_steps: int = 300) -> dict:
     """PD runs from starts with V > delta, unfiltered and filtered, the same starts."""
     base = gym.make("safe_gym/Quadruped-v0")
     starts, rng = [], np.random.default_rng(seed)
-    while len(starts) < runs:
+    for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
         _, info = base.reset(seed=int(rng.integers(2 ** 31)))
         if cert.value_at(base.unwrapped.state) > cert.threshold:
             starts.append(info["full_state"])
+        if len(starts) == runs:
+            break
+    if not starts:
+        raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
+    runs = len(starts)
     out = {}
     for name in ("unfiltered", "filtered"):
         env = gym.make("safe_gym/Quadruped-v0")
@@ -121,7 +126,8 @@ def main() -> None:
     if args.quick:
         args.iterations, args.width, args.points, args.samples, args.runs = 200, 32, 500, 2000, 3
     torch.set_num_threads(2)
-    env = gym.make("safe_gym/Quadruped-v0")
+    visits = {"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 100} if args.quick else {}
+    env = gym.make("safe_gym/Quadruped-v0", visits=visits)
     pre = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, numpoints=args.points, iterations=args.iterations, pretrain_iters=pre,
                            counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995)
@@ -132,6 +138,8 @@ def main() -> None:
     for method in ("ham-nn", "ham-ca"):
         certs[method], rows[method] = certify(env, method, dr, hs, args.samples, work)
         print(method, rows[method], flush=True)
+    if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
+        raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples: no filter demo")
     demo = filter_demo(certs["ham-nn"], args.runs, seed=0)
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
