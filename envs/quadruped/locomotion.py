@@ -15,9 +15,10 @@ absolute values, not through the exp(-e^2 / sigma^2) kernels of legged-locomotio
 work: from a standing start a kernel is flat (a first trial with it stood still
 for 450k steps, earning the yaw term), an absolute error pulls towards the command
 from anywhere. The bonus for staying up must outweigh what a flailing body pays
-per step, or the policy learns to fall early (a second trial, with 1, did). The
-yaw weight was 0.5 for the first 1.68M steps of the shipped policy's training,
-which learned to walk forward but not to turn; it is 1.5 from there on.
+per step, or the policy learns to fall early (a second trial, with 1, did). With
+YAW_WEIGHT 0.5 the shipped policy (1.68M steps) walks forward on command but has
+not learned to turn; continuing with 1.5 lost the forward tracking within 1.3M
+more steps (an experiment, not shipped).
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ COMMAND_LOW = (0.0, -1.0)
 COMMAND_HIGH = (1.5, 1.0)
 FALL_PENALTY = 10.0
 ALIVE = 2.0
-YAW_WEIGHT = 1.5
+YAW_WEIGHT = 0.5
 
 
 def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action) -> float:
