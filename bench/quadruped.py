@@ -139,7 +139,11 @@ def main() -> None:
         certs[method], rows[method] = certify(env, method, dr, hs, args.samples, work)
         print(method, rows[method], flush=True)
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
-        raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples: no filter demo")
+        message = f"delta(1e-3) is infinite with {args.samples:,} samples: no filter demo"
+        if args.quick:  # the smoke run's 2,000 samples cannot certify 1e-3 at beta = 1e-10
+            print(message)
+            return
+        raise SystemExit(message)
     demo = filter_demo(certs["ham-nn"], args.runs, seed=0)
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
