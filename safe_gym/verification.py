@@ -115,16 +115,18 @@ def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray]:
     start = x.copy()
     cost = margin(torch.from_numpy(x)).double().numpy()
     done = np.zeros(len(x), dtype=bool)
+    fell = np.zeros(len(x), dtype=bool)
     for _ in range(steps):
         u = policy(torch.from_numpy(x)).detach().double().numpy()
         for j, e in enumerate(copies):
-            if done[j]:
+            if done[j]:  # a finished rollout keeps its last state: l there is already counted
                 continue
             _, _, terminated, _, info = e.step(u[j].astype(e.action_space.dtype))
             x[j] = e.state
-            cost[j] = FELL if info.get("fell") else min(cost[j], float(margin(torch.from_numpy(x[j:j + 1]))[0]))
+            fell[j] |= bool(info.get("fell"))
             done[j] = terminated
-    return start, cost
+        cost = np.minimum(cost, margin(torch.from_numpy(x)).double().numpy())  # one batched l per step
+    return start, np.where(fell, FELL, cost)
 
 
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,

@@ -98,6 +98,17 @@ def test_policy_file_round_trip(tmp_path):
     assert loaded.meta == {"note": "x"} and np.all(np.abs(loaded.act(obs)) <= 1)
     with pytest.raises(FileNotFoundError, match="train_policy"):
         LowLevelPolicy.load(tmp_path / "missing.safetensors")
+    with pytest.raises(ValueError, match="finite"):
+        policy.act(np.full(4, np.nan))
+    with pytest.raises(ValueError, match=r"\[4\]"):
+        policy.act(np.zeros(5))
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    with pytest.raises(ValueError, match="junk.safetensors is not a saved low-level policy"):
+        LowLevelPolicy.load(tmp_path / "junk.safetensors")
+    from envs.quadruped.latent import Autoencoder
+
+    with pytest.raises(ValueError, match="p.safetensors is not a saved autoencoder"):
+        Autoencoder.load(tmp_path / "p.safetensors")
 
 
 def random_policy(path, seed=0):
@@ -212,6 +223,10 @@ def test_quadruped_state_from_x_c_sets_the_torso_and_failures_are_reported(small
     assert terminated and info["failure"] and info["cost"] == 1.0 and reward < 0
     with pytest.raises(ValueError, match="8 finite"):
         small_env.reset(options={"state": np.zeros(3)})
+    small_env.reset(seed=0)
+    for bad in ([np.nan, 0.0], [1.0, 0.0, 0.0]):
+        with pytest.raises(ValueError, match="2 finite"):
+            small_env.step(np.array(bad, np.float32))
 
 
 def test_quadruped_black_box_over_full_states_in_worker_processes(small_env):

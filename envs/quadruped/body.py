@@ -2,8 +2,8 @@
 
 Why the Ant: it installs offline with ``gymnasium[mujoco]`` (its XML ships inside
 Gymnasium's wheel; we load it from there and commit no copy), its capsule
-geometry steps about ten times faster than a meshed Unitree model, and PPO on
-these 2 cores learns a command-tracking gait for it within an hour. The body
+geometry steps 0.05 s of physics in about 0.44 ms here, and PPO on these 2 cores
+learned to walk forward on command in 1.7M steps (about 35 minutes). The body
 is 1.2 m across the feet; its torso is a sphere of radius 0.25 m, eight hinge
 joints (hip and ankle per leg), torques in [-1, 1] x 150.
 

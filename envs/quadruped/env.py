@@ -2,7 +2,8 @@
 
 Action: a twist command (v_x^c [m/s], yaw_rate^c [rad/s]) in the box the
 low-level policy was trained on; each step holds it for ``control_dt`` = 0.1 s
-(two policy steps of 0.05 s, the policy choosing the joint torques).
+(two policy steps of 0.05 s, the policy choosing the joint torques). A command
+outside the box is clipped to it; a NaN or a wrong length raises ValueError.
 
 State and observation: the condensed state x_c = (p_x, p_y, yaw, v_x, v_y,
 yaw_rate, z_1, z_2) of ``envs.quadruped.latent`` (positions in m, velocities in
@@ -157,7 +158,10 @@ class QuadrupedEnv(gym.Env):
         return self._obs(), {"full_state": body.get_full()}
 
     def step(self, action):
-        command = np.clip(np.asarray(action, dtype=np.float64).reshape(2), COMMAND_LOW, COMMAND_HIGH)
+        command = np.asarray(action, dtype=np.float64)
+        if command.size != 2 or not np.isfinite(command).all():
+            raise ValueError(f"a command is 2 finite numbers (v_x, yaw_rate), got {action!r}")
+        command = np.clip(command.reshape(2), COMMAND_LOW, COMMAND_HIGH)  # the box's rule: clipped
         before = np.linalg.norm(self._x[:2] - self.goal)
         fell = self.walker.walk(command, self.policy_steps)
         self._x = self._read()

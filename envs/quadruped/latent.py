@@ -14,16 +14,14 @@ come in with the learning rate reset (1e-3 then 1e-4, x0.9 per epoch).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
 import numpy as np
 import torch
-from safetensors import safe_open
-from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from envs.quadruped._files import load_arrays, save_arrays
 from envs.quadruped.body import NQ, Body, heading_frame_velocity, yaw_of
 
 __all__ = ["CONDENSED_NAMES", "FEATURES", "LATENT_FILE", "Autoencoder", "condensed", "features",
@@ -73,22 +71,19 @@ class Autoencoder(torch.nn.Module):
         return self.encoder(torch.as_tensor(np.asarray(feats), dtype=torch.float32)).double().numpy()
 
     def save(self, path, **meta) -> None:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file({k: v.contiguous() for k, v in self.state_dict().items()}, str(tmp),
-                  metadata={"meta": json.dumps(meta)})
-        tmp.replace(path)
+        save_arrays(path, {k: v.detach().numpy().copy() for k, v in self.state_dict().items()}, meta)
 
     @classmethod
     def load(cls, path=None) -> Autoencoder:
         path = Path(path or LATENT_FILE)
         if not path.exists():
             raise FileNotFoundError(f"no autoencoder at {path}: train one with train_autoencoder")
-        with safe_open(str(path), "pt") as f:
-            meta = json.loads(f.metadata()["meta"])
+        arrays, meta = load_arrays(path, "autoencoder", ("encoder.0.weight",))
         model = cls()
-        model.load_state_dict(load_file(str(path)))
+        try:
+            model.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items()})
+        except RuntimeError as e:
+            raise ValueError(f"{path} is not a saved autoencoder of this shape ({e})") from None
         model.meta = meta
         return model.eval()
 

@@ -9,11 +9,11 @@ a few microseconds, which matters in the black box's worker processes.
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+
+from envs.quadruped._files import load_arrays, save_arrays
 
 __all__ = ["POLICY_FILE", "LowLevelPolicy", "tracking_error"]
 
@@ -36,8 +36,11 @@ class LowLevelPolicy:
         return self.weights[0].shape[1]
 
     def act(self, obs) -> np.ndarray:
-        """[obs_dim] or [B, obs_dim] -> actions in [-1, 1]."""
-        h = np.clip((np.asarray(obs, np.float64) - self.mean) * self.scale, -self.clip_obs, self.clip_obs)
+        """[obs_dim] or [B, obs_dim] -> actions in [-1, 1]; raises for another width or NaN."""
+        obs = np.asarray(obs, np.float64)
+        if obs.shape[-1:] != (self.obs_dim,) or obs.ndim > 2 or not np.isfinite(obs).all():
+            raise ValueError(f"observations must be finite, [{self.obs_dim}] or [B, {self.obs_dim}]; got {obs.shape}")
+        h = np.clip((obs - self.mean) * self.scale, -self.clip_obs, self.clip_obs)
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h = np.tanh(h @ w.T + b)
         return np.clip(h @ self.weights[-1].T + self.biases[-1], -1.0, 1.0)
@@ -47,12 +50,7 @@ class LowLevelPolicy:
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
         header = {"clip_obs": self.clip_obs, "epsilon": self.epsilon, "layers": len(self.weights), **self.meta}
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(tmp),
-                  metadata={"meta": json.dumps(header)})
-        tmp.replace(path)
+        save_arrays(path, {k: np.ascontiguousarray(v) for k, v in tensors.items()}, header)
 
     @classmethod
     def load(cls, path=None) -> LowLevelPolicy:
@@ -61,11 +59,7 @@ class LowLevelPolicy:
         if not path.exists():
             raise FileNotFoundError(f"no low-level policy at {path}: train one with "
                                     "python -m envs.quadruped.train_policy")
-        from safetensors import safe_open
-
-        with safe_open(str(path), "np") as f:
-            header = json.loads(f.metadata()["meta"])
-        t = load_file(str(path))
+        t, header = load_arrays(path, "low-level policy", ("obs_mean", "obs_var", "layer0.weight"))
         n = header.pop("layers")
         return cls(t["obs_mean"], t["obs_var"], [t[f"layer{i}.weight"] for i in range(n)],
                    [t[f"layer{i}.bias"] for i in range(n)], clip_obs=header.pop("clip_obs"),

@@ -119,7 +119,8 @@ def load_visits(out_dir) -> dict:
             raise ValueError(f"{path} is missing: run collect_visits again with the same arguments")
         parts.append(load_file(str(path)))
     out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
-    assert out["full"].shape[1] == FULL_DIM
+    if out["full"].shape[1] != FULL_DIM:
+        raise ValueError(f"{out_dir} holds states of {out['full'].shape[1]} numbers, not {FULL_DIM}")
     return out
 
 

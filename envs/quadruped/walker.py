@@ -77,7 +77,7 @@ def transitions(full, commands, seconds: float = 0.1, workers: int | None = None
     own = pool is None
     pool = pool or make_pool(workers, policy_path)
     try:
-        parts = np.array_split(np.arange(len(full)), max(1, min(len(full), 4 * pool._max_workers)))
+        parts = np.array_split(np.arange(len(full)), max(1, min(len(full), 16)))  # a few jobs per worker
         jobs = [(full[i], commands[i], seconds) for i in parts if len(i)]
         return np.concatenate(list(pool.map(_run, jobs)))
     finally:

@@ -354,6 +354,8 @@ def margin_weights(residuals: torch.Tensor, p_abs: torch.Tensor, quantile: float
         raise ValueError(f"residuals [N] and p_abs [N, n] must share N, got {tuple(residuals.shape)} and "
                          f"{tuple(p_abs.shape)}")
     r, a = residuals.detach().double(), p_abs.detach().double()
+    if not (bool(torch.isfinite(r).all()) and bool(torch.isfinite(a).all())):
+        raise ValueError("residuals and p_abs must be finite")
     scale = max(float(r.abs().max()), 1e-12)  # the weights' natural size, for a well-scaled search
     raw = torch.zeros(a.shape[1], dtype=torch.float64, requires_grad=True)
     opt = torch.optim.Adam([raw], lr=0.05)
