@@ -121,11 +121,12 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=100_000, help="verification samples")
     ap.add_argument("--runs", type=int, default=100, help="filter demo runs")
     ap.add_argument("--work-dir", default="runs/quadruped_bench")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
         args.iterations, args.width, args.points, args.samples, args.runs = 200, 32, 500, 2000, 3
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     visits = {"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 100} if args.quick else {}
     env = gym.make("safe_gym/Quadruped-v0", visits=visits)
     pre = min(1000, args.iterations // 10)
