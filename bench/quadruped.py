@@ -16,7 +16,7 @@ and a trajectory plot.
 from __future__ import annotations
 
 import argparse
-import time
+import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -25,6 +25,7 @@ import torch
 from _report import BENCH, command, machine, write
 
 import safe_gym
+from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margin, obstacle_frame_state
 from reach.deepreach import DeepReachSettings
 from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
@@ -35,20 +36,30 @@ PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
 EPSILONS = (1e-2, 1e-3)
 
 
-def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, work: Path) -> tuple:
-    start = time.perf_counter()
+def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
+            work: Path) -> tuple:
+    """Certify and verify, or load the verified certificate an earlier run left in ``work``."""
+    path = work / f"{method}.cert"
+    if path.exists():
+        cert = safe_gym.Certificate.load(path, env=env)
+        if cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta:
+            return cert, row_of(cert)
     cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
                                         work_dir=work / method)
-    row = {"training_seconds": time.perf_counter() - start, **{k: cert.provenance["ham_nn"][k] for k in
-                                                              ("collect_seconds", "samples", "solve_seconds")}}
-    start = time.perf_counter()
-    results = verify_certificate(cert, env, samples, EPSILONS, 1e-10)
-    row["verification_seconds"] = time.perf_counter() - start
-    for r in results:
-        row[f"mu_{r.epsilon:g}"] = r.mu
-        row[f"delta_{r.epsilon:g}"] = r.delta
-    cert.save(work / f"{method}.cert")
-    return cert, row
+    verify_certificate(cert, env, samples, EPSILONS, beta)
+    cert.save(path)
+    return cert, row_of(cert)
+
+
+def row_of(cert) -> dict:
+    """The table's figures, from what the certificate records of its making."""
+    learned, check = cert.provenance["ham_nn"], cert.provenance["verification"]
+    row = {"training_seconds": cert.provenance["seconds"], "verification_seconds": check["seconds"],
+           **{k: learned[k] for k in ("collect_seconds", "samples", "solve_seconds")}}
+    for r in check["results"]:
+        row[f"mu_{r['epsilon']:g}"] = r["mu"]
+        row[f"delta_{r['epsilon']:g}"] = r["delta"]
+    return row
 
 
 def episode(env, filtered: bool, max_steps: int) -> dict:
@@ -64,13 +75,25 @@ def episode(env, filtered: bool, max_steps: int) -> dict:
             "path": np.array(xs), "acted": np.array(acted)}
 
 
+def field_envs(cert) -> tuple:
+    """The demo's field as (plain env, filtered env): the certificate, made for one obstacle
+    at the origin, reads each state in the frame of the obstacle whose box holds the robot."""
+    kwargs = {**cert.provenance["env_kwargs"], "obstacles": FIELD, "goal": FIELD_GOAL}
+    plain, filtered = gym.make("safe_gym/Quadruped-v0", **kwargs), gym.make("safe_gym/Quadruped-v0", **kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the field's env arguments differ from the certificate's on purpose
+        cert.bind(filtered, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    wrapped = safe_gym.SafetyFilterWrapper(filtered, cert, get_state=obstacle_frame_state, outside="pass")
+    return plain, wrapped
+
+
 def filter_demo(cert, runs: int, seed: int, max_steps: int = 300) -> dict:
-    """PD runs from starts with V > delta, unfiltered and filtered, the same starts."""
-    base = gym.make("safe_gym/Quadruped-v0")
+    """PD runs through the field from starts with V > delta, unfiltered and filtered, the same starts."""
+    plain, filtered = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
     for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
-        _, info = base.reset(seed=int(rng.integers(2 ** 31)))
-        if cert.value_at(base.unwrapped.state) > cert.threshold:
+        _, info = plain.reset(seed=int(rng.integers(2 ** 31)))
+        if cert.value_at(obstacle_frame_state(plain)) > cert.threshold:
             starts.append(info["full_state"])
         if len(starts) == runs:
             break
@@ -78,36 +101,35 @@ def filter_demo(cert, runs: int, seed: int, max_steps: int = 300) -> dict:
         raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
     runs = len(starts)
     out = {}
-    for name in ("unfiltered", "filtered"):
-        env = gym.make("safe_gym/Quadruped-v0")
-        if name == "filtered":
-            env = safe_gym.SafetyFilterWrapper(env, cert, outside="pass")
+    for name, env in (("unfiltered", plain), ("filtered", filtered)):
         rows = []
         for full in starts:
             env.reset(options={"full_state": full})
             rows.append(episode(env, name == "filtered", max_steps))
         reached = [r["steps"] * 0.1 for r in rows if r["goal"]]
         out[name] = {"failures": sum(r["failed"] for r in rows), "goal_rate": sum(r["goal"] for r in rows) / runs,
-                     "mean_time_to_goal": float(np.mean(reached)) if reached else None, "runs": rows}
+                     "mean_time_to_goal": float(np.mean(reached)) if reached else None,
+                     "interventions": int(sum(r["acted"].sum() for r in rows)), "runs": rows}
     return out
 
 
-def plot(demo: dict, env, path: Path) -> None:
+def plot(demo: dict, path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 5), sharey=True)
+    fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
     for ax, name in zip(axes, ("unfiltered", "filtered")):
-        for c in env.unwrapped.obstacles:
-            ax.add_patch(plt.Circle(c, env.unwrapped.obstacle_radius, color="k", alpha=0.3))
-        ax.plot(*env.unwrapped.goal, "g*", ms=14)
+        for c in FIELD:
+            ax.add_patch(plt.Circle(c, OBSTACLE_RADIUS, color="k", alpha=0.3))
+        ax.plot(*FIELD_GOAL, "g*", ms=14)
         for r in demo[name]["runs"][:30]:
             ax.plot(r["path"][:, 0], r["path"][:, 1], color="r" if r["failed"] else "b", lw=0.8)
             if r["acted"].any():
                 ax.plot(r["path"][r["acted"], 0], r["path"][r["acted"], 1], "o", color="orange", ms=2)
-        ax.set_title(f"{name}: {demo[name]['failures']} failures")
+        ax.set_title(f"{name}: {demo[name]['failures']} failures, goal rate {demo[name]['goal_rate']:.2f} "
+                     "(orange: the filter acted)")
         ax.set_aspect("equal")
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
@@ -119,13 +141,15 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--points", type=int, default=5000)
     ap.add_argument("--samples", type=int, default=100_000, help="verification samples")
+    ap.add_argument("--beta", type=float, default=1e-10, help="verification confidence: 1 - beta")
     ap.add_argument("--runs", type=int, default=100, help="filter demo runs")
     ap.add_argument("--work-dir", default="runs/quadruped_bench")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
-        args.iterations, args.width, args.points, args.samples, args.runs = 200, 32, 500, 2000, 3
+        # beta 0.2: 2,000 samples cannot certify eps = 1e-3 at 1e-10, and the demo needs a finite delta
+        args.iterations, args.width, args.points, args.samples, args.runs, args.beta = 200, 32, 500, 2000, 3, 0.2
     torch.set_num_threads(args.threads)
     visits = {"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 100} if args.quick else {}
     env = gym.make("safe_gym/Quadruped-v0", visits=visits)
@@ -137,18 +161,14 @@ def main() -> None:
     work = Path(args.work_dir)
     rows, certs = {}, {}
     for method in ("ham-nn", "ham-ca"):
-        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, work)
+        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work)
         print(method, rows[method], flush=True)
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
-        message = f"delta(1e-3) is infinite with {args.samples:,} samples: no filter demo"
-        if args.quick:  # the smoke run's 2,000 samples cannot certify 1e-3 at beta = 1e-10
-            print(message)
-            return
-        raise SystemExit(message)
+        raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
     demo = filter_demo(certs["ham-nn"], args.runs, seed=0)
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
-        plot(demo, env, figure)
+        plot(demo, figure)
     info = machine()
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__, **rows, "paper": PAPER,
               "filter": {k: {m: v for m, v in d.items() if m != "runs"} for k, d in demo.items()}}
@@ -157,7 +177,7 @@ def main() -> None:
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations; verification "
-        f"{args.samples:,} env rollouts, beta = 1e-10.",
+        f"{args.samples:,} env rollouts, beta = {args.beta:g}.",
         "",
         "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | training (s) | verification (s) |",
         "|---|---|---|---|---|",
@@ -167,11 +187,15 @@ def main() -> None:
                      f"{r['verification_seconds']:.0f} |")
     lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | |",
               "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | |",
-              "", f"Filter demo ({args.runs} PD runs from starts with V > delta(1e-3)):", "",
-              "| | failures | goal rate | mean time to goal (s) |", "|---|---|---|---|"]
+              "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
+              f"{FIELD_GOAL} (30 s at most), from the env's random starts with V > delta(1e-3) in their obstacle's "
+              f"frame; the filter at delta(1e-3) = {certs['ham-nn'].threshold:.3g} (Ham-NN, value mode, "
+              "`get_state=obstacle_frame_state`). Plot: `bench/results/quadruped_filter.png`.", "",
+              "| | failures | goal rate | mean time to goal (s) | filtered steps |", "|---|---|---|---|---|"]
     for name, d in demo.items():
         t = d["mean_time_to_goal"]
-        lines.append(f"| {name} | {d['failures']} | {d['goal_rate']:.2f} | {'' if t is None else f'{t:.1f}'} |")
+        lines.append(f"| {name} | {d['failures']} | {d['goal_rate']:.2f} | {'' if t is None else f'{t:.1f}'} | "
+                     f"{d['interventions']} |")
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:

@@ -336,3 +336,40 @@ def test_quadruped_v0_makes_from_the_shipped_files():
     check_env(env.unwrapped, skip_render_check=True)
     obs, _ = env.reset(seed=0)
     assert obs.shape == (8,) and env.unwrapped.state_low[6:] == tuple(env.unwrapped.encoder.meta["z_low"])
+
+
+def test_a_field_is_filtered_in_the_frame_of_the_obstacle_whose_box_holds_the_robot(small_env, tmp_path):
+    import warnings
+
+    import safe_gym
+    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, field_spacing, obstacle_frame_state
+    from reach.deepreach import DeepReachSettings
+    from reach.training import FitSettings
+    from safe_gym.ham_nn import HamNNSettings
+
+    centres = np.array(FIELD)
+    gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1)[np.triu_indices(len(centres), 1)]
+    assert gaps.min() > field_spacing() > 2 * 2.0  # apart enough, and the boxes (half-width 2) are disjoint
+    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
+                         encoder=small_env.encoder)
+    x = np.array([5.0, 1.5, 0.3, 0.5, 0.0, 0.0, 0.0, 0.0])
+    field.reset(options={"state": x})
+    local = obstacle_frame_state(field)
+    np.testing.assert_allclose(local[:2], field.state[:2] - centres[1])  # the second obstacle's frame
+    np.testing.assert_array_equal(local[2:], field.state[2:])
+    assert failure_margin(local) == pytest.approx(field.failure_margin(field.state))
+
+    fit = FitSettings(epochs=1, batch_size=64)
+    hs = HamNNSettings(hidden=(8,), fit=fit, control_hidden=(8,), control_fit=fit)
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
+    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", ham_nn=hs, deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the field's env arguments differ from the one obstacle's on purpose
+        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
+                                            outside="pass")
+    filtered.reset(options={"state": x})
+    _, _, _, _, info = filtered.step(np.array([1.5, 0.0], np.float32))
+    assert not info["safety"]["outside"] and info["safety"]["intervened"]  # inside the second obstacle's box
+    assert info["safety"]["value"] == pytest.approx(cert.value_at(local))

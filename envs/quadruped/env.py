@@ -21,6 +21,12 @@ above 1 m, or tipped past ~73 degrees). l sees only the obstacles: a fall is not
 a function of x_c; ``info["fell"]`` reports it. The episode ends on a failure
 or at the goal (within 0.3 m); the reward is the progress towards the goal, less
 ``info["cost"]``.
+
+A field: ``obstacles=FIELD, goal=FIELD_GOAL`` (three cylinders). A certificate
+computed for the one obstacle at the origin filters it: bind it with
+``get_state=obstacle_frame_state`` (x_c seen from the obstacle whose box holds the
+robot) and the one obstacle's ``failure_margin``; exact while the centres are more
+than ``field_spacing()`` apart.
 """
 
 from __future__ import annotations
@@ -40,7 +46,8 @@ from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import LowLevelPolicy
 from envs.quadruped.walker import Walker
 
-__all__ = ["QuadrupedEnv", "failure_margin", "get_full_state", "goal_seeking_action", "set_full_state"]
+__all__ = ["FIELD", "FIELD_GOAL", "QuadrupedEnv", "failure_margin", "field_spacing", "get_full_state",
+           "goal_seeking_action", "obstacle_frame_state", "set_full_state"]
 
 OBSTACLE_RADIUS = 0.5
 HORIZON = 1.0
@@ -50,6 +57,9 @@ STATE_LOW = (-2.0, -2.0, -math.pi, -0.25, -0.5, -1.5, -0.3, -0.3)
 STATE_HIGH = (2.0, 2.0, math.pi, 1.75, 0.5, 1.5, 0.3, 0.3)
 GOAL_RADIUS = 0.3
 LEG_SCALE = (0.5, 1.5)  # joint angles of a state set from x_c: standing pose x U[0.5, 1.5]
+# The filter demo's field: three obstacles more than ``field_spacing()`` apart, the goal past them.
+FIELD = ((0.0, 0.0), (5.5, 0.8), (11.0, -0.8))
+FIELD_GOAL = (14.0, 0.0)
 
 
 def failure_margin(x, obstacles=((0.0, 0.0),), radius: float = OBSTACLE_RADIUS):
@@ -61,6 +71,30 @@ def failure_margin(x, obstacles=((0.0, 0.0),), radius: float = OBSTACLE_RADIUS):
     x = np.asarray(x, dtype=np.float64)
     d = np.linalg.norm(x[..., None, :2] - np.asarray(obstacles, dtype=np.float64), axis=-1)
     return d.min(-1) - radius
+
+
+def field_spacing(horizon: float = HORIZON, radius: float = OBSTACLE_RADIUS) -> float:
+    """The distance between obstacle centres above which one obstacle's certificate
+    serves each obstacle of a field: a robot in an obstacle's box (within half-width x
+    sqrt(2) of its centre) cannot reach another obstacle's failure set within the
+    horizon at the box's largest speed. The Ant on a flat floor moves the same
+    anywhere, so the one-obstacle tube, moved to each centre, is each obstacle's;
+    with this spacing the field's tube is their union."""
+    half_width = max(abs(STATE_LOW[0]), STATE_HIGH[0], abs(STATE_LOW[1]), STATE_HIGH[1])
+    speed = math.hypot(max(abs(STATE_LOW[3]), STATE_HIGH[3]), max(abs(STATE_LOW[4]), STATE_HIGH[4]))
+    return half_width * math.sqrt(2) + speed * horizon + radius
+
+
+def obstacle_frame_state(env) -> np.ndarray:
+    """x_c with the position measured from the obstacle whose certificate box holds the
+    robot (the nearest in the max-norm; boxes of obstacles ``field_spacing()`` apart
+    do not overlap): the ``get_state`` under which a certificate computed for one
+    obstacle at the origin filters a field of them."""
+    base = env.unwrapped
+    x = base.state
+    k = int(np.argmin(np.abs(x[None, :2] - base.obstacles).max(axis=1)))
+    x[:2] -= base.obstacles[k]
+    return x
 
 
 def goal_seeking_action(state, goal, speed: float = COMMAND_HIGH[0], gain: float = 2.0) -> np.ndarray:
