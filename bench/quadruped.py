@@ -71,44 +71,51 @@ def episode(env, filtered: bool, max_steps: int) -> dict:
         acted.append(bool(filtered and info["safety"]["intervened"]))
         if terminated or truncated:
             break
-    return {"failed": bool(info["failure"]), "goal": bool(info.get("goal_reached")), "steps": len(xs),
+    return {"failed": bool(info["failure"]), "fell": bool(info.get("fell")), "goal": bool(info.get("goal_reached")),
+            "steps": len(xs),
             "path": np.array(xs), "acted": np.array(acted)}
 
 
 def field_envs(cert) -> tuple:
-    """The demo's field as (plain env, filtered env): the certificate, made for one obstacle
-    at the origin, reads each state in the frame of the obstacle whose box holds the robot."""
+    """The demo's field as (plain env, env to filter): the certificate, made for one obstacle
+    at the origin, is bound to read each state in the frame of the obstacle whose box holds the robot."""
     kwargs = {**cert.provenance["env_kwargs"], "obstacles": FIELD, "goal": FIELD_GOAL}
-    plain, filtered = gym.make("safe_gym/Quadruped-v0", **kwargs), gym.make("safe_gym/Quadruped-v0", **kwargs)
+    plain, inner = gym.make("safe_gym/Quadruped-v0", **kwargs), gym.make("safe_gym/Quadruped-v0", **kwargs)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the field's env arguments differ from the certificate's on purpose
-        cert.bind(filtered, get_state=obstacle_frame_state, failure_margin=failure_margin)
-    wrapped = safe_gym.SafetyFilterWrapper(filtered, cert, get_state=obstacle_frame_state, outside="pass")
-    return plain, wrapped
+        cert.bind(inner, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    return plain, inner
 
 
-def filter_demo(cert, runs: int, seed: int, max_steps: int = 300) -> dict:
-    """PD runs through the field from starts with V > delta, unfiltered and filtered, the same starts."""
-    plain, filtered = field_envs(cert)
+def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 300) -> dict:
+    """PD runs through the field, unfiltered and filtered at each threshold, from the same
+    starts: the env's random starts outside the verified BRT (outside the certificate's box,
+    or V > the certificate's delta, in the frame of their obstacle)."""
+    plain, inner = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
     for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
         _, info = plain.reset(seed=int(rng.integers(2 ** 31)))
-        if cert.value_at(obstacle_frame_state(plain)) > cert.threshold:
+        local = obstacle_frame_state(plain)
+        if not cert.contains_at(local) or cert.value_at(local) > cert.threshold:
             starts.append(info["full_state"])
         if len(starts) == runs:
             break
     if not starts:
         raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
     runs = len(starts)
+    envs = {"unfiltered": plain, **{name: safe_gym.SafetyFilterWrapper(inner, cert, threshold=t, outside="pass",
+                                                                      get_state=obstacle_frame_state)
+                                    for name, t in thresholds.items()}}
     out = {}
-    for name, env in (("unfiltered", plain), ("filtered", filtered)):
+    for name, env in envs.items():
         rows = []
         for full in starts:
             env.reset(options={"full_state": full})
-            rows.append(episode(env, name == "filtered", max_steps))
+            rows.append(episode(env, name != "unfiltered", max_steps))
         reached = [r["steps"] * 0.1 for r in rows if r["goal"]]
         out[name] = {"failures": sum(r["failed"] for r in rows), "goal_rate": sum(r["goal"] for r in rows) / runs,
                      "mean_time_to_goal": float(np.mean(reached)) if reached else None,
+                     "threshold": thresholds.get(name), "falls": sum(r["fell"] for r in rows),
                      "interventions": int(sum(r["acted"].sum() for r in rows)), "runs": rows}
     return out
 
@@ -119,8 +126,8 @@ def plot(demo: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(2, 1, figsize=(12, 7), sharex=True)
-    for ax, name in zip(axes, ("unfiltered", "filtered")):
+    fig, axes = plt.subplots(len(demo), 1, figsize=(12, 3.5 * len(demo)), sharex=True)
+    for ax, name in zip(axes, demo):
         for c in FIELD:
             ax.add_patch(plt.Circle(c, OBSTACLE_RADIUS, color="k", alpha=0.3))
         ax.plot(*FIELD_GOAL, "g*", ms=14)
@@ -152,7 +159,7 @@ def main() -> None:
         args.iterations, args.width, args.points, args.samples, args.runs, args.beta = 200, 32, 500, 2000, 3, 0.2
     torch.set_num_threads(args.threads)
     visits = {"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 100} if args.quick else {}
-    env = gym.make("safe_gym/Quadruped-v0", visits=visits)
+    env = gym.make("safe_gym/Quadruped-v0", **({"visits": visits} if visits else {}))
     pre = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, numpoints=args.points, iterations=args.iterations, pretrain_iters=pre,
                            counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995)
@@ -165,7 +172,9 @@ def main() -> None:
         print(method, rows[method], flush=True)
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
         raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
-    demo = filter_demo(certs["ham-nn"], args.runs, seed=0)
+    nn = certs["ham-nn"]
+    demo = filter_demo(nn, args.runs, seed=0, thresholds={"filtered, delta(1e-3)": nn.threshold,
+                                                          "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]})
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
         plot(demo, figure)
@@ -188,14 +197,16 @@ def main() -> None:
     lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | |",
               "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | |",
               "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
-              f"{FIELD_GOAL} (30 s at most), from the env's random starts with V > delta(1e-3) in their obstacle's "
-              f"frame; the filter at delta(1e-3) = {certs['ham-nn'].threshold:.3g} (Ham-NN, value mode, "
-              "`get_state=obstacle_frame_state`). Plot: `bench/results/quadruped_filter.png`.", "",
-              "| | failures | goal rate | mean time to goal (s) | filtered steps |", "|---|---|---|---|---|"]
+              f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
+              "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate in value mode with "
+              "`get_state=obstacle_frame_state`. Plot: `bench/results/quadruped_filter.png`.", "",
+              "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
+              "|---|---|---|---|---|---|"]
     for name, d in demo.items():
         t = d["mean_time_to_goal"]
-        lines.append(f"| {name} | {d['failures']} | {d['goal_rate']:.2f} | {'' if t is None else f'{t:.1f}'} | "
-                     f"{d['interventions']} |")
+        th = "" if d["threshold"] is None else f"{d['threshold']:.3g}"
+        lines.append(f"| {name} | {th} | {d['failures']} ({d['falls']}) | {d['goal_rate']:.2f} | "
+                     f"{'' if t is None else f'{t:.1f}'} | {d['interventions']} |")
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
