@@ -38,17 +38,33 @@ EPSILONS = (1e-2, 1e-3)
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
             work: Path) -> tuple:
-    """Certify and verify, or load the verified certificate an earlier run left in ``work``."""
+    """Certify and verify, or load the verified certificate an earlier run left in ``work``;
+    then verify a copy with falls judged by l alone (the paper's failure set), or load it."""
     path = work / f"{method}.cert"
-    if path.exists():
-        cert = safe_gym.Certificate.load(path, env=env)
-        if cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta:
-            return cert, row_of(cert)
-    cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
-                                        work_dir=work / method)
-    verify_certificate(cert, env, samples, EPSILONS, beta)
-    cert.save(path)
-    return cert, row_of(cert)
+    cert = load_verified(path, env, samples, beta)
+    if cert is None:
+        cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
+                                            work_dir=work / method)
+        verify_certificate(cert, env, samples, EPSILONS, beta)
+        cert.save(path)
+    by_l_path = work / f"{method}-falls-by-l.cert"
+    by_l = load_verified(by_l_path, env, samples, beta)
+    if by_l is None:
+        by_l = safe_gym.Certificate.load(path, env=env)
+        verify_certificate(by_l, env, samples, EPSILONS, beta, falls="margin")
+        by_l.save(by_l_path)
+    row = row_of(cert)
+    row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
+    row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]
+    return cert, row
+
+
+def load_verified(path: Path, env, samples: int, beta: float):
+    if not path.exists():
+        return None
+    cert = safe_gym.Certificate.load(path, env=env)
+    done = cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta
+    return cert if done else None
 
 
 def row_of(cert) -> dict:
@@ -188,14 +204,18 @@ def main() -> None:
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations; verification "
         f"{args.samples:,} env rollouts, beta = {args.beta:g}.",
         "",
-        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | training (s) | verification (s) |",
-        "|---|---|---|---|---|",
+        "mu = % of the box outside the verified safe set. A fall counts as a violation whatever V (the env's "
+        "failure); the last two columns verify the same certificate with a rollout that falls judged by l alone "
+        "(the paper's failure set: the obstacle).",
+        "",
+        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | training (s) | verification (s) | mu, l alone: 1e-2 / 1e-3 |",
+        "|---|---|---|---|---|---|",
     ]
     for m, r in rows.items():
         lines.append(f"| {m} | {r['mu_0.01']:.2f} % | {r['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
-                     f"{r['verification_seconds']:.0f} |")
-    lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | |",
-              "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | |",
+                     f"{r['verification_seconds']:.0f} | {r['by_l_mu_0.01']:.2f} % / {r['by_l_mu_0.001']:.2f} % |")
+    lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | | |",
+              "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | | |",
               "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate in value mode with "

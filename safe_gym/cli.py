@@ -109,7 +109,7 @@ def cmd_verify(args) -> int:
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = safe_gym.Certificate.load(args.certificate, env=env)
     results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
-                                 seed=args.seed, hold=args.hold)
+                                 seed=args.seed, hold=args.hold, falls=args.falls)
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
     print("|---|---|---|---|---|---|")
     for r in results:
@@ -199,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--beta", type=float, default=1e-10)
     p.add_argument("--rule", default="joint", choices=["joint", "conditional"])
     p.add_argument("--hold", default="control_period", choices=["control_period", "step"])
+    p.add_argument("--falls", default="violation", choices=["violation", "margin"],
+                   help="a reported fall (the quadruped's) is unsafe whatever V, or judged by l alone")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", help="certificate directory to write (default: the input, updated)")
     p.set_defaults(run=cmd_verify)

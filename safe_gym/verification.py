@@ -21,10 +21,11 @@ from safe_gym.certificate import Certificate
 __all__ = ["env_rollouts", "rollout_samples", "verify_certificate"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
+FALLS = ("violation", "margin")  # a fall is unsafe whatever V, or judged by l alone (the paper's failure set)
 
 
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
-                    progress: bool = True) -> tuple[torch.Tensor, torch.Tensor, int]:
+                    progress: bool = True, falls: str = "violation") -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
@@ -43,7 +44,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     if getattr(env.unwrapped, "partial_state", False):
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-            starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update)
+            starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
+                                         falls=falls)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
@@ -54,7 +56,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
 
 
 def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
-                 workers: int = 2, batch: int = 64, progress=None) -> tuple[torch.Tensor, torch.Tensor]:
+                 workers: int = 2, batch: int = 64, progress=None,
+                 falls: str = "violation") -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-loop rollouts through copies of the env itself, for envs whose
     ``state`` does not determine them (``partial_state``: the quadruped's x_c
     leaves its legs out, so a black box set from x_c every step would redraw them).
@@ -65,14 +68,18 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     the workers), or None for the env's own ``failure_margin``. Returns (the
     states the rollouts really started from, as
     read after the reset [N, n]; J = min of l along each rollout [N], FELL where
-    the env reported a failure l does not see: ``info["fell"]``). ``batch``
-    copies per worker run in lockstep, so the policy sees batches.
+    the env reported a failure l does not see: ``info["fell"]``; with
+    ``falls="margin"`` such a rollout keeps the min of l up to its fall, the
+    paper's failure set). ``batch`` copies per worker run in lockstep, so the
+    policy sees batches.
     """
+    if falls not in FALLS:
+        raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
     states = states.double()
     parts = [(i, min(i + batch, len(states))) for i in range(0, len(states), batch)]
     payload = pickle.dumps((env.unwrapped, policy, margin))
     jobs = [(states[a:b].numpy(), seed + a, steps) for a, b in parts]
-    starts, costs = [], []
+    starts, costs, fell = [], [], []
     if workers <= 1 or len(jobs) == 1:
         _rollout_init(payload)
         results = map(_rollout_batch, jobs)
@@ -82,15 +89,19 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
                                    initargs=(payload,))
         results = pool.map(_rollout_batch, jobs)
     try:
-        for x0, cost in results:
+        for x0, cost, down in results:
             starts.append(x0)
             costs.append(cost)
+            fell.append(down)
             if progress is not None:
                 progress(len(cost))
     finally:
         if pool is not None:
             pool.shutdown()
-    return torch.from_numpy(np.concatenate(starts)), torch.from_numpy(np.concatenate(costs))
+    cost = np.concatenate(costs)
+    if falls == "violation":
+        cost = np.where(np.concatenate(fell), FELL, cost)
+    return torch.from_numpy(np.concatenate(starts)), torch.from_numpy(cost)
 
 
 _ROLLOUT: tuple | None = None
@@ -102,7 +113,7 @@ def _rollout_init(payload: bytes) -> None:
     _ROLLOUT = pickle.loads(payload)
 
 
-def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray]:
+def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     env, policy, margin = _ROLLOUT
     if margin is None:
         def margin(x):
@@ -126,12 +137,13 @@ def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray]:
             fell[j] |= bool(info.get("fell"))
             done[j] = terminated
         cost = np.minimum(cost, margin(torch.from_numpy(x)).double().numpy())  # one batched l per step
-    return start, np.where(fell, FELL, cost)
+    return start, cost, fell
 
 
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
                        epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
-                       seed: int = 0, hold: str = "control_period", progress: bool = True) -> list[Verification]:
+                       seed: int = 0, hold: str = "control_period", progress: bool = True,
+                       falls: str = "violation") -> list[Verification]:
     """Verify ``cert`` on ``env`` at each epsilon; the certificate keeps the strictest.
 
     n_samples states are drawn uniformly in the certificate's box; from each,
@@ -140,6 +152,9 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     the filter does; ``env.unwrapped.dt``), "step" recomputes it every black-box
     step. The certificate's threshold becomes delta at the smallest epsilon,
     its epsilon and beta are set, and every result is kept in its provenance.
+    ``falls`` (envs that report ``info["fell"]``, rolled out through env copies):
+    "violation" counts a fall as unsafe whatever V (the env's failure);
+    "margin" judges the rollout by l alone (the paper's failure set).
     """
     if n_samples < 1 or not epsilons:
         raise ValueError("n_samples must be positive and epsilons non-empty")
@@ -150,11 +165,15 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     if hold not in ("control_period", "step"):
         raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
     started = time.perf_counter()
-    values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress)
+    if falls not in FALLS:
+        raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
+    values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
+                                                falls=falls)
     results = [select_delta(values.numpy(), costs.numpy(), eps, beta, rule) for eps in epsilons]
     strictest = min(results, key=lambda r: r.epsilon)
     cert.threshold, cert.epsilon, cert.beta = float(strictest.delta), strictest.epsilon, beta
     cert.provenance["verification"] = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps,
+                                       "falls": falls,
                                        "seconds": time.perf_counter() - started,
                                        "results": [r.to_json() for r in results]}
     return results

@@ -285,6 +285,29 @@ def test_verification_rollouts_run_through_env_copies(small_env):
         assert cost[i].item() == pytest.approx(lowest)
 
 
+def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
+    import torch
+
+    from envs.quadruped.walker import Walker
+    from safe_gym.verification import FELL, env_rollouts
+
+    starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0]],
+                          dtype=torch.float64)
+    real_walk = Walker.walk
+    monkeypatch.setattr(Walker, "walk", lambda self, c, n: real_walk(self, c, n) or True)  # every step falls
+    margin = small_env.failure_margin
+    _, violation = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1)
+    _, by_l = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1, falls="margin")
+    assert (violation == FELL).all()
+    for i, start in enumerate(starts):  # l at the start and after the one step that fell
+        small_env.reset(seed=4 + i, options={"state": start.numpy()})
+        before = float(margin(small_env.state))
+        small_env.step(np.array([1.5, 0.0], np.float32))
+        assert by_l[i].item() == pytest.approx(min(before, float(margin(small_env.state))))
+    with pytest.raises(ValueError, match="falls"):
+        env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls="ignore")
+
+
 @pytest.mark.parametrize("method", ["ham-ca", "ham-nn"])
 def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method):
     import safe_gym
