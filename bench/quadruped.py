@@ -3,13 +3,16 @@
 For Ham-NN (the six commands) and Ham-CA (the four corner commands): learn the
 Hamiltonian from visited states of `safe_gym/Quadruped-v0` and their six-command
 branches, solve with DeepReach on x_c (8-D, horizon of the env), verify with
-conformal prediction through env rollouts (eps = 1e-2, 1e-3, beta = 1e-10), and
-report mu_eps beside the paper's row. Then the filter demo: the PD goal seeker
-from random starts outside the verified BRT, with and without the
-SafetyFilterWrapper at delta(eps = 1e-3): failures, goal rate, time to goal,
-and a trajectory plot.
+conformal prediction through env rollouts (eps = 1e-2, 1e-3, beta = 1e-10; a
+fall counts as a violation, and a second verification judges falls by l alone,
+the paper's failure set), and report mu_eps beside the paper's row. Then the
+filter demo: the PD goal seeker through the obstacle field (FIELD) from random
+starts outside the verified BRT, with and without the SafetyFilterWrapper at
+delta(eps = 1e-3) (and at delta(1e-2)): failures, goal rate, time to goal, and
+a trajectory plot. Verified certificates left in --work-dir are reused.
 
     python bench/quadruped.py              # the defaults below (hours on 2 cores)
+    python bench/quadruped.py --iterations 8000 --samples 40000   # the sizes of the run in RESULTS.md
     python bench/quadruped.py --quick      # a smoke run
 """
 
@@ -70,8 +73,11 @@ def load_verified(path: Path, env, samples: int, beta: float):
 def row_of(cert) -> dict:
     """The table's figures, from what the certificate records of its making."""
     learned, check = cert.provenance["ham_nn"], cert.provenance["verification"]
-    row = {"training_seconds": cert.provenance["seconds"], "verification_seconds": check["seconds"],
-           **{k: learned[k] for k in ("collect_seconds", "samples", "solve_seconds")}}
+    # DeepReach's own clock runs on across resumed runs; the fits' clocks restart (small when resumed).
+    solve = cert.provenance["solver_info"]["seconds"]
+    row = {"training_seconds": learned["collect_seconds"] + learned["h_seconds"] + learned["u_seconds"] + solve,
+           "verification_seconds": check["seconds"], "solve_seconds": solve,
+           **{k: learned[k] for k in ("collect_seconds", "samples", "h_seconds", "u_seconds")}}
     for r in check["results"]:
         row[f"mu_{r['epsilon']:g}"] = r["mu"]
         row[f"delta_{r['epsilon']:g}"] = r["delta"]
