@@ -4,7 +4,8 @@
 transition puts a copy of the env in a full MuJoCo state (qpos, qvel, the
 policy's memory), runs one 0.1 s command (two policy steps, ten physics steps)
 and reads the full state back. The states are the bodies of random resets
-walked a few steps, the commands uniform in the command box. Measured with one
+walked a few steps (64 of them, repeated to the batch size), the commands
+uniform in the command box. Measured with one
 process and with a pool of worker processes (one per core); the ratio is the
 pool's gain, in the same run. The paper's Isaac Gym collection (1000 envs x
 1000 steps x 7 branches of 5 steps) has no per-transition figure to compare.
