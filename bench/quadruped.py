@@ -109,10 +109,12 @@ def field_envs(cert) -> tuple:
     return plain, inner
 
 
-def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 300) -> dict:
+def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 300, outside: str = "clip") -> dict:
     """PD runs through the field, unfiltered and filtered at each threshold, from the same
     starts: the env's random starts outside the verified BRT (outside the certificate's box,
-    or V > the certificate's delta, in the frame of their obstacle)."""
+    or V > the certificate's delta, in the frame of their obstacle). ``outside``: the filter's
+    rule for states outside the box; "clip" because the walking overshoots the box's speeds
+    next to an obstacle (8 % of the states within 2 m of one in 20 PD runs), where "pass" let it through."""
     plain, inner = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
     for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
@@ -125,7 +127,7 @@ def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 3
     if not starts:
         raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
     runs = len(starts)
-    envs = {"unfiltered": plain, **{name: safe_gym.SafetyFilterWrapper(inner, cert, threshold=t, outside="pass",
+    envs = {"unfiltered": plain, **{name: safe_gym.SafetyFilterWrapper(inner, cert, threshold=t, outside=outside,
                                                                       get_state=obstacle_frame_state)
                                     for name, t in thresholds.items()}}
     out = {}
@@ -174,6 +176,8 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100, help="filter demo runs")
     ap.add_argument("--work-dir", default="runs/quadruped_bench")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
+    ap.add_argument("--outside", choices=("clip", "pass"), default="clip",
+                    help="the filter's rule for states outside the certificate's box (default clip)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -196,12 +200,14 @@ def main() -> None:
         raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
     nn = certs["ham-nn"]
     demo = filter_demo(nn, args.runs, seed=0, thresholds={"filtered, delta(1e-3)": nn.threshold,
-                                                          "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]})
+                                                          "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]},
+                       outside=args.outside)
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
         plot(demo, figure)
     info = machine()
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__, **rows, "paper": PAPER,
+              "filter_outside": args.outside,
               "filter": {k: {m: v for m, v in d.items() if m != "runs"} for k, d in demo.items()}}
     lines = [
         "## The quadruped (Table I's row) and its filter demo",
@@ -225,7 +231,8 @@ def main() -> None:
               "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate in value mode with "
-              "`get_state=obstacle_frame_state`. Plot: `bench/results/quadruped_filter.png`.", "",
+              f"`get_state=obstacle_frame_state`, `outside=\"{args.outside}\"`. "
+              "Plot: `bench/results/quadruped_filter.png`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
               "|---|---|---|---|---|---|"]
     for name, d in demo.items():

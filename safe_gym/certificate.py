@@ -151,6 +151,16 @@ class Certificate:
         grid = getattr(self.value_function, "grid", None)
         return grid.contains_one(state) if grid is not None else bool(self.contains(state)[0])
 
+    def clip_to_box(self, state) -> np.ndarray:
+        """The nearest state of the certified box to one state: each dimension clamped to
+        [low, high], a periodic one wrapped into it instead."""
+        state = self._one(state)
+        low, high = np.array(self.problem_data["state_low"]), np.array(self.problem_data["state_high"])
+        out = np.clip(state, low, high)
+        for d in self.problem_data["periodic_dims"]:
+            out[d] = low[d] + (state[d] - low[d]) % (high[d] - low[d])
+        return out
+
     @property
     def candidate_controls(self) -> np.ndarray | None:
         """[K, m] float64: the fixed controls the safe policy chooses among (Ham-CA: the

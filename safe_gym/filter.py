@@ -28,8 +28,13 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     periods when passing through and k times that when intervening, for k
     candidates. In both modes a state outside the certificate's box counts as
     unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
-    around the failure set wide enough that leaving them means being far from it
-    (the quadruped's box around its obstacle).
+    around the failure set wide enough that leaving them means being far from it;
+    or, in value mode, ``outside="clip"``: the state is judged at the box's nearest
+    state (``Certificate.clip_to_box``), V and the safe action both. Clipping has
+    no guarantee of its own; it suits a box the state leaves in dimensions the
+    certificate's ranges merely bound (the quadruped's speeds, which its walking
+    sometimes overshoots next to an obstacle, where "pass" would let it through),
+    and clamping a position towards a failure set judges it nearer that set.
 
     threshold defaults to the certificate's (the verified delta, else 0).
     ``intervention_penalty`` is subtracted from the reward on intervened steps
@@ -58,8 +63,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                  lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe") -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if outside not in ("unsafe", "pass"):
-            raise ValueError(f"outside must be 'unsafe' or 'pass', got {outside!r}")
+        if outside not in ("unsafe", "pass", "clip"):
+            raise ValueError(f"outside must be 'unsafe', 'pass' or 'clip', got {outside!r}")
+        if outside == "clip" and mode == "lookahead":
+            raise ValueError("outside='clip' is for mode='value': a look-ahead predicts from the state itself")
         self.outside_rule = outside
         if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
                 or lookahead_depth < 1:
@@ -94,16 +101,19 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         state = np.asarray(self._get_state(self.env.unwrapped), dtype=np.float64)
         cert = self.certificate
         outside = not cert.contains_at(state)
+        if outside and self.outside_rule == "clip":
+            state = cert.clip_to_box(state)
         value = cert.value_at(state)
         safety = {"value": value, "threshold": self.threshold, "outside": outside}
+        judged_outside = outside and self.outside_rule == "unsafe"
         if outside and self.outside_rule == "pass":
             unsafe = False
         elif self.mode == "lookahead":
             predicted = self._predict.step_one(state, agent)
             score, safety["predicted_value"] = self._score(state, agent, self.depth, predicted, with_value=True)
-            unsafe = outside or score < self.threshold
+            unsafe = judged_outside or score < self.threshold
         else:
-            unsafe = outside or value < self.threshold
+            unsafe = judged_outside or value < self.threshold
         applied = self._safe_action(state).astype(agent.dtype) if unsafe else agent
         obs, reward, terminated, truncated, info = self.env.step(applied)
         safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)

@@ -52,6 +52,29 @@ def test_outside_the_box_is_unsafe_and_counted(small_certificate):
         safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="maybe")
 
 
+def test_outside_clip_judges_the_nearest_state_of_the_box(small_certificate):
+    cert = small_certificate
+    low, high = cert.problem_data["state_low"], cert.problem_data["state_high"]
+    x = np.array([low[0] - 0.3, 0.0, 3.0, 0.0, 0.0])  # behind the box, heading for the obstacle
+    clipped = cert.clip_to_box(x)
+    assert clipped[0] == low[0] and np.array_equal(clipped[1:], x[1:])
+    for d in cert.problem_data["periodic_dims"]:  # an angle wraps into the box instead
+        y = x.copy()
+        y[d] = high[d] + 0.5
+        assert cert.clip_to_box(y)[d] == pytest.approx(low[d] + 0.5)
+    for threshold in (-1e6, 1e6):
+        env = wrapped(cert, outside="clip", threshold=threshold)
+        env.reset(options={"state": x})
+        _, _, _, _, info = env.step(np.array([2.0, 0.0], dtype=np.float32))
+        s = info["safety"]
+        assert s["outside"] and s["value"] == pytest.approx(cert.value_at(clipped))
+        assert s["intervened"] == (threshold > 0)  # by V at the clipped state, not by being outside
+        if s["intervened"]:
+            assert np.array_equal(s["applied_action"], cert.safe_action_at(clipped))
+    with pytest.raises(ValueError, match="value"):
+        wrapped(cert, outside="clip", mode="lookahead")
+
+
 def test_lookahead_predicts_one_control_period(small_certificate):
     env = wrapped(small_certificate, mode="lookahead")
     env.reset(options={"state": FAR})
