@@ -114,7 +114,8 @@ def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 3
     starts: the env's random starts outside the verified BRT (outside the certificate's box,
     or V > the certificate's delta, in the frame of their obstacle). ``outside``: the filter's
     rule for states outside the box; "clip" because the walking overshoots the box's speeds
-    next to an obstacle (8 % of the states within 2 m of one in 20 PD runs), where "pass" let it through."""
+    next to an obstacle (v_y at 43 of 932 states in an obstacle's position box in 20 PD runs), where "pass"
+    let the robot through."""
     plain, inner = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
     for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
