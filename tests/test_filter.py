@@ -73,6 +73,9 @@ def test_outside_clip_judges_the_nearest_state_of_the_box(small_certificate):
             assert np.array_equal(s["applied_action"], cert.safe_action_at(clipped))
     with pytest.raises(ValueError, match="value"):
         wrapped(cert, outside="clip", mode="lookahead")
+    for bad in ([np.nan, 0.0, 1.0, 0.0, 0.0], [0.0, 1.0]):  # NaN, wrong length: refused, not clipped
+        with pytest.raises(ValueError, match="finite numbers"):
+            cert.clip_to_box(bad)
 
 
 def test_lookahead_predicts_one_control_period(small_certificate):
