@@ -23,6 +23,8 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
+from pathlib import Path
 
 import gymnasium as gym
 import torch
@@ -58,10 +60,15 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=10_000)
     ap.add_argument("--pretrain", type=int, default=500)
     ap.add_argument("--counter-end", type=int, default=7000)
+    ap.add_argument("--focus-half-width", type=float, default=None,
+                    help="draw --focus-fraction of each iteration's states with positions in [-w, w]^2")
+    ap.add_argument("--focus-fraction", type=float, default=0.75)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--decay", type=float, default=0.9998)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--work-dir", default=None,
+                    help="checkpoint each row's training here (an interrupted run resumes) and save its value")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -81,10 +88,24 @@ def main() -> None:
         low, high = list(problem.state_box.low), list(problem.state_box.high)
         low[:2], high[:2] = [-w, -w], [w, w]
         wide = problem_from_env(env, state_low=low, state_high=high)
-        t0 = time.perf_counter()
-        value = train_value(wide, reference_hamiltonian(env, wide), settings, device=args.device)
-        row = dict(compare(value, truth.value_function), train_seconds=time.perf_counter() - t0,
-                   final_loss=value.info["losses"][-1][1])
+        fw = args.focus_half_width
+        if fw is not None and fw < w:
+            flo, fhi = list(low), list(high)
+            flo[:2], fhi[:2] = [-fw, -fw], [fw, fw]
+            settings = replace(settings, focus_low=tuple(flo), focus_high=tuple(fhi),
+                               focus_fraction=args.focus_fraction)
+        else:
+            settings = replace(settings, focus_low=None, focus_high=None)
+        ckpt = None
+        if args.work_dir is not None:
+            Path(args.work_dir).mkdir(parents=True, exist_ok=True)
+            ckpt = Path(args.work_dir) / f"w{w:g}.ckpt"
+        value = train_value(wide, reference_hamiltonian(env, wide), settings, device=args.device, checkpoint=ckpt)
+        if ckpt is not None:
+            value.save(ckpt.with_suffix(".safetensors"))
+        # the training's own clock (it adds up across resumes)
+        row = dict(compare(value, truth.value_function), train_seconds=value.info["seconds"],
+                   final_loss=value.info["losses"][-1][1], focus_half_width=fw if settings.focus_low else None)
         row["seconds_per_iteration"] = row["train_seconds"] / args.iterations
         rows[f"{w:g}"] = row
         print(w, row, flush=True)
@@ -99,7 +120,10 @@ def main() -> None:
         f"device {args.device}. Truth: our grid solver on {'x'.join(map(str, args.grid))}, horizon 2 s "
         f"({truth_s:.0f} s). DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, "
         f"{args.iterations:,} iterations ({args.pretrain:,} at tau = 0, curriculum over {args.counter_end:,}), "
-        f"Adam {args.lr:g} decayed x{args.decay} per iteration, c = {settings.value_scale:.0f}. "
+        f"Adam {args.lr:g} decayed x{args.decay} per iteration, c = {settings.value_scale:.0f}"
+        + (f"; {100 * args.focus_fraction:g} % of each iteration's states drawn with positions in "
+           f"[-{args.focus_half_width:g}, {args.focus_half_width:g}]^2, the rest in the whole training box. "
+           if args.focus_half_width is not None else ". ") +
         f"Compared at all {g.numel():,} nodes of the paper's box, t = 0.",
         "",
         "| trained on positions | MSE | max abs error | sign agreement | FP (%) | FN (%) | training (s) |",

@@ -122,6 +122,27 @@ def test_save_and_load_round_trip(tmp_path):
         NeuralValue.load(tmp_path / "bad.safetensors")
 
 
+def test_focus_draws_its_share_in_the_focus_box_and_the_rest_everywhere():
+    from reach.deepreach.train import _sampler
+
+    p = dubins_problem()
+    s = DeepReachSettings(numpoints=4000, focus_low=(-1.0, -1.0, -math.pi), focus_high=(1.0, 1.0, math.pi),
+                          focus_fraction=0.5)
+    x = _sampler(p, s, torch.Generator().manual_seed(0), "cpu")()
+    assert x.shape == (4000, 3)
+    inside = (x[:, :2].abs() <= 1.0).all(dim=1)
+    assert bool(inside[:2000].all())
+    # the uniform half lands in the focus box with its area's share, 4 / 36
+    assert abs(float(inside[2000:].float().mean()) - 4 / 36) < 0.03
+    assert bool((x[:, :2].abs() <= 3.0).all()) and float(x[2000:, :2].abs().max()) > 2.5
+    with pytest.raises(ValueError, match="inside the problem's box"):
+        _sampler(p, DeepReachSettings(focus_low=(-4.0, -1.0, -1.0), focus_high=(1.0, 1.0, 1.0)), None, "cpu")
+    with pytest.raises(ValueError, match="go together"):
+        DeepReachSettings(focus_low=(0.0,))
+    with pytest.raises(ValueError, match="focus_fraction"):
+        DeepReachSettings(focus_fraction=0.0)
+
+
 def test_bad_settings_and_times_raise():
     with pytest.raises(ValueError):
         DeepReachSettings(lr=0)

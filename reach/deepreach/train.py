@@ -44,6 +44,12 @@ class DeepReachSettings:
     iterations counts every iteration, pretraining included. value_scale: c in
     V = l + tau c O; None takes max |l| over 10k uniform states / 0.02 (the
     paper's car: 7 / 0.02 = 350), so O stays of order 0.02.
+
+    focus_low, focus_high: a sub-box of the problem's box where a share
+    ``focus_fraction`` of each iteration's states is drawn (the rest uniform in
+    the whole box). Why: a box widened so that fast trajectories stay inside
+    it (the bicycle's outflow) would otherwise spend most samples where the
+    value is not needed. None (default): all states uniform.
     """
 
     width: int = 256
@@ -58,6 +64,9 @@ class DeepReachSettings:
     value_scale: float | None = None
     checkpoint_every: int = 1000
     seed: int = 0
+    focus_low: tuple[float, ...] | None = None
+    focus_high: tuple[float, ...] | None = None
+    focus_fraction: float = 0.75
 
     def __post_init__(self) -> None:
         if min(self.width, self.numpoints, self.counter_end, self.iterations, self.checkpoint_every) < 1:
@@ -68,6 +77,13 @@ class DeepReachSettings:
             raise ValueError("lr must be positive and lr_decay in (0, 1]")
         if self.value_scale is not None and not self.value_scale > 0:
             raise ValueError("value_scale must be positive")
+        if (self.focus_low is None) != (self.focus_high is None):
+            raise ValueError("focus_low and focus_high go together")
+        if not 0 < self.focus_fraction <= 1:
+            raise ValueError("focus_fraction must be in (0, 1]")
+        if self.focus_low is not None:
+            object.__setattr__(self, "focus_low", tuple(float(v) for v in self.focus_low))
+            object.__setattr__(self, "focus_high", tuple(float(v) for v in self.focus_high))
 
 
 def hjb_residual(value: NeuralValue, hamiltonian: Hamiltonian, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
@@ -105,14 +121,14 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     if checkpoint is not None and Path(checkpoint).exists():
         state, extra = load_checkpoint(checkpoint, tag, net, opt)
         gen.set_state(extra["generator"].to(gen.get_state().device))
-    lo, hi = problem.state_box.tensors(device, torch.float32)
+    draw = _sampler(problem, s, gen, device)
     bar = tqdm(total=s.iterations, initial=state["iteration"], disable=not progress, desc="DeepReach", unit="it")
     started, window = time.perf_counter() - state["seconds"], []
     while state["iteration"] < s.iterations:
         k = state["iteration"]
         for group in opt.param_groups:
             group["lr"] = s.lr * s.lr_decay ** k
-        x = lo + (hi - lo) * torch.rand(s.numpoints, problem.state_dim, generator=gen, device=device)
+        x = draw()
         tau = _curriculum(s, k, problem.horizon, gen, device)
         if k < s.pretrain_iters:  # tau = 0: drive O(0, x) to 0 (V = l holds by construction)
             loss = net(value.features(x, tau)).abs().mean()
@@ -138,6 +154,23 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     value.info = {"settings": asdict(s), "value_scale": scale, "losses": state["losses"],
                   "seconds": time.perf_counter() - started}
     return value
+
+
+def _sampler(problem: ReachProblem, s: DeepReachSettings, gen, device):
+    """A function drawing one iteration's states: uniform, or part in the focus box."""
+    lo, hi = problem.state_box.tensors(device, torch.float32)
+    if s.focus_low is None:
+        return lambda: lo + (hi - lo) * torch.rand(s.numpoints, problem.state_dim, generator=gen, device=device)
+    flo, fhi = (torch.tensor(b, device=device, dtype=torch.float32) for b in (s.focus_low, s.focus_high))
+    if flo.shape != lo.shape or not bool(((flo >= lo) & (fhi <= hi) & (flo < fhi)).all()):
+        raise ValueError(f"the focus box [{s.focus_low}, {s.focus_high}] must lie inside the problem's box "
+                         f"[{problem.state_box.low}, {problem.state_box.high}] with low < high")
+    n_focus = round(s.focus_fraction * s.numpoints)
+
+    def draw() -> torch.Tensor:
+        u = torch.rand(s.numpoints, problem.state_dim, generator=gen, device=device)
+        return torch.cat([flo + (fhi - flo) * u[:n_focus], lo + (hi - lo) * u[n_focus:]])
+    return draw
 
 
 def _curriculum(s: DeepReachSettings, k: int, horizon: float, gen, device) -> torch.Tensor:
