@@ -143,6 +143,21 @@ def test_focus_draws_its_share_in_the_focus_box_and_the_rest_everywhere():
         DeepReachSettings(focus_fraction=0.0)
 
 
+def test_a_gradient_penalty_flattens_the_value_along_its_coordinate():
+    p, hamiltonian = dubins_problem(), dubins_hamiltonian()
+    base = dict(width=16, hidden_layers=1, numpoints=300, pretrain_iters=5, counter_end=60, iterations=120,
+                lr=1e-3, lr_decay=1.0, value_scale=50.0)
+    x = states(2000, seed=3)
+    plain = train_value(p, hamiltonian, DeepReachSettings(**base), progress=False)
+    flat = train_value(p, hamiltonian, DeepReachSettings(**base, gradient_penalty=(0.0, 0.0, 10.0)), progress=False)
+    steep = plain.grad(x, 0.0)[:, 2].abs().mean()
+    assert float(flat.grad(x, 0.0)[:, 2].abs().mean()) < 0.5 * float(steep)
+    with pytest.raises(ValueError, match="3 states"):
+        train_value(p, hamiltonian, DeepReachSettings(**base, gradient_penalty=(1.0,)), progress=False)
+    with pytest.raises(ValueError, match=">= 0"):
+        DeepReachSettings(gradient_penalty=(0.0, -1.0, 0.0))
+
+
 def test_bad_settings_and_times_raise():
     with pytest.raises(ValueError):
         DeepReachSettings(lr=0)

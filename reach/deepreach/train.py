@@ -50,6 +50,14 @@ class DeepReachSettings:
     the whole box). Why: a box widened so that fast trajectories stay inside
     it (the bicycle's outflow) would otherwise spend most samples where the
     value is not needed. None (default): all states uniform.
+
+    gradient_penalty: one weight lambda_i >= 0 per state coordinate; the loss
+    gains mean(sum_i lambda_i (dV/dx_i)^2). Why: along a coordinate whose
+    learned flows point both ways under the controls (the quadruped's gait
+    latent and its fast velocities), a steep gradient makes H(x, grad V) >= 0,
+    and V = l then satisfies the residual almost everywhere: a PINN cannot tell
+    that spurious solution from the viscosity one. Penalising the gradient
+    there removes it. None (default): no penalty.
     """
 
     width: int = 256
@@ -67,6 +75,7 @@ class DeepReachSettings:
     focus_low: tuple[float, ...] | None = None
     focus_high: tuple[float, ...] | None = None
     focus_fraction: float = 0.75
+    gradient_penalty: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if min(self.width, self.numpoints, self.counter_end, self.iterations, self.checkpoint_every) < 1:
@@ -81,6 +90,10 @@ class DeepReachSettings:
             raise ValueError("focus_low and focus_high go together")
         if not 0 < self.focus_fraction <= 1:
             raise ValueError("focus_fraction must be in (0, 1]")
+        if self.gradient_penalty is not None:
+            object.__setattr__(self, "gradient_penalty", tuple(float(v) for v in self.gradient_penalty))
+            if not all(v >= 0 for v in self.gradient_penalty):
+                raise ValueError("gradient_penalty weights must be >= 0")
         if self.focus_low is not None:
             object.__setattr__(self, "focus_low", tuple(float(v) for v in self.focus_low))
             object.__setattr__(self, "focus_high", tuple(float(v) for v in self.focus_high))
@@ -88,13 +101,25 @@ class DeepReachSettings:
 
 def hjb_residual(value: NeuralValue, hamiltonian: Hamiltonian, x: torch.Tensor, tau: torch.Tensor) -> torch.Tensor:
     """max(dV/dtau - H(x, grad_x V), V - l) at each (x, tau): [B], differentiable in the weights."""
+    return _residual_and_gradient(value, hamiltonian, x, tau)[0]
+
+
+def _residual_and_gradient(value, hamiltonian, x, tau) -> tuple[torch.Tensor, torch.Tensor]:
     x = x.detach().requires_grad_(True)
     tau = tau.detach().requires_grad_(True)
     v = value.raw(x, tau)
     dv_dx, dv_dtau = torch.autograd.grad(v.sum(), (x, tau), create_graph=True)
     h = hamiltonian(x, dv_dx)
     obstacle = v - value.failure_margin(x).to(v.dtype)  # = tau c O
-    return torch.maximum(dv_dtau - h, obstacle)
+    return torch.maximum(dv_dtau - h, obstacle), dv_dx
+
+
+def _loss(value, hamiltonian, x, tau, penalty) -> torch.Tensor:
+    residual, dv_dx = _residual_and_gradient(value, hamiltonian, x, tau)
+    loss = residual.abs().mean()
+    if penalty is not None:
+        loss = loss + (penalty * dv_dx ** 2).sum(dim=1).mean()
+    return loss
 
 
 def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepReachSettings | None = None, *,
@@ -122,6 +147,11 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
         state, extra = load_checkpoint(checkpoint, tag, net, opt)
         gen.set_state(extra["generator"].to(gen.get_state().device))
     draw = _sampler(problem, s, gen, device)
+    penalty = None
+    if s.gradient_penalty is not None:
+        if len(s.gradient_penalty) != problem.state_dim:
+            raise ValueError(f"gradient_penalty has {len(s.gradient_penalty)} weights for {problem.state_dim} states")
+        penalty = torch.tensor(s.gradient_penalty, device=device, dtype=torch.float32)
     bar = tqdm(total=s.iterations, initial=state["iteration"], disable=not progress, desc="DeepReach", unit="it")
     started, window = time.perf_counter() - state["seconds"], []
     while state["iteration"] < s.iterations:
@@ -133,7 +163,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
         if k < s.pretrain_iters:  # tau = 0: drive O(0, x) to 0 (V = l holds by construction)
             loss = net(value.features(x, tau)).abs().mean()
         else:
-            loss = hjb_residual(value, hamiltonian, x, tau).abs().mean()
+            loss = _loss(value, hamiltonian, x, tau, penalty)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
