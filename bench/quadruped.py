@@ -37,6 +37,11 @@ from safe_gym.verification import verify_certificate
 PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
          "ham-ca": {"mu_1e-2": 16.96, "mu_1e-3": 34.01, "hours": 2.0}}
 EPSILONS = (1e-2, 1e-3)
+# x_c = (p_x, p_y, yaw, v_x, v_y, yaw rate, z_1, z_2). Under the six commands the learned flows point both
+# ways along v_y, the yaw rate and z at most states (they swing with the gait), and without a penalty
+# DeepReach's value came out as V = l, a spurious solution carried by steep gradients there
+# (reach.deepreach.DeepReachSettings.gradient_penalty; the README's quadruped section).
+FAST_PENALTY = (0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0)
 
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
@@ -179,6 +184,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--outside", choices=("clip", "pass"), default="clip",
                     help="the filter's rule for states outside the certificate's box (default clip)")
+    ap.add_argument("--gradient-penalty", type=float, nargs=8, default=list(FAST_PENALTY),
+                    help="DeepReach's weights on (dV/dx_i)^2 per coordinate of x_c (default: 1 on v_y, the yaw "
+                         "rate, z_1, z_2; all 0 for none)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -189,7 +197,8 @@ def main() -> None:
     env = gym.make("safe_gym/Quadruped-v0", **({"visits": visits} if visits else {}))
     pre = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, numpoints=args.points, iterations=args.iterations, pretrain_iters=pre,
-                           counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995)
+                           counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995,
+                           gradient_penalty=tuple(args.gradient_penalty) if any(args.gradient_penalty) else None)
     fit = FitSettings(epochs=5 if args.quick else 60, batch_size=1024, patience=10)
     hs = HamNNSettings(fit=fit, control_fit=fit)
     work = Path(args.work_dir)
@@ -214,7 +223,8 @@ def main() -> None:
         "## The quadruped (Table I's row) and its filter demo",
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
-        f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations; verification "
+        f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
+        f"{tuple(args.gradient_penalty)} on (dV/dx_i)^2; verification "
         f"{args.samples:,} env rollouts, beta = {args.beta:g}.",
         "",
         "mu = % of the box outside the verified safe set. A fall counts as a violation whatever V (the env's "
