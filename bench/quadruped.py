@@ -187,8 +187,12 @@ def main() -> None:
     ap.add_argument("--gradient-penalty", type=float, nargs=8, default=list(FAST_PENALTY),
                     help="DeepReach's weights on (dV/dx_i)^2 per coordinate of x_c (default: 1 on v_y, the yaw "
                          "rate, z_1, z_2; all 0 for none)")
+    ap.add_argument("--methods", nargs="+", choices=("ham-nn", "ham-ca"), default=["ham-nn", "ham-ca"],
+                    help="the certificates to make (the demo needs ham-nn)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
+    if "ham-nn" not in args.methods:
+        ap.error("--methods must include ham-nn: the filter demo runs on its certificate")
     if args.quick:
         # beta 0.2: 2,000 samples cannot certify eps = 1e-3 at 1e-10, and the demo needs a finite delta
         args.iterations, args.width, args.points, args.samples, args.runs, args.beta = 200, 32, 500, 2000, 3, 0.2
@@ -203,7 +207,7 @@ def main() -> None:
     hs = HamNNSettings(fit=fit, control_fit=fit)
     work = Path(args.work_dir)
     rows, certs = {}, {}
-    for method in ("ham-nn", "ham-ca"):
+    for method in args.methods:
         certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work)
         print(method, rows[method], flush=True)
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta

@@ -140,7 +140,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
                         problem.periodic_dims, failure_margin=problem.margin)
     opt = torch.optim.Adam(net.parameters(), lr=s.lr)
     gen = torch.Generator(device=device).manual_seed(s.seed)
-    tag = json.dumps({"settings": asdict(s), "value_scale": scale, "box": [problem.state_box.low,
+    tag = json.dumps({"settings": _tagged(s), "value_scale": scale, "box": [problem.state_box.low,
                       problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
     state = {"iteration": 0, "losses": [], "seconds": 0.0}
     if checkpoint is not None and Path(checkpoint).exists():
@@ -184,6 +184,15 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     value.info = {"settings": asdict(s), "value_scale": scale, "losses": state["losses"],
                   "seconds": time.perf_counter() - started}
     return value
+
+
+def _tagged(s: DeepReachSettings) -> dict:
+    """The settings a checkpoint is tied to; an option left at its default is left out, so a
+    checkpoint written before the option existed still resumes."""
+    tagged = asdict(s)
+    if s.gradient_penalty is None:
+        del tagged["gradient_penalty"]
+    return tagged
 
 
 def _sampler(problem: ReachProblem, s: DeepReachSettings, gen, device):
