@@ -2,11 +2,13 @@
 
 In time to go tau, the avoid value satisfies max(dV/dtau - H(x, grad V), V - l) = 0
 (the paper's min{D_t V + H, l - V} = 0 with t = T - tau). Each iteration draws
-``numpoints`` states uniformly in the box and times tau under the curriculum
+``numpoints`` states uniformly in the box (or a share of them in a focus
+sub-box, ``focus_low``/``focus_high``) and times tau under the curriculum
 (tau = 0 during ``pretrain_iters``, then uniform in [0, T * min((k + 1) /
 counter_end, 1)] at post-pretraining iteration k), and minimises the mean of
 |max(dV/dtau - H(x, grad V), V - l)| (the paper's code sums over the batch;
-under Adam the two differ only through its epsilon). H is any estimator
+under Adam the two differ only through its epsilon), plus an optional
+``gradient_penalty`` on dV/dx. H is any estimator
 (analytic, Ham-CA, Ham-NN); autograd carries the loss through H into the
 costate p = grad V, and the estimator's own parameters stay frozen. Adam, the
 learning rate decayed by ``lr_decay`` every iteration.
