@@ -122,7 +122,8 @@ def main() -> None:
         f"{args.iterations:,} iterations ({args.pretrain:,} at tau = 0, curriculum over {args.counter_end:,}), "
         f"Adam {args.lr:g} decayed x{args.decay} per iteration, c = {settings.value_scale:.0f}"
         + (f"; {100 * args.focus_fraction:g} % of each iteration's states drawn with positions in "
-           f"[-{args.focus_half_width:g}, {args.focus_half_width:g}]^2, the rest in the whole training box. "
+           f"[-{args.focus_half_width:g}, {args.focus_half_width:g}]^2, the rest in the whole training box "
+           "(rows whose box is wider than that). "
            if args.focus_half_width is not None else ". ") +
         f"Compared at all {g.numel():,} nodes of the paper's box, t = 0.",
         "",

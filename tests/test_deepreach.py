@@ -135,8 +135,10 @@ def test_focus_draws_its_share_in_the_focus_box_and_the_rest_everywhere():
     # the uniform half lands in the focus box with its area's share, 4 / 36
     assert abs(float(inside[2000:].float().mean()) - 4 / 36) < 0.03
     assert bool((x[:, :2].abs() <= 3.0).all()) and float(x[2000:, :2].abs().max()) > 2.5
-    with pytest.raises(ValueError, match="inside the problem's box"):
-        _sampler(p, DeepReachSettings(focus_low=(-4.0, -1.0, -1.0), focus_high=(1.0, 1.0, 1.0)), None, "cpu")
+    for low, high in [((-4.0, -1.0, -1.0), (1.0, 1.0, 1.0)), ((-1.0, -1.0, -1.0), (1.0, 1.0)),
+                      ((-1.0, math.nan, -1.0), (1.0, 1.0, 1.0))]:
+        with pytest.raises(ValueError, match="inside the problem's box"):
+            _sampler(p, DeepReachSettings(focus_low=low, focus_high=high), None, "cpu")
     with pytest.raises(ValueError, match="go together"):
         DeepReachSettings(focus_low=(0.0,))
     with pytest.raises(ValueError, match="focus_fraction"):
@@ -154,8 +156,19 @@ def test_a_gradient_penalty_flattens_the_value_along_its_coordinate():
     assert float(flat.grad(x, 0.0)[:, 2].abs().mean()) < 0.5 * float(steep)
     with pytest.raises(ValueError, match="3 states"):
         train_value(p, hamiltonian, DeepReachSettings(**base, gradient_penalty=(1.0,)), progress=False)
-    with pytest.raises(ValueError, match=">= 0"):
-        DeepReachSettings(gradient_penalty=(0.0, -1.0, 0.0))
+    for bad in (-1.0, math.nan, math.inf):
+        with pytest.raises(ValueError, match="finite and >= 0"):
+            DeepReachSettings(gradient_penalty=(0.0, bad, 0.0))
+
+
+def test_a_checkpoint_tag_without_the_new_options_is_the_old_one():
+    from reach.deepreach.train import _tagged
+
+    old = {"width", "hidden_layers", "omega", "numpoints", "pretrain_iters", "counter_end", "iterations", "lr",
+           "lr_decay", "value_scale", "checkpoint_every", "seed"}
+    assert set(_tagged(DeepReachSettings())) == old  # checkpoints from before focus and penalty resume
+    focused = DeepReachSettings(focus_low=(0.0,), focus_high=(1.0,), gradient_penalty=(1.0,))
+    assert set(_tagged(focused)) == old | {"focus_low", "focus_high", "focus_fraction", "gradient_penalty"}
 
 
 def test_bad_settings_and_times_raise():

@@ -22,6 +22,7 @@ weights as an uninterrupted one.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -94,8 +95,8 @@ class DeepReachSettings:
             raise ValueError("focus_fraction must be in (0, 1]")
         if self.gradient_penalty is not None:
             object.__setattr__(self, "gradient_penalty", tuple(float(v) for v in self.gradient_penalty))
-            if not all(v >= 0 for v in self.gradient_penalty):
-                raise ValueError("gradient_penalty weights must be >= 0")
+            if not all(math.isfinite(v) and v >= 0 for v in self.gradient_penalty):
+                raise ValueError("gradient_penalty weights must be finite and >= 0")
         if self.focus_low is not None:
             object.__setattr__(self, "focus_low", tuple(float(v) for v in self.focus_low))
             object.__setattr__(self, "focus_high", tuple(float(v) for v in self.focus_high))
@@ -189,9 +190,12 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
 
 
 def _tagged(s: DeepReachSettings) -> dict:
-    """The settings a checkpoint is tied to; an option left at its default is left out, so a
-    checkpoint written before the option existed still resumes."""
+    """The settings a checkpoint is tied to. The focus and penalty options are left out when
+    unused, so a checkpoint written before they existed still resumes."""
     tagged = asdict(s)
+    if s.focus_low is None:
+        for key in ("focus_low", "focus_high", "focus_fraction"):
+            del tagged[key]
     if s.gradient_penalty is None:
         del tagged["gradient_penalty"]
     return tagged
@@ -203,7 +207,7 @@ def _sampler(problem: ReachProblem, s: DeepReachSettings, gen, device):
     if s.focus_low is None:
         return lambda: lo + (hi - lo) * torch.rand(s.numpoints, problem.state_dim, generator=gen, device=device)
     flo, fhi = (torch.tensor(b, device=device, dtype=torch.float32) for b in (s.focus_low, s.focus_high))
-    if flo.shape != lo.shape or not bool(((flo >= lo) & (fhi <= hi) & (flo < fhi)).all()):
+    if flo.shape != lo.shape or fhi.shape != lo.shape or not bool(((flo >= lo) & (fhi <= hi) & (flo < fhi)).all()):
         raise ValueError(f"the focus box [{s.focus_low}, {s.focus_high}] must lie inside the problem's box "
                          f"[{problem.state_box.low}, {problem.state_box.high}] with low < high")
     n_focus = round(s.focus_fraction * s.numpoints)
