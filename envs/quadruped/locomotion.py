@@ -19,6 +19,14 @@ per step, or the policy learns to fall early (a second trial, with 1, did). With
 YAW_WEIGHT 0.5 the shipped policy (1.68M steps) walks forward on command but has
 not learned to turn; continuing with 1.5 lost the forward tracking within 1.3M
 more steps (an experiment, not shipped).
+
+Three options (``train_policy --yaw-weight --commands --mirror``) aim at turning:
+``yaw_weight`` replaces YAW_WEIGHT; ``commands="turns"`` draws turning in place
+and straight walking as commands of their own (``draw_command``); ``mirror``
+shows the network the mirror image of the world whenever r^c < 0 and mirrors
+its action back (``envs.quadruped.mirror``), so it learns one turning direction
+from the experience of both. With turn-only commands (no mirror) PPO learned to
+turn one way within 0.9M steps and not the other, which is why the mirror exists.
 """
 
 from __future__ import annotations
@@ -27,9 +35,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from envs.quadruped import mirror as mirroring
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM, Body
 
-__all__ = ["COMMAND_HIGH", "COMMAND_LOW", "LocomotionEnv", "tracking_reward"]
+__all__ = ["COMMAND_HIGH", "COMMAND_LOW", "LocomotionEnv", "draw_command", "tracking_reward"]
 
 # The command box the policy is trained on: forward speed [m/s], yaw rate [rad/s].
 COMMAND_LOW = (0.0, -1.0)
@@ -37,11 +46,35 @@ COMMAND_HIGH = (1.5, 1.0)
 FALL_PENALTY = 10.0
 ALIVE = 2.0
 YAW_WEIGHT = 0.5
+# "turns": the shares of each kind of command drawn (see draw_command).
+TURN_MIX = dict(zero=0.1, turn=0.35, straight=0.2)
 
 
-def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action) -> float:
+def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform") -> np.ndarray:
+    """A training command. "uniform": 10 % zero, the rest uniform in the box.
+    "turns": 10 % zero, 35 % turning in place (v^c = 0, |r^c| uniform in
+    [0.3, r_max]), 20 % straight (r^c = 0), the rest uniform in the box; turning in
+    place is the skill PPO finds last, so it gets a share of its own."""
+    low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    u = rng.random()
+    if commands not in ("uniform", "turns"):
+        raise ValueError(f"commands must be 'uniform' or 'turns', got {commands!r}")
+    if u < TURN_MIX["zero"]:
+        return np.zeros(2)
+    if commands == "turns":
+        u -= TURN_MIX["zero"]
+        if u < TURN_MIX["turn"]:
+            side = high[1] if rng.random() < 0.5 else low[1]
+            return np.array([0.0, np.sign(side) * rng.uniform(0.3, abs(side))])
+        if u < TURN_MIX["turn"] + TURN_MIX["straight"]:
+            return np.array([rng.uniform(low[0], high[0]), 0.0])
+    return rng.uniform(low, high)
+
+
+def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action,
+                    yaw_weight: float = YAW_WEIGHT) -> float:
     vx, vy, yaw_rate = twist
-    error = abs(vx - command[0]) + 0.5 * abs(vy) + YAW_WEIGHT * abs(yaw_rate - command[1])
+    error = abs(vx - command[0]) + 0.5 * abs(vy) + yaw_weight * abs(yaw_rate - command[1])
     return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
                  - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
 
@@ -50,8 +83,11 @@ class LocomotionEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
-                 max_steps: int = 400, frame_skip: int = 5) -> None:
+                 max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
+                 commands: str = "uniform", mirror: bool = False) -> None:
         self.body = Body(frame_skip)
+        self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
+        draw_command(np.random.default_rng(0), command_low, command_high, commands)  # validates the name
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
@@ -70,6 +106,8 @@ class LocomotionEnv(gym.Env):
 
     def step(self, action):
         previous = self.body.last_action.copy()
+        if self._mirrored():
+            action = mirroring.action(np.clip(action, -1.0, 1.0))
         self.body.apply(action)
         self._steps += 1
         fallen = self.body.fallen()
@@ -77,7 +115,7 @@ class LocomotionEnv(gym.Env):
         angular_world = rot @ self.body.data.qvel[3:6]
         reward = tracking_reward(self.body.twist(), self.command, self.body.data.qvel[2],
                                  float(angular_world[0] ** 2 + angular_world[1] ** 2), self.body.last_action,
-                                 previous)
+                                 previous, self.yaw_weight)
         if fallen:
             reward -= FALL_PENALTY
         if self._steps % self.command_steps == 0:
@@ -86,11 +124,12 @@ class LocomotionEnv(gym.Env):
         return self._obs(), reward, fallen, self._steps >= self.max_steps, info
 
     def _draw_command(self) -> None:
-        if self.np_random.random() < 0.1:
-            self.command = np.zeros(2)
-        else:
-            self.command = self.np_random.uniform(self.command_low, self.command_high)
+        self.command = draw_command(self.np_random, self.command_low, self.command_high, self.commands)
         self.body.last_command = self.command.copy()
 
+    def _mirrored(self) -> bool:
+        return self.mirror and self.command[1] < 0
+
     def _obs(self) -> np.ndarray:
-        return np.concatenate([self.body.proprioception(), self.command]).astype(np.float32)
+        obs = np.concatenate([self.body.proprioception(), self.command])
+        return (mirroring.observation(obs) if self._mirrored() else obs).astype(np.float32)

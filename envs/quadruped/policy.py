@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from envs.quadruped import mirror
 from envs.quadruped._files import load_arrays, save_arrays
 
 __all__ = ["POLICY_FILE", "LowLevelPolicy", "tracking_error"]
@@ -21,7 +22,11 @@ POLICY_FILE = Path(__file__).with_name("data") / "policy.safetensors"
 
 
 class LowLevelPolicy:
-    """Deterministic actor: a = clip(W_k tanh(... tanh(W_1 norm(obs) + b_1) ...) + b_k, -1, 1)."""
+    """Deterministic actor: a = clip(W_k tanh(... tanh(W_1 norm(obs) + b_1) ...) + b_k, -1, 1).
+
+    A policy trained through the mirror (``meta["mirror"]``, see ``envs.quadruped.mirror``)
+    acts on a negative commanded yaw rate as the mirror image of itself on the positive one.
+    """
 
     def __init__(self, mean, var, weights, biases, *, clip_obs: float = 10.0, epsilon: float = 1e-8,
                  meta: dict | None = None) -> None:
@@ -40,6 +45,13 @@ class LowLevelPolicy:
         obs = np.asarray(obs, np.float64)
         if obs.shape[-1:] != (self.obs_dim,) or obs.ndim > 2 or not np.isfinite(obs).all():
             raise ValueError(f"observations must be finite, [{self.obs_dim}] or [B, {self.obs_dim}]; got {obs.shape}")
+        if not self.meta.get("mirror"):
+            return self._net(obs)
+        flip = obs[..., -1] < 0
+        out = self._net(np.where(flip[..., None], mirror.observation(obs), obs))
+        return np.where(flip[..., None], mirror.action(out), out)
+
+    def _net(self, obs: np.ndarray) -> np.ndarray:
         h = np.clip((obs - self.mean) * self.scale, -self.clip_obs, self.clip_obs)
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h = np.tanh(h @ w.T + b)

@@ -9,13 +9,17 @@ work directory (the policy and value networks, Adam's state, the observation and
 return normalisers, the step count: safetensors + JSON, no pickle). A rerun with
 the same work directory resumes from the last checkpoint (the environments are
 reseeded from the seed and the step count, so a resumed run is seeded but not
-bit-identical to an uninterrupted one). ``--export`` writes the actor as a
-``LowLevelPolicy`` file with its measured tracking error.
+bit-identical to an uninterrupted one); the checkpoint records the env's options
+(``--yaw-weight``, ``--commands``, ``--mirror``) and a resume with others is refused.
+``--init CHECKPOINT`` starts a new run from another run's networks and normalisers.
+``--export`` writes the actor as a ``LowLevelPolicy`` file with its measured
+tracking error (and, with ``--mirror``, the flag that makes it act mirrored on r^c < 0).
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import time
@@ -26,7 +30,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, LocomotionEnv
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, YAW_WEIGHT, LocomotionEnv
 from envs.quadruped.policy import LowLevelPolicy, tracking_error
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -35,13 +39,13 @@ SETTINGS = dict(n_steps=256, batch_size=256, n_epochs=10, learning_rate=3e-4, ga
 NET = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-0.5)
 
 
-def make_model(n_envs: int, seed: int, vec: str):
+def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
     kind = SubprocVecEnv if vec == "subproc" else DummyVecEnv
-    venv = VecNormalize(VecMonitor(kind([LocomotionEnv for _ in range(n_envs)])), clip_obs=10.0,
-                        gamma=SETTINGS["gamma"])
+    make = functools.partial(LocomotionEnv, **(env_kwargs or {}))
+    venv = VecNormalize(VecMonitor(kind([make for _ in range(n_envs)])), clip_obs=10.0, gamma=SETTINGS["gamma"])
     venv.seed(seed)
     return PPO("MlpPolicy", venv, policy_kwargs=NET, seed=seed, verbose=0, device="cpu", **SETTINGS)
 
@@ -66,17 +70,22 @@ def save_checkpoint(path: Path, model, meta: dict) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: Path, model, meta: dict) -> None:
+def load_checkpoint(path: Path, model, meta: dict, weights_only: bool = False) -> None:
+    """Resume from ``path`` (its settings must be ``meta``'s), or with ``weights_only``
+    start from its networks and normalisers (a warm start: new optimiser, step 0)."""
     from safetensors import safe_open
 
     with safe_open(str(path), "pt") as f:
         header = f.metadata()
     saved = json.loads(header["meta"])
     mismatch = {k: (saved.get(k), v) for k, v in meta.items() if saved.get(k) != v}
-    if mismatch:
+    if mismatch and not weights_only:
         raise ValueError(f"{path} was made with other settings {mismatch}: use another --work-dir")
     t = load_file(str(path))
     model.policy.load_state_dict({k[7:]: v for k, v in t.items() if k.startswith("policy.")})
+    _load_normalisers(model, t)
+    if weights_only:
+        return
     groups = json.loads(header["param_groups"])
     state: dict = {}
     for k, v in t.items():
@@ -84,13 +93,16 @@ def load_checkpoint(path: Path, model, meta: dict) -> None:
             _, pid, name = k.split(".", 2)
             state.setdefault(int(pid), {})[name] = v
     model.policy.optimizer.load_state_dict({"state": state, "param_groups": groups})
+    model.num_timesteps = int(saved["num_timesteps"])
+
+
+def _load_normalisers(model, t: dict) -> None:
     norm = model.get_env()
     for name in ("obs_rms", "ret_rms"):
         rms = getattr(norm, name)
         rms.mean = t[f"{name}.mean"].numpy().astype(np.float64).reshape(np.shape(rms.mean))
         rms.var = t[f"{name}.var"].numpy().astype(np.float64).reshape(np.shape(rms.var))
         rms.count = float(t[f"{name}.count"][0])
-    model.num_timesteps = int(saved["num_timesteps"])
 
 
 def actor(model) -> LowLevelPolicy:
@@ -109,16 +121,23 @@ def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
 
 
 def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
-          checkpoint_every: int = 10, progress: bool = True):
+          checkpoint_every: int = 10, progress: bool = True, env_kwargs: dict | None = None,
+          init: Path | None = None):
+    """PPO for ``steps`` env steps in all; ``env_kwargs`` go to ``LocomotionEnv``;
+    ``init``: a checkpoint to warm-start a new run from (ignored when resuming)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     work_dir.mkdir(parents=True, exist_ok=True)
-    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET)}
-    model = make_model(n_envs, seed, vec)
+    env_kwargs = dict(env_kwargs or {})
+    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET),
+            "env": json.dumps(env_kwargs, sort_keys=True), "init": str(init) if init else None}
+    model = make_model(n_envs, seed, vec, env_kwargs)
     ckpt = work_dir / CHECKPOINT
     if ckpt.exists():
         load_checkpoint(ckpt, model, meta)
         model.get_env().seed(seed + model.num_timesteps)
+    elif init:
+        load_checkpoint(Path(init), model, meta, weights_only=True)
     started, done = time.perf_counter(), model.num_timesteps
     bar = tqdm(total=steps, initial=done, disable=not progress, unit="step", desc="PPO")
 
@@ -156,17 +175,27 @@ def main() -> None:
     ap.add_argument("--vec", choices=("dummy", "subproc"), default="dummy")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
     ap.add_argument("--checkpoint-every", type=int, default=10, help="rollouts between checkpoints")
+    ap.add_argument("--yaw-weight", type=float, default=YAW_WEIGHT, help="weight of |r - r^c| in the reward")
+    ap.add_argument("--commands", choices=("uniform", "turns"), default="uniform",
+                    help="training command mix (locomotion.draw_command)")
+    ap.add_argument("--mirror", action="store_true",
+                    help="train through the left-right mirror: the network sees r^c >= 0 only")
+    ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
-    model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every)
+    env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror)
+    model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
+                        env_kwargs=env_kwargs, init=args.init)
     print(json.dumps(info))
     if args.export:
         policy = actor(model)
+        policy.meta["mirror"] = args.mirror
         report = tracking_error(policy, command_grid())
         policy.meta.update(trained=info, command_low=list(COMMAND_LOW), command_high=list(COMMAND_HIGH),
-                           frame_skip=5, tracking={k: report[k] for k in ("v_error", "yaw_rate_error", "falls")})
+                           frame_skip=5, env=env_kwargs,
+                           tracking={k: report[k] for k in ("v_error", "yaw_rate_error", "falls")})
         policy.save(args.export)
         (work_dir / "tracking.json").write_text(json.dumps(report, indent=1))
         print(json.dumps({k: report[k] for k in ("v_error", "yaw_rate_error", "falls")}))

@@ -1,0 +1,116 @@
+"""The Ant's left-right mirror: exact under the dynamics, its own inverse, and the
+mirrored policy and training env built on it."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from envs.quadruped import mirror  # noqa: E402
+from envs.quadruped.body import ACTION_DIM, FULL_DIM, PROPRIO_DIM, Body  # noqa: E402
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, LocomotionEnv, draw_command  # noqa: E402
+from envs.quadruped.policy import LowLevelPolicy  # noqa: E402
+
+
+def observe(body):
+    return np.concatenate([body.proprioception(), body.last_command])
+
+
+def walking_state(seed=0):
+    body = Body()
+    rng = np.random.default_rng(seed)
+    body.stand(rng)
+    body.last_command = np.array([0.8, 0.4])
+    for _ in range(30):  # off the ground's symmetry: a random walk of torques
+        body.apply(rng.uniform(-1, 1, ACTION_DIM))
+    return body.get_full(), rng
+
+
+def test_the_mirror_of_a_state_steps_to_the_mirror_of_its_successor():
+    full, rng = walking_state()
+    a, b = Body(), Body()
+    a.set_full(full)
+    b.set_full(mirror.full_state(full))
+    np.testing.assert_allclose(observe(b), mirror.observation(observe(a)), atol=1e-12)
+    for _ in range(10):
+        u = rng.uniform(-1, 1, ACTION_DIM)
+        a.apply(u)
+        b.apply(mirror.action(u))
+        np.testing.assert_allclose(b.get_full(), mirror.full_state(a.get_full()), atol=1e-8)
+    (vx, vy, r), (mvx, mvy, mr) = a.twist(), b.twist()
+    assert abs(r) > 0.05 and (mvx, mvy, mr) == pytest.approx((vx, -vy, -r), abs=1e-8)
+
+
+def test_the_mirror_is_its_own_inverse_and_checks_widths():
+    rng = np.random.default_rng(1)
+    obs, act, full = rng.normal(size=(3, PROPRIO_DIM + 2)), rng.normal(size=ACTION_DIM), rng.normal(size=FULL_DIM)
+    np.testing.assert_array_equal(mirror.observation(mirror.observation(obs)), obs)
+    np.testing.assert_array_equal(mirror.action(mirror.action(act)), act)
+    np.testing.assert_array_equal(mirror.full_state(mirror.full_state(full)), full)
+    assert mirror.observation(obs)[0, -1] == -obs[0, -1]
+    with pytest.raises(ValueError, match="policy observation"):
+        mirror.observation(np.zeros(PROPRIO_DIM))
+    with pytest.raises(ValueError, match="full quadruped state"):
+        mirror.full_state(np.zeros(FULL_DIM - 1))
+
+
+def test_a_mirrored_policy_turns_right_as_the_mirror_of_turning_left():
+    rng = np.random.default_rng(2)
+    n = PROPRIO_DIM + 2
+    args = (rng.normal(size=n), rng.uniform(0.5, 2, n), [0.3 * rng.normal(size=(16, n)),
+            0.3 * rng.normal(size=(ACTION_DIM, 16))], [np.zeros(16), np.zeros(ACTION_DIM)])
+    plain, mirrored = LowLevelPolicy(*args), LowLevelPolicy(*args, meta={"mirror": True})
+    obs = rng.normal(size=(6, n))
+    obs[:3, -1], obs[3:, -1] = -0.7, 0.4
+    out = mirrored.act(obs)
+    np.testing.assert_allclose(out[3:], plain.act(obs[3:]), atol=1e-12)  # r^c >= 0: the network itself
+    np.testing.assert_allclose(out[:3], mirror.action(plain.act(mirror.observation(obs[:3]))))
+    np.testing.assert_allclose(mirrored.act(obs[0]), out[0])  # one observation as a batch row
+
+
+def test_the_mirrored_training_env_shows_the_network_left_turns_only():
+    env = LocomotionEnv(mirror=True, commands="turns")
+    obs, _ = env.reset(seed=3)
+    turned_right = 0
+    for _ in range(200):
+        obs, *_ = env.step(env.action_space.sample())
+        assert obs[-1] >= 0
+        turned_right += env.command[1] < 0
+        real = np.concatenate([env.body.proprioception(), env.command])
+        expect = mirror.observation(real) if env.command[1] < 0 else real
+        np.testing.assert_allclose(obs, expect.astype(np.float32))
+    assert turned_right > 0  # the sequence drew a right turn
+
+
+def test_the_turns_command_mix():
+    rng = np.random.default_rng(4)
+    c = np.array([draw_command(rng, COMMAND_LOW, COMMAND_HIGH, "turns") for _ in range(4000)])
+    in_place = (c[:, 0] == 0) & (c[:, 1] != 0)
+    straight = (c[:, 1] == 0) & (c[:, 0] != 0)
+    assert np.mean(np.all(c == 0, 1)) == pytest.approx(0.1, abs=0.02)
+    assert np.mean(in_place) == pytest.approx(0.35, abs=0.03)
+    assert np.mean(straight) == pytest.approx(0.2, abs=0.03)
+    assert np.all(np.abs(c[in_place, 1]) >= 0.3) and np.all((c >= COMMAND_LOW) & (c <= COMMAND_HIGH))
+    assert abs(np.mean(c[in_place, 1] > 0) - 0.5) < 0.06
+    with pytest.raises(ValueError, match="uniform"):
+        LocomotionEnv(commands="spin")
+
+
+def test_policy_training_resumes_checks_its_settings_and_warm_starts(tmp_path):
+    import torch
+
+    from envs.quadruped.train_policy import actor, train
+
+    kwargs = dict(mirror=True, commands="turns", yaw_weight=1.0)
+    model, info = train(512, tmp_path / "a", n_envs=2, progress=False, env_kwargs=kwargs)
+    assert info["steps"] == 512
+    model, info = train(1024, tmp_path / "a", n_envs=2, progress=False, env_kwargs=kwargs)
+    assert info["steps"] == 1024  # resumed from the checkpoint at 512
+    with pytest.raises(ValueError, match="other settings"):
+        train(1536, tmp_path / "a", n_envs=2, progress=False, env_kwargs=dict(kwargs, yaw_weight=0.5))
+    warm, info = train(0, tmp_path / "b", n_envs=2, progress=False, init=tmp_path / "a" / "checkpoint.safetensors")
+    assert info["steps"] == 0
+    for p, q in zip(warm.policy.parameters(), model.policy.parameters()):
+        assert torch.equal(p, q)
+    obs = np.random.default_rng(5).normal(size=(4, PROPRIO_DIM + 2))
+    np.testing.assert_array_equal(actor(warm).act(obs), actor(model).act(obs))
