@@ -92,6 +92,8 @@ def test_the_turns_command_mix():
     assert np.mean(straight) == pytest.approx(0.2, abs=0.03)
     assert np.all(np.abs(c[in_place, 1]) >= 0.3) and np.all((c >= COMMAND_LOW) & (c <= COMMAND_HIGH))
     assert abs(np.mean(c[in_place, 1] > 0) - 0.5) < 0.06
+    c = np.array([draw_command(rng, COMMAND_LOW, COMMAND_HIGH, "in_place") for _ in range(1000)])
+    assert np.all(c[:, 0] == 0) and np.mean(np.abs(c[:, 1]) >= 0.3) == pytest.approx(0.9, abs=0.03)
     with pytest.raises(ValueError, match="uniform"):
         LocomotionEnv(commands="spin")
 
@@ -114,3 +116,40 @@ def test_policy_training_resumes_checks_its_settings_and_warm_starts(tmp_path):
         assert torch.equal(p, q)
     obs = np.random.default_rng(5).normal(size=(4, PROPRIO_DIM + 2))
     np.testing.assert_array_equal(actor(warm).act(obs), actor(model).act(obs))
+
+
+class Constant:
+    def __init__(self, value):
+        self.value = np.asarray(value, np.float64)
+
+    def act(self, obs):
+        return self.value.copy()
+
+
+def test_the_gated_teacher_routes_by_the_command_and_distillation_fits_it(tmp_path):
+    from envs.quadruped.distill import GatedTeacher, collect, distill
+    from envs.quadruped.train_policy import actor, train
+
+    walker, turner = Constant(np.linspace(-0.8, 0.8, ACTION_DIM)), Constant(np.full(ACTION_DIM, 0.6))
+    teacher = GatedTeacher(walker, turner)
+    obs = np.zeros(PROPRIO_DIM + 2)
+    obs[-2:] = [0.0, 1.0]
+    assert np.array_equal(teacher.act(obs), turner.value)
+    obs[-2:] = [1.5, 0.2]
+    assert np.array_equal(teacher.act(obs), walker.value)
+    x, y, _ = collect(teacher, None, 300, seed=0, command_period=0.5)
+    assert x.shape == (300, PROPRIO_DIM + 2) and y.shape == (300, ACTION_DIM) and np.all(x[:, -1] >= 0)
+    # the labels are the teacher's actions as the network must give them: mirrored for right turns
+    labels = {tuple(np.round(v, 9)) for v in (walker.value, turner.value, mirror.action(walker.value),
+                                             mirror.action(turner.value))}
+    assert {tuple(np.round(v, 9)) for v in y} <= labels and len({tuple(v) for v in y}) >= 3
+    base, _ = train(512, tmp_path / "base", n_envs=2, progress=False)
+    untrained = np.mean((actor(base).act(x) - y) ** 2)
+    model, report = distill(teacher, tmp_path / "base" / "checkpoint.safetensors", rounds=2, steps=300, epochs=20,
+                            progress=False)
+    assert [r["samples"] for r in report] == [300, 600] and report[1]["driver"] == "student"
+    assert report[-1]["mse"] < 0.2 * untrained  # a piecewise-constant teacher, learned
+    # the exported actor is the fitted network, normalisation included: the first round's
+    # runs (teacher-driven, seed 0) are half the fitted data, so their error is at most twice the fit's
+    x0, y0, _ = collect(teacher, None, 300, seed=0)
+    assert np.mean((actor(model).act(x0) - y0) ** 2) <= 2.01 * report[-1]["mse"]

@@ -48,20 +48,24 @@ ALIVE = 2.0
 YAW_WEIGHT = 0.5
 # "turns": the shares of each kind of command drawn (see draw_command).
 TURN_MIX = dict(zero=0.1, turn=0.35, straight=0.2)
+COMMAND_MIXES = ("uniform", "turns", "in_place")
 
 
 def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform") -> np.ndarray:
     """A training command. "uniform": 10 % zero, the rest uniform in the box.
     "turns": 10 % zero, 35 % turning in place (v^c = 0, |r^c| uniform in
     [0.3, r_max]), 20 % straight (r^c = 0), the rest uniform in the box; turning in
-    place is the skill PPO finds last, so it gets a share of its own."""
+    place is the skill PPO finds last, so it gets a share of its own. "in_place":
+    10 % zero, the rest turning in place (the turning expert of ``distill``)."""
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     u = rng.random()
-    if commands not in ("uniform", "turns"):
-        raise ValueError(f"commands must be 'uniform' or 'turns', got {commands!r}")
+    if commands not in COMMAND_MIXES:
+        raise ValueError(f"commands must be one of {COMMAND_MIXES}, got {commands!r}")
     if u < TURN_MIX["zero"]:
         return np.zeros(2)
-    if commands == "turns":
+    if commands == "in_place":
+        u = 0.0
+    if commands in ("turns", "in_place"):
         u -= TURN_MIX["zero"]
         if u < TURN_MIX["turn"]:
             side = high[1] if rng.random() < 0.5 else low[1]

@@ -30,7 +30,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
-from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, YAW_WEIGHT, LocomotionEnv
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, COMMAND_MIXES, YAW_WEIGHT, LocomotionEnv
 from envs.quadruped.policy import LowLevelPolicy, tracking_error
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -176,7 +176,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
     ap.add_argument("--checkpoint-every", type=int, default=10, help="rollouts between checkpoints")
     ap.add_argument("--yaw-weight", type=float, default=YAW_WEIGHT, help="weight of |r - r^c| in the reward")
-    ap.add_argument("--commands", choices=("uniform", "turns"), default="uniform",
+    ap.add_argument("--commands", choices=COMMAND_MIXES, default="uniform",
                     help="training command mix (locomotion.draw_command)")
     ap.add_argument("--mirror", action="store_true",
                     help="train through the left-right mirror: the network sees r^c >= 0 only")
