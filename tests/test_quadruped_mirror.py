@@ -137,12 +137,20 @@ def test_the_gated_teacher_routes_by_the_command_and_distillation_fits_it(tmp_pa
     assert np.array_equal(teacher.act(obs), turner.value)
     obs[-2:] = [1.5, 0.2]
     assert np.array_equal(teacher.act(obs), walker.value)
+    by_speed = GatedTeacher(walker, turner, turn_below=0.3)
+    obs[-2:] = [0.2, 0.0]
+    assert np.array_equal(by_speed.act(obs), turner.value) and np.array_equal(teacher.act(obs), walker.value)
+    obs[-2:] = [0.5, 1.0]
+    assert np.array_equal(by_speed.act(obs), walker.value) and np.array_equal(teacher.act(obs), turner.value)
     x, y, _ = collect(teacher, None, 300, seed=0, command_period=0.5)
     assert x.shape == (300, PROPRIO_DIM + 2) and y.shape == (300, ACTION_DIM) and np.all(x[:, -1] >= 0)
     # the labels are the teacher's actions as the network must give them: mirrored for right turns
     labels = {tuple(np.round(v, 9)) for v in (walker.value, turner.value, mirror.action(walker.value),
                                              mirror.action(turner.value))}
     assert {tuple(np.round(v, 9)) for v in y} <= labels and len({tuple(v) for v in y}) >= 3
+    x_plain, y_plain, _ = collect(teacher, None, 300, seed=0, command_period=0.5, mirrored_student=False)
+    assert np.any(x_plain[:, -1] < 0)  # a plain student sees right turns, and the teacher's own actions
+    assert {tuple(np.round(v, 9)) for v in y_plain} <= {tuple(np.round(v, 9)) for v in (walker.value, turner.value)}
     base, _ = train(512, tmp_path / "base", n_envs=2, progress=False)
     untrained = np.mean((actor(base).act(x) - y) ** 2)
     model, report = distill(teacher, tmp_path / "base" / "checkpoint.safetensors", rounds=2, steps=300, epochs=20,

@@ -42,27 +42,29 @@ __all__ = ["GatedTeacher", "collect", "distill"]
 
 
 class GatedTeacher:
-    """The turner when the command asks mostly for turning, else the walker."""
+    """The turner when the command asks mostly for turning, else the walker. ``turn_below``
+    (m/s) switches to the other rule: the turner for every command slower than it."""
 
-    def __init__(self, walker: LowLevelPolicy, turner: LowLevelPolicy) -> None:
-        self.walker, self.turner = walker, turner
+    def __init__(self, walker: LowLevelPolicy, turner: LowLevelPolicy, turn_below: float | None = None) -> None:
+        self.walker, self.turner, self.turn_below = walker, turner, turn_below
 
     def act(self, obs) -> np.ndarray:
         v, r = obs[-2], obs[-1]
-        return self.turner.act(obs) if abs(r) > v / 1.5 + 0.1 else self.walker.act(obs)
+        turning = v < self.turn_below if self.turn_below is not None else abs(r) > v / 1.5 + 0.1
+        return self.turner.act(obs) if turning else self.walker.act(obs)
 
 
-def collect(teacher, driver, steps: int, seed: int, command_period: float = 2.0):
-    """``steps`` policy steps of runs in the mirrored training env driven by ``driver``
-    (None: the teacher). Returns the network's observations and the teacher's actions
-    as the network must output them (mirrored where the world is), and the falls."""
-    env = LocomotionEnv(command_period=command_period, commands="turns", mirror=True)
+def collect(teacher, driver, steps: int, seed: int, command_period: float = 2.0, mirrored_student: bool = True):
+    """``steps`` policy steps of runs in the training env (mirrored for a mirrored student)
+    driven by ``driver`` (None: the teacher). Returns the network's observations and the
+    teacher's actions as the network must output them (mirrored where the world is), and the falls."""
+    env = LocomotionEnv(command_period=command_period, commands="turns", mirror=mirrored_student)
     obs_out, act_out, falls = [], [], 0
     obs, _ = env.reset(seed=seed)
     for _ in range(steps):
         real = np.concatenate([env.body.proprioception(), env.command])
         label = teacher.act(real)
-        mirrored = env.command[1] < 0
+        mirrored = mirrored_student and env.command[1] < 0
         obs_out.append(obs)
         act_out.append(mirror.action(label) if mirrored else label)
         action = act_out[-1] if driver is None else driver(obs)
@@ -93,17 +95,18 @@ def _fit(model, x, y, mean, var, epochs: int, seed: int) -> float:
 
 
 def distill(teacher, base: Path, rounds: int = 4, steps: int = 50_000, epochs: int = 10, seed: int = 0,
-            progress: bool = True):
-    """The student as an SB3 PPO model (critic from ``base``) and a report per round."""
+            progress: bool = True, mirror: bool = True):
+    """The student as an SB3 PPO model (critic from ``base``) and a report per round.
+    ``mirror``: the student sees the world through the mirror (r^c >= 0 only)."""
     from envs.quadruped.train_policy import actor, load_checkpoint, make_model
 
-    model = make_model(1, seed, "dummy", dict(commands="turns", mirror=True))
+    model = make_model(1, seed, "dummy", dict(commands="turns", mirror=mirror))
     load_checkpoint(Path(base), model, {}, weights_only=True)
     xs, ys, report = [], [], []
     for k in tqdm(range(rounds), desc="DAgger", disable=not progress):
         started = time.perf_counter()
         driver = None if k == 0 else actor(model).act
-        x, y, falls = collect(teacher, driver, steps, seed=seed * 1000 + k)
+        x, y, falls = collect(teacher, driver, steps, seed=seed * 1000 + k, mirrored_student=mirror)
         xs.append(x)
         ys.append(y)
         x_all, y_all = np.concatenate(xs), np.concatenate(ys)
@@ -127,11 +130,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=50_000, help="policy steps collected per round")
     ap.add_argument("--epochs", type=int, default=10)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--turn-below", type=float, help="gate by speed: the turner below this v^c (m/s)")
+    ap.add_argument("--no-mirror", action="store_true", help="a student that sees the world as it is")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    teacher = GatedTeacher(LowLevelPolicy.load(args.walker), LowLevelPolicy.load(args.turner))
-    model, report = distill(teacher, Path(args.base), args.rounds, args.steps, args.epochs, args.seed)
-    meta = {"distilled": json.dumps({"walker": args.walker, "turner": args.turner, "report": report})}
+    teacher = GatedTeacher(LowLevelPolicy.load(args.walker), LowLevelPolicy.load(args.turner), args.turn_below)
+    model, report = distill(teacher, Path(args.base), args.rounds, args.steps, args.epochs, args.seed,
+                            mirror=not args.no_mirror)
+    meta = {"distilled": {"walker": args.walker, "turner": args.turner, "base": args.base,
+                          "turn_below": args.turn_below, "mirror": not args.no_mirror, "report": report}}
     save_checkpoint(Path(args.out), model, meta)
     print(json.dumps(report, indent=1))
 

@@ -105,6 +105,14 @@ def _load_normalisers(model, t: dict) -> None:
         rms.count = float(t[f"{name}.count"][0])
 
 
+def _header_of(path: Path) -> dict:
+    """What a checkpoint says of how it was made (its settings, ``distill``'s report)."""
+    from safetensors import safe_open
+
+    with safe_open(str(path), "pt") as f:
+        return json.loads(f.metadata()["meta"])
+
+
 def actor(model) -> LowLevelPolicy:
     """The deterministic actor of an SB3 PPO model as a LowLevelPolicy."""
     layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
@@ -196,6 +204,8 @@ def main() -> None:
         policy.meta.update(trained=info, command_low=list(COMMAND_LOW), command_high=list(COMMAND_HIGH),
                            frame_skip=5, env=env_kwargs,
                            tracking={k: report[k] for k in ("v_error", "yaw_rate_error", "falls")})
+        if args.init:
+            policy.meta["init"] = {"checkpoint": args.init, **_header_of(Path(args.init))}
         policy.save(args.export)
         (work_dir / "tracking.json").write_text(json.dumps(report, indent=1))
         print(json.dumps({k: report[k] for k in ("v_error", "yaw_rate_error", "falls")}))
