@@ -10,7 +10,7 @@ return normalisers, the step count: safetensors + JSON, no pickle). A rerun with
 the same work directory resumes from the last checkpoint (the environments are
 reseeded from the seed and the step count, so a resumed run is seeded but not
 bit-identical to an uninterrupted one); the checkpoint records the env's options
-(``--yaw-weight``, ``--commands``, ``--mirror``) and a resume with others is refused.
+(``--yaw-weight``, ``--commands``, ``--mirror``, ``--command-period``) and a resume with others is refused.
 ``--init CHECKPOINT`` starts a new run from another run's networks and normalisers.
 ``--export`` writes the actor as a ``LowLevelPolicy`` file with its measured
 tracking error (and, with ``--mirror``, the flag that makes it act mirrored on r^c < 0).
@@ -188,12 +188,15 @@ def main() -> None:
                     help="training command mix (locomotion.draw_command)")
     ap.add_argument("--mirror", action="store_true",
                     help="train through the left-right mirror: the network sees r^c >= 0 only")
+    ap.add_argument("--command-period", type=float, default=3.0, help="seconds between new training commands")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror)
+    if args.command_period != 3.0:  # left out at the default, so earlier checkpoints resume
+        env_kwargs["command_period"] = args.command_period
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init)
     print(json.dumps(info))
