@@ -161,3 +161,14 @@ def test_the_gated_teacher_routes_by_the_command_and_distillation_fits_it(tmp_pa
     # runs (teacher-driven, seed 0) are half the fitted data, so their error is at most twice the fit's
     x0, y0, _ = collect(teacher, None, 300, seed=0)
     assert np.mean((actor(model).act(x0) - y0) ** 2) <= 2.01 * report[-1]["mse"]
+
+
+def test_a_mirrored_model_acts_as_the_mirror_image_of_the_original(tmp_path):
+    from envs.quadruped.train_policy import actor, train
+
+    model, _ = train(512, tmp_path / "a", n_envs=2, progress=False)
+    ckpt = tmp_path / "a" / "checkpoint.safetensors"
+    mirrored, _ = train(0, tmp_path / "b", n_envs=2, progress=False, init=ckpt, init_mirrored=True)
+    obs = np.random.default_rng(6).normal(size=(5, PROPRIO_DIM + 2))
+    expect = mirror.action(actor(model).act(mirror.observation(obs)))
+    np.testing.assert_allclose(actor(mirrored).act(obs), expect, atol=1e-5)

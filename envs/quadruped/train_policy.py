@@ -30,6 +30,8 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from envs.quadruped import mirror
+from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, COMMAND_MIXES, YAW_WEIGHT, LocomotionEnv
 from envs.quadruped.policy import LowLevelPolicy, tracking_error
 
@@ -105,6 +107,26 @@ def _load_normalisers(model, t: dict) -> None:
         rms.count = float(t[f"{name}.count"][0])
 
 
+def mirror_model(model) -> None:
+    """Turn a PPO model into its mirror image in place: the new actor does in the mirrored
+    world what the old one did in the real one, a(obs) -> M_a a(M_o obs) (the critic alike).
+    A policy that learned to turn one way (without ``--mirror``) so seeds a ``--mirror`` run,
+    whose network must turn left. M_o, M_a are signed permutations and their own inverses."""
+    m_obs = torch.as_tensor(mirror.observation(np.eye(PROPRIO_DIM + 2)), dtype=torch.float64)
+    m_act = torch.as_tensor(mirror.action(np.eye(ACTION_DIM)), dtype=torch.float64)
+    policy = model.policy
+    with torch.no_grad():
+        for net in (policy.mlp_extractor.policy_net, policy.mlp_extractor.value_net):
+            first = net[0].weight
+            first.copy_((first.double() @ m_obs).to(first.dtype))
+        for p in (policy.action_net.weight, policy.action_net.bias, policy.log_std):
+            signed = m_act.abs() if p is policy.log_std else m_act
+            p.copy_((signed @ p.double()).to(p.dtype))
+    rms = model.get_env().obs_rms
+    rms.mean = (m_obs.numpy() @ rms.mean).astype(np.float64)
+    rms.var = (np.abs(m_obs.numpy()) @ rms.var).astype(np.float64)
+
+
 def _header_of(path: Path) -> dict:
     """What a checkpoint says of how it was made (its settings, ``distill``'s report)."""
     from safetensors import safe_open
@@ -130,15 +152,18 @@ def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
 
 def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
           checkpoint_every: int = 10, progress: bool = True, env_kwargs: dict | None = None,
-          init: Path | None = None):
+          init: Path | None = None, init_mirrored: bool = False):
     """PPO for ``steps`` env steps in all; ``env_kwargs`` go to ``LocomotionEnv``;
-    ``init``: a checkpoint to warm-start a new run from (ignored when resuming)."""
+    ``init``: a checkpoint to warm-start a new run from (ignored when resuming), with
+    ``init_mirrored`` its mirror image (``mirror_model``)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
     work_dir.mkdir(parents=True, exist_ok=True)
     env_kwargs = dict(env_kwargs or {})
     meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET),
             "env": json.dumps(env_kwargs, sort_keys=True), "init": str(init) if init else None}
+    if init_mirrored:
+        meta["init_mirrored"] = True
     model = make_model(n_envs, seed, vec, env_kwargs)
     ckpt = work_dir / CHECKPOINT
     if ckpt.exists():
@@ -146,6 +171,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         model.get_env().seed(seed + model.num_timesteps)
     elif init:
         load_checkpoint(Path(init), model, meta, weights_only=True)
+        if init_mirrored:
+            mirror_model(model)
     started, done = time.perf_counter(), model.num_timesteps
     bar = tqdm(total=steps, initial=done, disable=not progress, unit="step", desc="PPO")
 
@@ -190,6 +217,7 @@ def main() -> None:
                     help="train through the left-right mirror: the network sees r^c >= 0 only")
     ap.add_argument("--command-period", type=float, default=3.0, help="seconds between new training commands")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
+    ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -198,7 +226,7 @@ def main() -> None:
     if args.command_period != 3.0:  # left out at the default, so earlier checkpoints resume
         env_kwargs["command_period"] = args.command_period
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
-                        env_kwargs=env_kwargs, init=args.init)
+                        env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
     print(json.dumps(info))
     if args.export:
         policy = actor(model)
