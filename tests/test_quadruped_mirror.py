@@ -110,6 +110,12 @@ def test_policy_training_resumes_checks_its_settings_and_warm_starts(tmp_path):
     assert info["steps"] == 1024  # resumed from the checkpoint at 512
     with pytest.raises(ValueError, match="other settings"):
         train(1536, tmp_path / "a", n_envs=2, progress=False, env_kwargs=dict(kwargs, yaw_weight=0.5))
+    from envs.quadruped.train_policy import ENV_DEFAULTS, _header_of
+
+    train(512, tmp_path / "c", n_envs=2, progress=False)
+    assert "env" not in _header_of(tmp_path / "c" / "checkpoint.safetensors")  # as before the options existed
+    _, info = train(1024, tmp_path / "c", n_envs=2, progress=False, env_kwargs=ENV_DEFAULTS)
+    assert info["steps"] == 1024  # the defaults, spelt out, resume it
     warm, info = train(0, tmp_path / "b", n_envs=2, progress=False, init=tmp_path / "a" / "checkpoint.safetensors")
     assert info["steps"] == 0
     for p, q in zip(warm.policy.parameters(), model.policy.parameters()):

@@ -61,17 +61,14 @@ def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform")
     u = rng.random()
     if commands not in COMMAND_MIXES:
         raise ValueError(f"commands must be one of {COMMAND_MIXES}, got {commands!r}")
-    if u < TURN_MIX["zero"]:
+    zero, turn, straight = TURN_MIX["zero"], TURN_MIX["turn"], TURN_MIX["straight"]
+    if u < zero:
         return np.zeros(2)
-    if commands == "in_place":
-        u = 0.0
-    if commands in ("turns", "in_place"):
-        u -= TURN_MIX["zero"]
-        if u < TURN_MIX["turn"]:
-            side = high[1] if rng.random() < 0.5 else low[1]
-            return np.array([0.0, np.sign(side) * rng.uniform(0.3, abs(side))])
-        if u < TURN_MIX["turn"] + TURN_MIX["straight"]:
-            return np.array([rng.uniform(low[0], high[0]), 0.0])
+    if commands == "in_place" or (commands == "turns" and u < zero + turn):
+        side = high[1] if rng.random() < 0.5 else low[1]
+        return np.array([0.0, np.sign(side) * rng.uniform(0.3, abs(side))])
+    if commands == "turns" and u < zero + turn + straight:
+        return np.array([rng.uniform(low[0], high[0]), 0.0])
     return rng.uniform(low, high)
 
 

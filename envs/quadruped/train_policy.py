@@ -41,6 +41,9 @@ SETTINGS = dict(n_steps=256, batch_size=256, n_epochs=10, learning_rate=3e-4, ga
 NET = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-0.5)
 
 
+ENV_DEFAULTS = dict(yaw_weight=YAW_WEIGHT, commands="uniform", mirror=False, command_period=3.0)
+
+
 def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
@@ -160,8 +163,13 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
 
     work_dir.mkdir(parents=True, exist_ok=True)
     env_kwargs = dict(env_kwargs or {})
-    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET),
-            "env": json.dumps(env_kwargs, sort_keys=True), "init": str(init) if init else None}
+    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET)}
+    # options at their defaults stay out of the record, so checkpoints from before they existed resume
+    env_kwargs = {k: v for k, v in env_kwargs.items() if ENV_DEFAULTS.get(k, object()) != v}
+    if env_kwargs:
+        meta["env"] = json.dumps(env_kwargs, sort_keys=True)
+    if init:
+        meta["init"] = str(init)
     if init_mirrored:
         meta["init_mirrored"] = True
     model = make_model(n_envs, seed, vec, env_kwargs)
@@ -222,9 +230,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
-    env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror)
-    if args.command_period != 3.0:  # left out at the default, so earlier checkpoints resume
-        env_kwargs["command_period"] = args.command_period
+    env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
+                      command_period=args.command_period)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
     print(json.dumps(info))
