@@ -178,3 +178,37 @@ def test_a_mirrored_model_acts_as_the_mirror_image_of_the_original(tmp_path):
     obs = np.random.default_rng(6).normal(size=(5, PROPRIO_DIM + 2))
     expect = mirror.action(actor(model).act(mirror.observation(obs)))
     np.testing.assert_allclose(actor(mirrored).act(obs), expect, atol=1e-5)
+
+
+def test_bad_options_and_files_get_clear_errors(tmp_path):
+    from envs.quadruped.distill import distill
+    from envs.quadruped.train_policy import train
+
+    with pytest.raises(ValueError, match="joint torques"):
+        mirror.action(np.zeros(ACTION_DIM + 1))
+    for kwargs, match in [(dict(yaw_weight=float("nan")), "yaw_weight"), (dict(yaw_weight=-1.0), "yaw_weight"),
+                          (dict(command_period=0.0), "command_period"),
+                          (dict(command_low=(0.0, 0.0), commands="turns"), "reach -0.3 and 0.3"),
+                          (dict(command_low=(0.0, np.nan)), "command box"), (dict(command_low=(0.0,)), "command box")]:
+        with pytest.raises(ValueError, match=match):
+            LocomotionEnv(**kwargs)
+    policy_file = tmp_path / "p.safetensors"
+    LowLevelPolicy(np.zeros(4), np.ones(4), [np.ones((2, 4))], [np.zeros(2)]).save(policy_file)
+    (tmp_path / "junk.safetensors").write_bytes(b"not a safetensors file")
+    for init, error in [(policy_file, ValueError), (tmp_path / "junk.safetensors", ValueError),
+                        (tmp_path / "missing.safetensors", FileNotFoundError)]:
+        with pytest.raises(error, match="train_policy checkpoint"):
+            train(0, tmp_path / "run", n_envs=2, progress=False, init=init)
+    with pytest.raises(ValueError, match="rounds, steps and epochs"):
+        distill(None, tmp_path / "missing.safetensors", rounds=0)
+
+
+def test_the_policy_module_runs_without_mujoco():
+    """The shipped actor is numpy: importing it must not import MuJoCo (the mirror, which
+    needs the body's layout, is imported only when a mirrored policy acts)."""
+    import subprocess
+    import sys
+
+    code = "import sys, envs.quadruped.policy; print('mujoco' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

@@ -100,6 +100,8 @@ def distill(teacher, base: Path, rounds: int = 4, steps: int = 50_000, epochs: i
     ``mirror``: the student sees the world through the mirror (r^c >= 0 only)."""
     from envs.quadruped.train_policy import actor, load_checkpoint, make_model
 
+    if min(rounds, steps, epochs) < 1:
+        raise ValueError(f"rounds, steps and epochs must be >= 1, got {rounds}, {steps}, {epochs}")
     model = make_model(1, seed, "dummy", dict(commands="turns", mirror=mirror))
     load_checkpoint(Path(base), model, {}, weights_only=True)
     xs, ys, report = [], [], []

@@ -31,6 +31,8 @@ turn one way within 0.9M steps and not the other, which is why the mirror exists
 
 from __future__ import annotations
 
+import math
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -59,8 +61,6 @@ def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform")
     10 % zero, the rest turning in place (the turning expert of ``distill``)."""
     low, high = np.asarray(low, np.float64), np.asarray(high, np.float64)
     u = rng.random()
-    if commands not in COMMAND_MIXES:
-        raise ValueError(f"commands must be one of {COMMAND_MIXES}, got {commands!r}")
     zero, turn, straight = TURN_MIX["zero"], TURN_MIX["turn"], TURN_MIX["straight"]
     if u < zero:
         return np.zeros(2)
@@ -70,6 +70,20 @@ def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform")
     if commands == "turns" and u < zero + turn + straight:
         return np.array([rng.uniform(low[0], high[0]), 0.0])
     return rng.uniform(low, high)
+
+
+def _check_options(low, high, command_period, yaw_weight, commands) -> None:
+    if low.shape != (2,) or high.shape != (2,) or not np.all(np.isfinite(low) & np.isfinite(high) & (low <= high)):
+        raise ValueError(f"the command box is two finite pairs with low <= high, got {low}, {high}")
+    if not (math.isfinite(command_period) and command_period > 0):
+        raise ValueError(f"command_period must be a positive number of seconds, got {command_period}")
+    if not (math.isfinite(yaw_weight) and yaw_weight >= 0):
+        raise ValueError(f"yaw_weight must be finite and >= 0, got {yaw_weight}")
+    if commands not in COMMAND_MIXES:
+        raise ValueError(f"commands must be one of {COMMAND_MIXES}, got {commands!r}")
+    if commands != "uniform" and not (low[1] <= -0.3 and high[1] >= 0.3):
+        raise ValueError(f"commands={commands!r} turns in place at 0.3 rad/s and more both ways: "
+                         f"the box's yaw rates must reach -0.3 and 0.3, got [{low[1]}, {high[1]}]")
 
 
 def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action,
@@ -86,11 +100,11 @@ class LocomotionEnv(gym.Env):
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
                  commands: str = "uniform", mirror: bool = False) -> None:
-        self.body = Body(frame_skip)
-        self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
-        draw_command(np.random.default_rng(0), command_low, command_high, commands)  # validates the name
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
+        _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands)
+        self.body = Body(frame_skip)
+        self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
         self.max_steps = int(max_steps)
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)

@@ -44,6 +44,8 @@ def joints(q) -> np.ndarray:
 def action(a) -> np.ndarray:
     """Joint torques (actuator order, [..., 8]) mirrored; the map is its own inverse."""
     a = np.asarray(a, np.float64)
+    if a.shape[-1:] != (ACTION_DIM,):
+        raise ValueError(f"joint torques are {ACTION_DIM} numbers, got {a.shape}")
     return a[..., _ACTUATOR_SOURCE] * _ACTUATOR_SIGN
 
 

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.quadruped import mirror
 from envs.quadruped._files import load_arrays, save_arrays
 
 __all__ = ["POLICY_FILE", "LowLevelPolicy", "tracking_error"]
@@ -47,6 +46,8 @@ class LowLevelPolicy:
             raise ValueError(f"observations must be finite, [{self.obs_dim}] or [B, {self.obs_dim}]; got {obs.shape}")
         if not self.meta.get("mirror"):
             return self._net(obs)
+        from envs.quadruped import mirror  # imported here: the mirror needs the MuJoCo body's layout
+
         flip = obs[..., -1] < 0
         out = self._net(np.where(flip[..., None], mirror.observation(obs), obs))
         return np.where(flip[..., None], mirror.action(out), out)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import inspect
 import json
 import os
 import time
@@ -41,7 +42,8 @@ SETTINGS = dict(n_steps=256, batch_size=256, n_epochs=10, learning_rate=3e-4, ga
 NET = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-0.5)
 
 
-ENV_DEFAULTS = dict(yaw_weight=YAW_WEIGHT, commands="uniform", mirror=False, command_period=3.0)
+# LocomotionEnv's own defaults: options left at them are not recorded in a checkpoint
+ENV_DEFAULTS = {k: p.default for k, p in inspect.signature(LocomotionEnv).parameters.items()}
 
 
 def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None):
@@ -78,16 +80,16 @@ def save_checkpoint(path: Path, model, meta: dict) -> None:
 def load_checkpoint(path: Path, model, meta: dict, weights_only: bool = False) -> None:
     """Resume from ``path`` (its settings must be ``meta``'s), or with ``weights_only``
     start from its networks and normalisers (a warm start: new optimiser, step 0)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), "pt") as f:
-        header = f.metadata()
+    header = _checkpoint_header(path)
     saved = json.loads(header["meta"])
     mismatch = {k: (saved.get(k), v) for k, v in meta.items() if saved.get(k) != v}
     if mismatch and not weights_only:
         raise ValueError(f"{path} was made with other settings {mismatch}: use another --work-dir")
     t = load_file(str(path))
-    model.policy.load_state_dict({k[7:]: v for k, v in t.items() if k.startswith("policy.")})
+    try:
+        model.policy.load_state_dict({k[7:]: v for k, v in t.items() if k.startswith("policy.")})
+    except RuntimeError as e:
+        raise ValueError(f"{path} holds networks of another shape than this run's: {e}") from None
     _load_normalisers(model, t)
     if weights_only:
         return
@@ -130,12 +132,25 @@ def mirror_model(model) -> None:
     rms.var = (np.abs(m_obs.numpy()) @ rms.var).astype(np.float64)
 
 
+def _checkpoint_header(path) -> dict:
+    """A train_policy checkpoint's header; a clear error for anything else."""
+    from safetensors import SafetensorError, safe_open
+
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no train_policy checkpoint at {path}")
+    try:
+        with safe_open(str(path), "pt") as f:
+            header, keys = f.metadata() or {}, list(f.keys())
+    except (SafetensorError, OSError) as e:
+        raise ValueError(f"{path} is not a train_policy checkpoint ({e})") from None
+    if "meta" not in header or "param_groups" not in header or not any(k.startswith("policy.") for k in keys):
+        raise ValueError(f"{path} is not a train_policy checkpoint (an exported LowLevelPolicy is not one either)")
+    return header
+
+
 def _header_of(path: Path) -> dict:
     """What a checkpoint says of how it was made (its settings, ``distill``'s report)."""
-    from safetensors import safe_open
-
-    with safe_open(str(path), "pt") as f:
-        return json.loads(f.metadata()["meta"])
+    return json.loads(_checkpoint_header(path)["meta"])
 
 
 def actor(model) -> LowLevelPolicy:
