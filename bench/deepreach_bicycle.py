@@ -15,13 +15,25 @@ near outflow faces many values satisfy the residual equally well. Each row of
 coordinates on the paper's box) and is compared on the paper's nodes: w = 5
 is the paper's box, w = 15 holds the 10 m a car covers in 2 s at 5 m/s.
 
+The steering axis has the same outflow: at |delta| = pi/6 (the box's face) a
+control of 2 rad/s turns the wheel past the face, and the grid's value near it
+follows its extrapolation rule, not the equations (on 16 x 16 positions, solving
+with the steering box widened to the "paper" envelope's lock pi/3 moves the value
+at the paper's nodes by MSE 3e-3, 9e-3 on the faces, 6e-3 above 3 m/s; widening
+the speed axis moves it by 1e-5). ``--steering-lock`` widens both: the truth is
+solved on steering nodes at the paper's spacing out to the lock and read at the
+paper's nodes, and DeepReach trains on steering in [-lock, lock]. The paper-box
+grid is compared too (``vs_paper_box_grid``).
+
     python bench/deepreach_bicycle.py                 # two rows, ~35 min here
     python bench/deepreach_bicycle.py --quick         # a smoke run
+    python bench/deepreach_bicycle.py --steering-lock 1.0472 ...   # truth and training to pi/3
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -35,19 +47,46 @@ from reach.deepreach import DeepReachSettings, train_value
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 
 
-def compare(value, truth) -> dict:
-    grid = truth.grid
+def compare(value, grid, values) -> dict:
+    """V(x, 0) against ``values`` at the nodes of ``grid``."""
     v = value.value(grid.states(dtype=torch.float64), 0.0).double().cpu()
-    g = truth.values.double().reshape(-1)
+    g = values.double().reshape(-1)
     err = v - g
     row = {"mse": float((err ** 2).mean()), "max_abs": float(err.abs().max()),
            "sign_agreement": float(((v > 0) == (g > 0)).double().mean()),
            "fp": 100 * float(((v > 0) & (g <= 0)).double().mean()),
            "fn": 100 * float(((v <= 0) & (g > 0)).double().mean())}
     # where the error lives: the MSE at each speed node
-    per_speed = (err ** 2).reshape(truth.values.shape).mean(dim=(0, 1, 3, 4)).tolist()
+    per_speed = (err ** 2).reshape(grid.shape).mean(dim=(0, 1, 3, 4)).tolist()
     row["mse_by_speed"] = {f"{s:.2f}": m for s, m in zip(grid.coordinates[2].tolist(), per_speed)}
     return row
+
+
+STEER = 4  # the steering axis
+
+
+def steering_nodes(problem, shape, lock: float | None) -> tuple[float, int]:
+    """The steering lock rounded to the paper grid's spacing, and the nodes added on each side."""
+    lo, hi = problem.state_box.low[STEER], problem.state_box.high[STEER]
+    if lock is None:
+        return hi, 0
+    if not (math.isfinite(lock) and lock >= hi and lock < math.pi / 2):
+        raise ValueError(f"--steering-lock must be in [{hi:.4f}, pi/2), got {lock}")
+    spacing = (hi - lo) / (shape[STEER] - 1)
+    extra = round((lock - hi) / spacing)
+    return hi + extra * spacing, extra
+
+
+def wide_steering_truth(env, problem, shape, lock: float, extra: int):
+    """The grid's value with steering nodes out to +-lock, read at the paper box's nodes."""
+    low, high = list(problem.state_box.low), list(problem.state_box.high)
+    low[STEER], high[STEER] = -lock, lock
+    wide = list(shape)
+    wide[STEER] += 2 * extra
+    t0 = time.perf_counter()
+    values = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(wide), progress=False,
+                                          state_low=low, state_high=high).value_function.values
+    return values[..., extra:extra + shape[STEER]].contiguous(), time.perf_counter() - t0
 
 
 def main() -> None:
@@ -60,6 +99,8 @@ def main() -> None:
     ap.add_argument("--iterations", type=int, default=10_000)
     ap.add_argument("--pretrain", type=int, default=500)
     ap.add_argument("--counter-end", type=int, default=7000)
+    ap.add_argument("--steering-lock", type=float, default=None,
+                    help="solve the truth and train on steering in [-lock, lock] (rad; default: the paper's pi/6)")
     ap.add_argument("--focus-half-width", type=float, default=None,
                     help="draw --focus-fraction of each iteration's states with positions in [-w, w]^2")
     ap.add_argument("--focus-fraction", type=float, default=0.75)
@@ -76,9 +117,16 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
     problem = problem_from_env(env)
+    lock, extra = steering_nodes(problem, args.grid, args.steering_lock)
     t0 = time.perf_counter()
-    truth = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(args.grid), progress=False)
-    truth_s = time.perf_counter() - t0
+    paper_box = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(args.grid),
+                                             progress=False).value_function
+    truths = {"paper_box": (paper_box.values, time.perf_counter() - t0)}
+    if extra:
+        truths["wide_steering"] = wide_steering_truth(env, problem, args.grid, lock, extra)
+    truth_key = "wide_steering" if extra else "paper_box"
+    truth, truth_s = truths[truth_key]
+    grid = paper_box.grid
     settings = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points,
                                  pretrain_iters=args.pretrain, counter_end=args.counter_end,
                                  iterations=args.iterations, lr=args.lr, lr_decay=args.decay,
@@ -87,6 +135,7 @@ def main() -> None:
     for w in args.train_half_widths:
         low, high = list(problem.state_box.low), list(problem.state_box.high)
         low[:2], high[:2] = [-w, -w], [w, w]
+        low[STEER], high[STEER] = -lock, lock
         wide = problem_from_env(env, state_low=low, state_high=high)
         fw = args.focus_half_width
         if fw is not None and fw < w:
@@ -99,26 +148,34 @@ def main() -> None:
         ckpt = None
         if args.work_dir is not None:
             Path(args.work_dir).mkdir(parents=True, exist_ok=True)
-            ckpt = Path(args.work_dir) / f"w{w:g}.ckpt"
+            ckpt = Path(args.work_dir) / (f"w{w:g}.ckpt" if not extra else f"w{w:g}_steer{lock:.3f}.ckpt")
         value = train_value(wide, reference_hamiltonian(env, wide), settings, device=args.device, checkpoint=ckpt)
         if ckpt is not None:
             value.save(ckpt.with_suffix(".safetensors"))
         # the training's own clock (it adds up across resumes)
-        row = dict(compare(value, truth.value_function), train_seconds=value.info["seconds"],
+        row = dict(compare(value, grid, truth), train_seconds=value.info["seconds"],
                    final_loss=value.info["losses"][-1][1], focus_half_width=fw if settings.focus_low else None)
         row["seconds_per_iteration"] = row["train_seconds"] / args.iterations
+        if extra:
+            row["vs_paper_box_grid"] = compare(value, grid, paper_box.values)
         rows[f"{w:g}"] = row
         print(w, row, flush=True)
     info = machine()
-    g = truth.value_function.values
+    g = truth
     result = {"machine": info, "command": command(), "grid": args.grid, "truth_seconds": truth_s,
+              "truth": truth_key, "steering_lock": lock, "truth_seconds_paper_box": truths["paper_box"][1],
               "settings": settings.__dict__, "device": args.device, "rows": rows, "target_mse": 1e-3}
     lines = [
         "## DeepReach against the grid (bicycle, analytic H)",
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}, "
         f"device {args.device}. Truth: our grid solver on {'x'.join(map(str, args.grid))}, horizon 2 s "
-        f"({truth_s:.0f} s). DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, "
+        f"({truths['paper_box'][1]:.0f} s)"
+        + (f"; and with the steering axis widened to +-{lock:.4f} rad ({args.grid[STEER] + 2 * extra} nodes at "
+           f"the paper's spacing, {truth_s:.0f} s), read at the paper's nodes: the truth of the first columns "
+           "(the paper box's faces are outflow boundaries, see the script's docstring); DeepReach trains on the "
+           "same steering range" if extra else "")
+        + f". DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, "
         f"{args.iterations:,} iterations ({args.pretrain:,} at tau = 0, curriculum over {args.counter_end:,}), "
         f"Adam {args.lr:g} decayed x{args.decay} per iteration, c = {settings.value_scale:.0f}"
         + (f"; {100 * args.focus_fraction:g} % of each iteration's states drawn with positions in "
@@ -133,6 +190,14 @@ def main() -> None:
     for w, r in rows.items():
         lines.append(f"| [-{w}, {w}]^2 | {r['mse']:.2e} | {r['max_abs']:.3f} | {100 * r['sign_agreement']:.2f} % | "
                      f"{r['fp']:.2f} | {r['fn']:.2f} | {r['train_seconds']:.0f} |")
+    if extra:
+        lines += ["", "The same networks against the paper-box grid (its steering faces extrapolated):", "",
+                  "| trained on positions | MSE | max abs error | sign agreement | FP (%) | FN (%) |",
+                  "|---|---|---|---|---|---|"]
+        for w, r in rows.items():
+            q = r["vs_paper_box_grid"]
+            lines.append(f"| [-{w}, {w}]^2 | {q['mse']:.2e} | {q['max_abs']:.3f} | "
+                         f"{100 * q['sign_agreement']:.2f} % | {q['fp']:.2f} | {q['fn']:.2f} |")
     for w, r in rows.items():
         lines += ["", f"MSE by speed, [-{w}, {w}]^2 (m/s: MSE): "
                   + ", ".join(f"{k}: {m:.1e}" for k, m in r["mse_by_speed"].items()) + "."]
