@@ -17,10 +17,11 @@ is the paper's box, w = 15 holds the 10 m a car covers in 2 s at 5 m/s.
 
 The steering axis has the same outflow: at |delta| = pi/6 (the box's face) a
 control of 2 rad/s turns the wheel past the face, and the grid's value near it
-follows its extrapolation rule, not the equations (on 16 x 16 positions, solving
-with the steering box widened to the "paper" envelope's lock pi/3 moves the value
-at the paper's nodes by MSE 3e-3, 9e-3 on the faces, 6e-3 above 3 m/s; widening
-the speed axis moves it by 1e-5). ``--steering-lock`` widens both: the truth is
+follows its extrapolation rule, not the equations (``bench/grid_boundaries.py``,
+on 16 x 16 positions: widening the steering axis to the "paper" envelope's lock
+pi/3 moves the value at the paper's nodes by MSE 3e-3, 9e-3 on the faces, 6e-3
+above 3 m/s; on to 72 degrees by 4e-5 more; widening the speed axis or the
+positions moves it by 6e-6 or less). ``--steering-lock`` widens both: the truth is
 solved on steering nodes at the paper's spacing out to the lock and read at the
 paper's nodes, and DeepReach trains on steering in [-lock, lock]. The paper-box
 grid is compared too (``vs_paper_box_grid``).
