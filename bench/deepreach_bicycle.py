@@ -42,6 +42,7 @@ from pathlib import Path
 import gymnasium as gym
 import torch
 from _report import command, machine, write
+from grid_boundaries import inner, solve, widened
 
 import safe_gym
 from reach.deepreach import DeepReachSettings, train_value
@@ -71,23 +72,23 @@ def steering_nodes(problem, shape, lock: float | None) -> tuple[float, int]:
     lo, hi = problem.state_box.low[STEER], problem.state_box.high[STEER]
     if lock is None:
         return hi, 0
-    if not (math.isfinite(lock) and lock >= hi and lock < math.pi / 2):
-        raise ValueError(f"--steering-lock must be in [{hi:.4f}, pi/2), got {lock}")
+    if shape[STEER] < 2:
+        raise ValueError(f"--steering-lock needs at least 2 steering nodes, got {shape[STEER]}")
     spacing = (hi - lo) / (shape[STEER] - 1)
-    extra = round((lock - hi) / spacing)
-    return hi + extra * spacing, extra
+    extra = round((lock - hi) / spacing) if math.isfinite(lock) else 0
+    rounded = hi + extra * spacing
+    # tan(delta) grows without bound at pi/2: the grid's time step would shrink to nothing
+    if not (math.isfinite(lock) and lock >= hi and rounded < math.pi / 2 - 1e-6):
+        raise ValueError(f"--steering-lock must be in [{hi:.4f}, pi/2) after rounding to the grid's "
+                         f"spacing {spacing:.4f}, got {lock}")
+    return rounded, extra
 
 
 def wide_steering_truth(env, problem, shape, lock: float, extra: int):
     """The grid's value with steering nodes out to +-lock, read at the paper box's nodes."""
-    low, high = list(problem.state_box.low), list(problem.state_box.high)
-    low[STEER], high[STEER] = -lock, lock
-    wide = list(shape)
-    wide[STEER] += 2 * extra
-    t0 = time.perf_counter()
-    values = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(wide), progress=False,
-                                          state_low=low, state_high=high).value_function.values
-    return values[..., extra:extra + shape[STEER]].contiguous(), time.perf_counter() - t0
+    low, high, wide = widened(problem, shape, STEER, extra)
+    values, seconds = solve(env, low, high, wide)
+    return inner(values, STEER, extra).contiguous(), seconds
 
 
 def main() -> None:

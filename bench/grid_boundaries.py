@@ -52,10 +52,11 @@ def inner(values, axis: int, extra: int, both_positions: bool = False) -> torch.
     return values[tuple(index)]
 
 
-def compare(base, other, axis: int) -> dict:
+def compare(base, other, axis: int, speeds: torch.Tensor) -> dict:
+    """Differences at the base grid's nodes; ``speeds``: its speed coordinates."""
     err = (base - other) ** 2
     faces = torch.cat([err.select(axis, 0).reshape(-1), err.select(axis, -1).reshape(-1)])
-    fast = err[:, :, base.shape[2] * 3 // 5:]  # v >= 3 m/s on the paper's speed axis
+    fast = err[:, :, speeds >= 3.0 - 1e-9]
     return {"mse": float(err.mean()), "max_abs": float((base - other).abs().max()),
             "mse_on_faces": float(faces.mean()), "mse_fast": float(fast.mean())}
 
@@ -68,7 +69,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
     problem = problem_from_env(env)
+    if min(args.grid) < 2:
+        raise ValueError(f"--grid needs at least 2 nodes per axis, got {args.grid}")
     base, base_s = solve(env, problem.state_box.low, problem.state_box.high, args.grid)
+    speeds = torch.linspace(problem.state_box.low[2], problem.state_box.high[2], args.grid[2], dtype=torch.float64)
     # (axis, nodes added per side, both positions); steering twice: out to pi/3 (the
     # envelope's lock) and past it, to see whether pi/3 is far enough
     cases = [(0, (args.grid[0] - 1) // 2, True), (2, 4, False), (4, 5, False), (4, 7, False)]
@@ -78,9 +82,9 @@ def main() -> None:
         values, seconds = solve(env, low, high, shape)
         solved.append(inner(values, axis, extra, both))
         name = f"{'positions' if both else AXES[axis]} to [{low[axis]:.2f}, {high[axis]:.2f}]"
-        rows[name] = dict(compare(base, solved[-1], axis), seconds=seconds, shape=shape)
+        rows[name] = dict(compare(base, solved[-1], axis, speeds), seconds=seconds, shape=shape)
         print(name, rows[name], flush=True)
-    rows["the last two against each other"] = compare(solved[2], solved[3], 4)
+    rows["the last two against each other"] = compare(solved[2], solved[3], 4, speeds)
     info = machine()
     result = {"machine": info, "command": command(), "grid": args.grid, "base_seconds": base_s, "rows": rows}
     lines = [
@@ -90,7 +94,7 @@ def main() -> None:
         f"The paper's problem (analytic H, horizon 2 s) on {'x'.join(map(str, args.grid))} over the paper's box "
         f"({base_s:.0f} s), against the same problem on a box widened along one axis with nodes at the same "
         "spacing, compared at the paper box's nodes. Faces: the nodes on the widened axis's two faces of the "
-        "paper box; fast: v >= 3 m/s.",
+        "paper box (p_x's for the positions row); fast: v >= 3 m/s.",
         "",
         "| widened | MSE | max abs | MSE on the faces | MSE, fast | solve (s) |",
         "|---|---|---|---|---|---|",

@@ -24,9 +24,12 @@ def test_steering_lock_rounds_to_the_paper_spacing(paper_problem):
     assert steering_nodes(paper_problem, (31, 31, 21, 51, 11), None) == pytest.approx((math.pi / 6, 0))
     lock, extra = steering_nodes(paper_problem, (31, 31, 21, 51, 11), 1.0)
     assert extra == 5 and lock == pytest.approx(math.pi / 6 + 5 * spacing)
-    for bad in (0.3, math.pi / 2, float("nan")):
+    # below the box, at pi/2, NaN, and 1.55, which rounds to the node at pi/2
+    for bad in (0.3, math.pi / 2, float("nan"), 1.55):
         with pytest.raises(ValueError, match="steering-lock"):
             steering_nodes(paper_problem, (31, 31, 21, 51, 11), bad)
+    with pytest.raises(ValueError, match="2 steering nodes"):
+        steering_nodes(paper_problem, (31, 31, 21, 51, 1), 1.0)
 
 
 def test_wide_truth_is_read_at_the_paper_nodes(paper_bicycle, paper_problem):
@@ -43,4 +46,4 @@ def test_wide_truth_is_read_at_the_paper_nodes(paper_bicycle, paper_problem):
     # it is not the paper box's solution: near the steering faces the wide grid sees past them
     paper = safe_gym.compute_certificate(paper_bicycle, method="analytic", grid_shape=shape,
                                          progress=False).value_function.values
-    assert not torch.allclose(values, paper, atol=1e-4)
+    assert not torch.allclose(values, paper.double(), atol=1e-4)
