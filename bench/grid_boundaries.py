@@ -9,7 +9,7 @@ compares the values at the paper box's nodes: a widening that moves them is one
 the paper box's truth depends on. Positions run on 16 nodes (spacing 2/3 m, half
 the paper's resolution) to keep each solve under two minutes here.
 
-    python bench/grid_boundaries.py                 # about 6 minutes here
+    python bench/grid_boundaries.py                 # 5 to 7 minutes here
 """
 
 from __future__ import annotations
