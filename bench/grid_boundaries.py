@@ -7,7 +7,7 @@ the paper's problem (analytic H, horizon 2 s, "paper" envelope) on the paper's
 box and on boxes widened along one axis with nodes at the same spacing, and
 compares the values at the paper box's nodes: a widening that moves them is one
 the paper box's truth depends on. Positions run on 16 nodes (spacing 2/3 m, half
-the paper's resolution) to keep each solve under two minutes here.
+the paper's resolution) to keep each solve to about three minutes here.
 
     python bench/grid_boundaries.py                 # 5 to 7 minutes here
 """
