@@ -9,9 +9,21 @@ mu_eps = % of the box outside S = {V > delta} at eps = 1e-2 and 1e-3, beta =
 1e-10, with the paper code's joint rule (the one that reproduces Table I; the
 conditional rule's figures are written beside it).
 
+What limits Ham-NN's mu at eps = 1e-3 is its policy, u_psi. Of the 1,000 failed
+rollouts with the highest V (a 20k-iteration certificate), 97.7 % still fail when
+u_psi is recomputed every millisecond and 95 % under the paper's 2.5 ms
+re-evaluation at the time-to-go (``--hold paper``), but only 27 % when the policy
+is the argmax of <grad V, f^> over 400 controls queried through the black box.
+The failures are high-speed runs straight at the obstacle, where swerving left
+and right tie: a regression averages them. ``--control-data gradients
+--control-grid 15`` trains u_psi where the policy asks it (at the value's
+gradients) as a classifier over a 15 x 15 control grid.
+
 The paper's sizes (SIREN 3x256, 10k points, 100k+ iterations; 1M states x 10k
 controls) are GPU sizes; the defaults here are what two CPU cores afford in
-about an hour, stated in the output.
+about an hour, stated in the output. ``--work-dir`` keeps the data, checkpoints
+and certificates: a rerun resumes a cut training or reuses a finished one (and
+refuses one trained with other settings).
 
     python bench/car_table.py                      # both methods, the defaults below
     python bench/car_table.py --quick              # a smoke run
@@ -20,8 +32,10 @@ about an hour, stated in the output.
 from __future__ import annotations
 
 import argparse
+import json
 import tempfile
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import torch
@@ -37,14 +51,38 @@ from safe_gym.verification import rollout_samples
 PAPER = {"ham-nn": {"mu_1e-2": 3.48, "mu_1e-3": 4.33, "hours": 1.5},
          "ham-ca": {"mu_1e-2": 3.91, "mu_1e-3": 10.30, "hours": 0.5}}
 EPSILONS = (1e-2, 1e-3)
+CONTROL_TEXT = {False: "regressing the maximising control (the paper's)",
+                True: "classifying the maximiser over a {n} x {n} control grid"}
+DATA_TEXT = {"dataset": "H_nu's data", "gradients": "new samples at the solved value's gradients"}
+HOLD_TEXT = {"control_period": "safe action held 0.05 s from V at t = 0, as the filter deploys it (the paper: "
+                               "re-evaluated every 2.5 ms at the time-to-go)",
+             "step": "safe action recomputed every 1 ms black-box step from V at t = 0",
+             "paper": "safe action re-evaluated every 2 ms (2.5 ms, the paper's, rounded to the 1 ms black box) "
+                      "from V at the rollout's time-to-go, as the paper's verification"}
 
 
-def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, work: str) -> dict:
+def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) -> tuple[safe_gym.Certificate, float]:
+    """The method's certificate and its training seconds; a certificate saved in ``work`` by an
+    earlier run with the same settings is loaded, a training cut short resumes."""
+    saved = Path(work) / f"{method}.cert"
+    saved.parent.mkdir(parents=True, exist_ok=True)
+    settings = {"deepreach": dr.__dict__, "ham_nn": hs.to_json() if method == "ham-nn" else None}
+    if (saved / "manifest.json").exists():
+        cert = safe_gym.Certificate.load(saved)
+        if cert.provenance.get("car_table") == json.loads(json.dumps(settings)):
+            return cert, cert.provenance["car_table_seconds"]
+        raise SystemExit(f"{saved} was trained with other settings; give another --work-dir")
     start = time.perf_counter()
     extra = {"ham_nn": hs, "work_dir": f"{work}/{method}"} if method == "ham-nn" else {
         "checkpoint": f"{work}/{method}.ckpt"}
     cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, **extra)
-    train_s = time.perf_counter() - start
+    cert.provenance["car_table"], cert.provenance["car_table_seconds"] = settings, time.perf_counter() - start
+    cert.save(saved)
+    return cert, cert.provenance["car_table_seconds"]
+
+
+def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, work: str, hold: str) -> dict:
+    cert, train_s = certify(env, method, dr, hs, work)
     row = {"training_seconds": train_s, "deepreach_seconds": cert.value_function.info["seconds"],
            "final_loss": cert.value_function.info["losses"][-1][1]}
     if method == "ham-nn":
@@ -52,10 +90,13 @@ def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, wor
         row["data_seconds"] = info["collect"]["seconds"] + sum(r.get("augment_seconds", 0) for r in info["rounds"])
         row["h_seconds"] = sum(r["h_seconds"] + r.get("u_seconds", 0) for r in info["rounds"])
         row["h_val_loss"] = info["rounds"][-1]["h_net"]["best_val_loss"]
+        if "control" in info:
+            row["data_seconds"] += info["control"]["collect_seconds"]
+            row["h_seconds"] += info["control"]["u_seconds"]
     start = time.perf_counter()
-    values, costs, hold_steps = rollout_samples(cert, env, samples)
+    values, costs, hold_steps = rollout_samples(cert, env, samples, hold=hold)
     row["verification_seconds"] = time.perf_counter() - start
-    row["hold_steps"] = hold_steps
+    row["hold"], row["hold_steps"] = hold, hold_steps
     for rule in RULES:
         results = [select_delta(values.numpy(), costs.numpy(), eps, 1e-10, rule) for eps in EPSILONS]
         row[rule] = {f"mu_{eps:g}": r.mu for eps, r in zip(EPSILONS, results)}
@@ -71,7 +112,7 @@ def main() -> None:
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--layers", type=int, default=3)
     ap.add_argument("--points", type=int, default=3000)
-    ap.add_argument("--iterations", type=int, default=8000)
+    ap.add_argument("--iterations", type=int, default=40_000)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--decay", type=float, default=0.99995)
     ap.add_argument("--value-scale", type=float, default=350.0, help="c in V = l + tau c O (the paper's car: 7 / 0.02)")
@@ -79,8 +120,18 @@ def main() -> None:
     ap.add_argument("--controls", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--augment-rounds", type=int, default=0)
+    ap.add_argument("--control-grid", type=int, default=15,
+                    help="u_psi: 0 regresses the maximising control (the paper's), n classifies over an n x n grid")
+    ap.add_argument("--control-data", default="gradients", choices=["dataset", "gradients"],
+                    help="u_psi's samples: H_nu's data, or new ones at the solved value's gradients")
     ap.add_argument("--samples", type=int, default=300_000)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
+                    help="the verification rollouts' safe action: held for the env's control period, "
+                         "recomputed every black-box step, or the paper's (see safe_gym.verify_certificate)")
+    ap.add_argument("--work-dir", default=None,
+                    help="keep the data, checkpoints and certificates here (a rerun resumes or reuses them); "
+                         "default: a temporary directory")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -94,11 +145,13 @@ def main() -> None:
                            lr_decay=args.decay, value_scale=args.value_scale, checkpoint_every=500)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
                        fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
-                       augment_rounds=args.augment_rounds)
+                       augment_rounds=args.augment_rounds, control_grid=args.control_grid,
+                       control_data=args.control_data)
     rows = {}
-    with tempfile.TemporaryDirectory() as work:
+    with tempfile.TemporaryDirectory() as tmp:
+        work = args.work_dir or tmp
         for method in args.methods:
-            rows[method] = run(env, method, dr, hs, args.samples, work)
+            rows[method] = run(env, method, dr, hs, args.samples, work, args.hold)
     info = machine()
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__,
               "ham_nn": hs.to_json(), "samples": args.samples, **rows, "paper": PAPER}
@@ -110,8 +163,10 @@ def main() -> None:
         f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
         f"{args.value_scale:g}. Ham-NN: "
         f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
-        f"{args.augment_rounds} augmentation round(s). Verification: N = {args.samples:,}, beta = 1e-10, safe "
-        "action held 0.05 s (the paper: re-evaluated every 2.5 ms). mu = % of the box outside the verified safe set.",
+        f"{args.augment_rounds} augmentation round(s), u_psi 64-64 "
+        f"{CONTROL_TEXT[args.control_grid > 0].format(n=args.control_grid)} on "
+        f"{DATA_TEXT[args.control_data]}. Verification: N = {args.samples:,}, beta = 1e-10, "
+        f"{HOLD_TEXT[args.hold]}. mu = % of the box outside the verified safe set.",
         "",
         "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) "
         "| verification (s) |",
@@ -124,6 +179,9 @@ def main() -> None:
     lines += [
         "| Ham-NN, paper (GPU) | 3.48 % | 4.33 % | | 5400 | |",
         "| Ham-CA, paper (GPU) | 3.91 % | 10.30 % | | 1800 | |",
+        "",
+        "Target (issue 6): Ham-NN at or below the paper's mu at both epsilons. Training: the run's own clock "
+        "(data, H_nu, DeepReach, u_psi) on these 2 cores.",
     ]
     markdown = "\n".join(lines)
     print(markdown)

@@ -62,12 +62,13 @@ def cmd_certify(args) -> int:
                            chunk_states=min(hs.chunk_states, args.states or hs.n_states),
                            fit=FitSettings(**{**asdict(hs.fit), "epochs": args.epochs or hs.fit.epochs}),
                            augment_rounds=args.augment_rounds, margin=args.margin or 0.0,
-                           calibrated_margin=args.calibrated_margin or 0.0)
+                           calibrated_margin=args.calibrated_margin or 0.0, control_grid=args.control_grid or 0,
+                           control_data=args.control_data or "dataset")
         learned = {"ham_nn": hs, "work_dir": args.work_dir}
     elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir, args.margin,
-                                     args.calibrated_margin)):
-        raise SystemExit("--states, --controls, --epochs, --margin, --calibrated-margin and --work-dir are for "
-                         "--method ham-nn")
+                                     args.calibrated_margin, args.control_grid, args.control_data)):
+        raise SystemExit("--states, --controls, --epochs, --margin, --calibrated-margin, --control-grid, "
+                         "--control-data and --work-dir are for --method ham-nn")
     given = {k: getattr(args, k) for k in ("iterations", "width", "points")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
@@ -167,6 +168,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, help="ham-nn: H_nu's training epochs (default 100)")
     p.add_argument("--augment-rounds", type=int, default=1, help="ham-nn: Remark 1's rounds (default 1)")
     p.add_argument("--work-dir", help="ham-nn: data and checkpoints; a rerun with it resumes")
+    p.add_argument("--control-grid", type=int, help="ham-nn: u_psi classifies over an n-per-axis control grid "
+                   "(default 0: a regression)")
+    p.add_argument("--control-data", choices=["dataset", "gradients"],
+                   help="ham-nn: u_psi learns on H_nu's data (default) or at the solved value's gradients")
     p.add_argument("--margin", type=float, help="ham-nn: solve with H_nu - margin |p|, a conservative shift "
                    "(default 0)")
     p.add_argument("--calibrated-margin", type=float, help="ham-nn: solve with H_nu - sum_i c_i |p_i|, c = this "
@@ -198,7 +203,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--epsilon", type=float, nargs="+", default=[1e-2, 1e-3])
     p.add_argument("--beta", type=float, default=1e-10)
     p.add_argument("--rule", default="joint", choices=["joint", "conditional"])
-    p.add_argument("--hold", default="control_period", choices=["control_period", "step"])
+    p.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
+                   help="the rollouts' safe action: held for the env's control period, recomputed every "
+                        "black-box step, or re-evaluated every 2.5 ms at the time-to-go (the paper's)")
     p.add_argument("--falls", default="violation", choices=["violation", "margin"],
                    help="a reported fall (the quadruped's) is unsafe whatever V, or judged by l alone")
     p.add_argument("--seed", type=int, default=0)

@@ -4,11 +4,13 @@ the augmentation of the paper's Remark 1, all resumable from a work directory.
     work_dir/data/            the first collection (chunks, manifest)
     work_dir/augment_<r>/     round r's collection at solved value gradients
     work_dir/h_net_<r>.ckpt   H_nu's training checkpoint after r rounds
+    work_dir/control_data/    with control_data="gradients": u_psi's labels at the final value's gradients
     work_dir/u_net.ckpt       u_psi's
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -19,9 +21,13 @@ from reach import ReachProblem
 from reach.blackbox import BlackBox
 from reach.dataset import FACE_DEPTH, Dataset, collect, label_transitions, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
+from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.training import FitSettings
 
-__all__ = ["HamNNSettings", "augmentation_data", "learn_from_transitions", "learn_hamiltonian"]
+__all__ = ["HamNNSettings", "augmentation_data", "control_grid", "gradient_costates", "learn_control",
+           "learn_from_transitions", "learn_hamiltonian"]
+
+CONTROL_DATA = ("dataset", "gradients")
 
 
 @dataclass(frozen=True)
@@ -37,7 +43,15 @@ class HamNNSettings:
     bound that covers a ``margin_quantile`` share of H_nu's overestimates on the
     held-out samples (``calibrate_margin``; refitted after every training).
     architecture/vertices/hidden/fit: H_nu.
-    control_hidden/control_fit: u_psi. augment_rounds: Remark 1's rounds (each
+    control_hidden/control_fit: u_psi. control_grid: u_psi's form, 0 a regression
+    of the maximising control (the paper's), n >= 2 a classifier of which of the
+    n^m controls of a grid over the control box maximises <p, f^(x, u)> (labels
+    recomputed through the black box): where two controls tie, steering left or
+    right of an obstacle, a regression learns their average, a classifier one of
+    them. control_data: where u_psi learns, "dataset" (every sample H_nu saw) or
+    "gradients" (``augment_states`` new states at the final solved value's
+    gradients over the horizon, where the safe policy queries it; the paper's
+    car trains u_psi on value-gradient samples). augment_rounds: Remark 1's rounds (each
     labels ``augment_states`` new uniform states at the solved value's
     gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
     retrains H_nu and solves again).
@@ -57,6 +71,8 @@ class HamNNSettings:
     fit: FitSettings = field(default_factory=lambda: FitSettings(epochs=100, batch_size=1024, patience=20))
     control_hidden: tuple[int, ...] = (64, 64)
     control_fit: FitSettings = field(default_factory=lambda: FitSettings(epochs=30, batch_size=1000))
+    control_grid: int = 0
+    control_data: str = "dataset"
     dissipation: str = "network"
     augment_rounds: int = 1
     augment_states: int | None = None
@@ -67,6 +83,10 @@ class HamNNSettings:
             raise ValueError("margin and calibrated_margin must be >= 0")
         if self.margin and self.calibrated_margin:
             raise ValueError("give a uniform margin or a calibrated_margin, not both")
+        if self.control_grid < 0 or self.control_grid == 1:
+            raise ValueError(f"control_grid must be 0 (regression) or >= 2 nodes per axis, got {self.control_grid}")
+        if self.control_data not in CONTROL_DATA:
+            raise ValueError(f"control_data must be one of {CONTROL_DATA}, got {self.control_data!r}")
         if not 0 < self.margin_quantile < 1:
             raise ValueError(f"margin_quantile must be in (0, 1), got {self.margin_quantile}")
 
@@ -75,28 +95,55 @@ class HamNNSettings:
 
 
 def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSettings, *, work_dir, tag: str,
-                      with_control: bool, progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
-    """Train H_nu (checkpoint ``work_dir/h_net_<tag>.ckpt``) and, if asked, u_psi."""
+                      with_control: bool, blackbox: BlackBox | None = None,
+                      progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+    """Train H_nu (checkpoint ``work_dir/h_net_<tag>.ckpt``) and, if asked, u_psi on
+    the same data (``learn_control``; a ``control_grid`` needs the black box)."""
     work_dir = Path(work_dir)
     started = time.perf_counter()
     h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit,
                                       architecture=settings.architecture, vertices=settings.vertices,
                                       checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
     info = {"h_net": _summary(h_hist), "h_seconds": time.perf_counter() - started}
-    u_net = None
-    if with_control:
-        started = time.perf_counter()
-        u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit,
-                                      checkpoint=work_dir / "u_net.ckpt", progress=progress)
-        info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
     flow_bound = data.flow_abs_max.amax(0).tolist()
-    estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
+    estimator = NeuralHamiltonian(h_net, problem.control_box, dissipation=settings.dissipation,
                                   flow_bound=flow_bound, margin=settings.margin)
     if settings.calibrated_margin:
         estimator.margin = calibrate_margin(estimator, data, settings.fit, settings.margin_quantile,
                                             settings.calibrated_margin)
         info["margin"] = estimator.margin
+    if with_control:
+        estimator, u_info = learn_control(estimator, data, problem, settings, work_dir=work_dir, blackbox=blackbox,
+                                          progress=progress)
+        info.update(u_info)
     return estimator, info
+
+
+def control_grid(problem: ReachProblem, nodes: int) -> torch.Tensor:
+    """[nodes^m, m] float64: the grid over the control box, corners included."""
+    lo, hi = problem.control_box.low, problem.control_box.high
+    axes = [torch.linspace(a, b, nodes, dtype=torch.float64) for a, b in zip(lo, hi)]
+    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
+
+
+def learn_control(estimator: NeuralHamiltonian, data: Dataset, problem: ReachProblem, settings: HamNNSettings, *,
+                  work_dir, blackbox: BlackBox | None = None, progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+    """``estimator`` with u_psi trained on ``data`` (checkpoint ``work_dir/u_net.ckpt``):
+    a regression on the data's maximising controls, or with ``control_grid`` a
+    classifier whose labels are the grid's maximisers at the data's (x, p)."""
+    started = time.perf_counter()
+    Path(work_dir).mkdir(parents=True, exist_ok=True)
+    grid = None
+    if settings.control_grid:
+        if blackbox is None:
+            raise ValueError("control_grid needs the black box to label the grid's controls")
+        grid = control_grid(problem, settings.control_grid)
+        _, best, _ = ProjectedFlowMax(blackbox, problem)(data.x, data.p, grid)
+        data = dataclasses.replace(data, u=grid[best])
+    u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=grid,
+                                  checkpoint=Path(work_dir) / "u_net.ckpt", progress=progress)
+    info = {"u_net": _summary(u_hist), "u_seconds": time.perf_counter() - started, "u_samples": len(data)}
+    return estimator.with_control(u_net, None if grid is None else grid.tolist()), info
 
 
 def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: HamNNSettings, *, work_dir,
@@ -140,6 +187,18 @@ def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings
     multiplicatively (METHOD.md 2.4). States where the gradient vanishes (the
     value is flat there) are skipped: they carry no direction."""
     n = settings.augment_states or settings.n_states
+    states, gradients = gradient_costates(problem, value, settings, seed, times)
+    return collect(blackbox, problem, n, settings.n_controls, seed + 1, out_dir=out_dir, states=states,
+                   gradients=gradients, chunk_states=settings.chunk_states, refine_steps=settings.refine_steps,
+                   compile=compile, progress=progress)
+
+
+def gradient_costates(problem: ReachProblem, value, settings: HamNNSettings, seed: int,
+                      times=(0.0,)) -> tuple[torch.Tensor, torch.Tensor]:
+    """``augment_states`` (default ``n_states``) uniform states, some moved toward
+    the faces, and the value's gradients there at ``times`` (split evenly), each
+    times (1 + augment_noise N(0, 1)) per coordinate: (states, costates) [n, n_x]."""
+    n = settings.augment_states or settings.n_states
     gen = torch.Generator().manual_seed(seed + 7919)
     kept_x, kept_p = [], []
     while sum(len(x) for x in kept_x) < n:
@@ -154,10 +213,7 @@ def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings
         kept_x.append(x[ok])
         kept_p.append(g[ok])
     order = torch.randperm(n, generator=gen)  # mix the times across chunks
-    states, gradients = torch.cat(kept_x)[:n][order], torch.cat(kept_p)[:n][order]
-    return collect(blackbox, problem, n, settings.n_controls, seed + 1, out_dir=out_dir, states=states,
-                   gradients=gradients, chunk_states=settings.chunk_states, refine_steps=settings.refine_steps,
-                   compile=compile, progress=progress)
+    return torch.cat(kept_x)[:n][order], torch.cat(kept_p)[:n][order]
 
 
 def _summary(history: dict) -> dict:

@@ -19,7 +19,7 @@ from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, problem_data
 from safe_gym.estimators import make_estimator
-from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_from_transitions, learn_hamiltonian
+from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_control, learn_from_transitions, learn_hamiltonian
 from safe_gym.problem import problem_from_env
 
 __all__ = ["compute_certificate"]
@@ -139,7 +139,7 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
     info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=time.perf_counter() - started),
             "rounds": []}
     value = None
-    quarter = [problem.horizon * k / 4 for k in (1, 2, 3)] if hs.augment_rounds else None
+    quarter = [problem.horizon * k / 4 for k in (1, 2, 3)]  # the gradients' times, besides t = 0
     for r in range(hs.augment_rounds + 1):
         last = r == hs.augment_rounds
         if r > 0:
@@ -148,10 +148,21 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
                                       times=(0.0, *quarter), progress=progress, compile=compile)
             data = data.merged(extra)
             info["rounds"][-1]["augment_seconds"] = time.perf_counter() - t0
-        estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=work_dir, tag=str(r), with_control=last,
+        estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=work_dir, tag=str(r),
+                                                with_control=last and hs.control_data == "dataset", blackbox=box,
                                                 progress=progress)
         t0 = time.perf_counter()
-        value = solve_with(estimator, None if last else quarter, tag=work_dir / f"value_{r}")
+        needs_times = not last or hs.control_data == "gradients"
+        value = solve_with(estimator, quarter if needs_times else None, tag=work_dir / f"value_{r}")
         info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
+    if hs.control_data == "gradients":  # u_psi learns where the safe policy will ask it: at the value's gradients
+        t0 = time.perf_counter()
+        control_data = augmentation_data(box, problem, value, hs, seed + hs.augment_rounds + 1,
+                                         out_dir=work_dir / "control_data", times=(0.0, *quarter), progress=progress,
+                                         compile=compile)
+        collect_s = time.perf_counter() - t0
+        estimator, u_info = learn_control(estimator, control_data, problem, hs, work_dir=work_dir, blackbox=box,
+                                          progress=progress)
+        info["control"] = dict(u_info, collect_seconds=collect_s)
     return value, estimator, info
 

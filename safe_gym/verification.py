@@ -21,6 +21,8 @@ from safe_gym.certificate import Certificate
 __all__ = ["env_rollouts", "rollout_samples", "verify_certificate"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
+HOLDS = ("control_period", "step", "paper")  # see verify_certificate
+PAPER_PERIOD = 0.0025  # s: the paper's verification re-evaluates the safe action this often (METHOD.md 6.2)
 FALLS = ("violation", "margin")  # a fall is unsafe whatever V, or judged by l alone (the paper's failure set)
 
 
@@ -30,8 +32,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
     read the same samples."""
-    if hold not in ("control_period", "step"):
-        raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
+    if hold not in HOLDS:
+        raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     if cert.policy is None or cert._bound_to is not env.unwrapped:
         cert.bind(env)
     problem, box = cert.problem, cert._box
@@ -39,9 +41,14 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     if hold == "control_period":
         period = getattr(env.unwrapped, "dt", None)
         hold_steps = max(1, round(period / box.dt)) if period else 1
+    elif hold == "paper":
+        hold_steps = max(1, round(PAPER_PERIOD / box.dt))
     gen = torch.Generator().manual_seed(seed)
     states = problem.state_box.sample(n_samples, generator=gen, dtype=torch.float64)
     if getattr(env.unwrapped, "partial_state", False):
+        if hold == "paper":
+            raise ValueError("hold='paper' needs a closed-form black box; this env rolls out through env copies "
+                             "at its control period")
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
             starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
@@ -51,7 +58,7 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
     with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
         costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
-                              progress=bar.update)
+                              time_varying=hold == "paper", progress=bar.update)
     return values, costs.double(), hold_steps
 
 
@@ -150,8 +157,11 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     the safe policy runs for the horizon through the env's black box. ``hold``:
     "control_period" holds each safe action for the env's control period (what
     the filter does; ``env.unwrapped.dt``), "step" recomputes it every black-box
-    step. The certificate's threshold becomes delta at the smallest epsilon,
-    its epsilon and beta are set, and every result is kept in its provenance.
+    step, "paper" every 2.5 ms (rounded to black-box steps) from V at the
+    rollout's time-to-go, T - t (the paper's verification, METHOD.md 6.2; envs
+    with a closed-form black box and values with time, DeepReach's, only).
+    The certificate's threshold becomes delta at the smallest epsilon, its
+    epsilon and beta are set, and every result is kept in its provenance.
     ``falls`` (envs that report ``info["fell"]``, rolled out through env copies):
     "violation" counts a fall as unsafe whatever V (the env's failure);
     "margin" judges the rollout by l alone (the paper's failure set).
@@ -162,8 +172,8 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     for eps in epsilons:  # checked before the rollouts, not after them
         max_violations(1, eps, beta)
-    if hold not in ("control_period", "step"):
-        raise ValueError(f"hold must be 'control_period' or 'step', got {hold!r}")
+    if hold not in HOLDS:
+        raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     started = time.perf_counter()
     if falls not in FALLS:
         raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")

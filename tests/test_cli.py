@@ -37,13 +37,14 @@ def test_certify_ham_nn_writes_its_networks(tmp_path):
     out, work = tmp_path / "nn.cert", tmp_path / "work"
     args = ("certify", "bicycle", "--method", "ham-nn", "--env-kwargs", '{"envelope": "paper"}', "--grid", "5", "5",
             "5", "5", "5", "--states", "2000", "--controls", "50", "--epochs", "1", "--augment-rounds", "0",
-            "--margin", "0.01", "--work-dir", str(work), "-o", str(out))
+            "--margin", "0.01", "--control-grid", "3", "--work-dir", str(work), "-o", str(out))
     assert "written to" in safe_gym_cli(*args)
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["method"] == "ham-nn" and manifest["learned"]
     assert set(manifest["files"]) == {"value.safetensors", "h_net.safetensors", "u_net.safetensors"}
     assert manifest["provenance"]["ham_nn"]["settings"]["n_states"] == 2000
     assert manifest["provenance"]["ham_nn"]["settings"]["margin"] == 0.01
+    assert manifest["provenance"]["ham_nn"]["settings"]["control_grid"] == 3
     assert (work / "data" / "chunk_00000.safetensors").exists()
     table = json.loads(safe_gym_cli("evaluate", "bicycle", "--env-kwargs", '{"envelope": "paper"}', "--certificate",
                                     str(out), "--episodes", "2", "--format", "json"))

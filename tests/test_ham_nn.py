@@ -1,5 +1,7 @@
 """Ham-NN: Algorithm 1's collection, H_nu and u_psi, the pipeline and its files."""
 
+from dataclasses import replace
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -18,7 +20,7 @@ from reach.hamiltonian.neural import (
     unnormalise_controls,
 )
 from reach.training import FitSettings, fit, validation_split
-from safe_gym.ham_nn import HamNNSettings, learn_hamiltonian
+from safe_gym.ham_nn import HamNNSettings, control_grid, learn_control, learn_hamiltonian
 
 
 class DoubleIntegrator:
@@ -195,6 +197,55 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
     assert history["epochs_run"] == 4
     for a, b in zip(whole.state_dict().values(), resumed.state_dict().values()):
         assert torch.equal(a, b)
+
+
+class Swerve:
+    """x' = (u^2, 0): with p = (1, 0) steering hard either way is best (u = -1 and u = 1 tie)."""
+
+    state_dim, control_dim, dt = 2, 1, 0.01
+
+    def step(self, x, u):
+        return x + self.dt * torch.cat([u ** 2, torch.zeros_like(u)], 1), self.dt
+
+
+def test_a_grid_classifier_picks_one_of_two_tied_controls_where_a_regression_averages(tmp_path):
+    p = torch.tensor([[1.0, 0.0]], dtype=torch.float64).expand(3000, 2)
+    x = PROBLEM.state_box.sample(3000, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    d = collect(Swerve(), PROBLEM, 3000, 20, 0, out_dir=tmp_path / "d", states=x, gradients=p, refine_steps=0,
+                progress=False)
+    assert (d.u[:, 0] > 0).float().mean().item() == pytest.approx(0.5, abs=0.05)  # the labels split
+    h_net, _ = train_hamiltonian(d, PROBLEM, (8,), FitSettings(epochs=1), progress=False)
+    base = NeuralHamiltonian(h_net, PROBLEM.control_box)
+    fit = FitSettings(epochs=15, batch_size=100, lr=3e-3)
+    picked = {}
+    for nodes in (0, 5):
+        hs = HamNNSettings(control_hidden=(16,), control_fit=fit, control_grid=nodes)
+        est, info = learn_control(base, d, PROBLEM, hs, work_dir=tmp_path / f"u{nodes}", blackbox=Swerve(),
+                                  progress=False)
+        assert est.h_net is h_net and info["u_samples"] == 3000
+        picked[nodes] = est.optimal_control(x[:200], p[:200])[:, 0]
+    assert picked[0].abs().mean() < 0.5  # the average of -1 and 1
+    assert torch.equal(picked[5].abs(), torch.ones(200, dtype=torch.float64))  # a corner of the grid, one side
+    assert torch.equal(control_grid(PROBLEM, 5)[:, 0], torch.linspace(-1, 1, 5, dtype=torch.float64))
+    with pytest.raises(ValueError, match="black box"):
+        learn_control(base, d, PROBLEM, HamNNSettings(control_grid=3), work_dir=tmp_path / "x", progress=False)
+    for bad in (dict(control_grid=1), dict(control_grid=-2), dict(control_data="everywhere")):
+        with pytest.raises(ValueError, match="control_"):
+            HamNNSettings(**bad)
+
+
+def test_u_psi_learns_at_the_value_gradients_on_a_grid(nn_certificate, tmp_path):
+    """control_data="gradients": u_psi's own samples at the final value's gradients, after the solve."""
+    env, _, _, hs = nn_certificate
+    hs = replace(hs, augment_rounds=0, control_data="gradients", control_grid=3)
+    cert = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
+                                        work_dir=tmp_path, progress=False)
+    control = cert.provenance["ham_nn"]["control"]
+    assert control["u_samples"] == 1500 and (tmp_path / "control_data" / "manifest.json").exists()
+    grid = control_grid(cert.problem, 3).tolist()
+    assert cert.learned.control_set == grid
+    u = cert.safe_action(torch.tensor([[-3.0, 0.5, 2.0, 0.3, 0.1], [4.0, -2.0, -1.0, 1.0, -0.2]]))
+    assert all(row in grid for row in u.tolist())
 
 
 @pytest.fixture(scope="module")

@@ -112,3 +112,35 @@ def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
     for bad in (dict(rule="both"), dict(epsilons=(0.0,)), dict(hold="never")):  # refused before any rollout
         with pytest.raises(ValueError):
             safe_gym.verify_certificate(cert, env, n_samples=10, progress=False, **bad)
+
+
+def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate):
+    """hold="paper": the safe action every 2.5 ms (in black-box steps) from V at the elapsed time;
+    "control_period": once per env step, always at t = 0; a quadruped-type env refuses "paper"."""
+    import gymnasium as gym
+
+    from safe_gym.verification import PAPER_PERIOD, rollout_samples
+
+    env = gym.make("safe_gym/Bicycle-v0")
+    cert = small_certificate.bind(env)
+    inner, calls = cert.policy, []
+
+    def recording(x, t=0.0):
+        calls.append(t)
+        return inner(x)  # the tiny grid holds t = 0 only; what matters here is the t asked for
+
+    cert.policy = recording
+    box_dt = cert._box.dt
+    for hold, period in (("paper", PAPER_PERIOD), ("control_period", env.unwrapped.dt)):
+        calls.clear()
+        _, costs, hold_steps = rollout_samples(cert, env, 50, hold=hold, progress=False)
+        assert hold_steps == max(1, round(period / box_dt)) and costs.shape == (50,)
+        expected = [k * hold_steps * box_dt for k in range(len(calls))]
+        assert len(calls) == math.ceil(round(cert.problem.horizon / box_dt) / hold_steps)
+        if hold == "paper":
+            assert calls == pytest.approx(expected)
+        else:
+            assert set(calls) == {0.0}
+    env.unwrapped.partial_state = True
+    with pytest.raises(ValueError, match="paper"):
+        rollout_samples(cert, env, 5, hold="paper", progress=False)

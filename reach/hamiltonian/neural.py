@@ -114,6 +114,11 @@ class NeuralHamiltonian(Hamiltonian):
     def _evaluate(self, x, p):
         return self._h(x, p), self._u(x, p)
 
+    def with_control(self, u_net: MLP, control_set: Sequence[Sequence[float]] | None = None) -> NeuralHamiltonian:
+        """The same H^ (networks, margin, dissipation) with u_psi ``u_net``."""
+        return NeuralHamiltonian(self.h_net, self.control_box, u_net, dissipation=self.dissipation_mode,
+                                 flow_bound=self.flow_bound, margin=self.margin, control_set=control_set)
+
     def _h(self, x, p):
         h = self._h_net(x, p)
         if isinstance(self.margin, list):
