@@ -12,8 +12,9 @@ conditional rule's figures are written beside it).
 What limits Ham-NN's mu at eps = 1e-3 is its policy, u_psi. Of the 1,000 failed
 rollouts with the highest V (a 20k-iteration certificate), 97.7 % still fail when
 u_psi is recomputed every millisecond and 95 % under the paper's 2.5 ms
-re-evaluation at the time-to-go (``--hold paper``), but only 27 % when the policy
-is the argmax of <grad V, f^> over 400 controls queried through the black box.
+re-evaluation at the time-to-go (``--hold paper``), but only 27 % (paper hold) to
+34 % (held 0.05 s) when the policy is the argmax of <grad V, f^> over 400 controls
+queried through the black box.
 The failures are high-speed runs straight at the obstacle, where swerving left
 and right tie: a regression averages them. ``--control-data gradients
 --control-grid 15`` trains u_psi where the policy asks it (at the value's
