@@ -45,6 +45,11 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         hold_steps = max(1, round(PAPER_PERIOD / box.dt))
     gen = torch.Generator().manual_seed(seed)
     states = problem.state_box.sample(n_samples, generator=gen, dtype=torch.float64)
+    if hold == "paper" and not getattr(env.unwrapped, "partial_state", False):
+        try:  # fail before the rollouts, not in their middle
+            cert.value_function.value(states[:1], problem.horizon / 2)
+        except ValueError as e:
+            raise ValueError(f"hold='paper' needs the value at every time of the horizon: {e}") from None
     if getattr(env.unwrapped, "partial_state", False):
         if hold == "paper":
             raise ValueError("hold='paper' needs a closed-form black box; this env rolls out through env copies "

@@ -114,7 +114,7 @@ def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
             safe_gym.verify_certificate(cert, env, n_samples=10, progress=False, **bad)
 
 
-def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate):
+def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch):
     """hold="paper": the safe action every 2.5 ms (in black-box steps) from V at the elapsed time;
     "control_period": once per env step, always at t = 0; a quadruped-type env refuses "paper"."""
     import gymnasium as gym
@@ -130,6 +130,8 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate):
         return inner(x)  # the tiny grid holds t = 0 only; what matters here is the t asked for
 
     cert.policy = recording
+    at_zero = cert.value_function.value
+    monkeypatch.setattr(cert.value_function, "value", lambda x, t=0.0: at_zero(x))  # pretend it has time
     box_dt = cert._box.dt
     for hold, period in (("paper", PAPER_PERIOD), ("control_period", env.unwrapped.dt)):
         calls.clear()
@@ -141,6 +143,10 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate):
             assert calls == pytest.approx(expected)
         else:
             assert set(calls) == {0.0}
+    monkeypatch.undo()
+    cert.policy = inner  # the tiny grid's value holds t = 0 only: refused before any rollout
+    with pytest.raises(ValueError, match="every time of the horizon"):
+        rollout_samples(cert, env, 5, hold="paper", progress=False)
     env.unwrapped.partial_state = True
-    with pytest.raises(ValueError, match="paper"):
+    with pytest.raises(ValueError, match="closed-form"):
         rollout_samples(cert, env, 5, hold="paper", progress=False)
