@@ -55,6 +55,8 @@ EPSILONS = (1e-2, 1e-3)
 CONTROL_TEXT = {False: "regressing the maximising control (the paper's)",
                 True: "classifying the maximiser over a {n} x {n} control grid"}
 DATA_TEXT = {"dataset": "H_nu's data", "gradients": "new samples at the solved value's gradients"}
+WIDEN_TEXT = (", trained on the box widened by {w} past each face ({f:g} % of each iteration's states in the "
+              "paper's box; Ham-NN's data on the widened box), verified on the paper's box")
 HOLD_TEXT = {"control_period": "safe action held 0.05 s from V at t = 0, as the filter deploys it (the paper: "
                                "re-evaluated every 2.5 ms at the time-to-go)",
              "step": "safe action recomputed every 1 ms black-box step from V at t = 0",
@@ -125,6 +127,11 @@ def main() -> None:
                     help="u_psi: 0 regresses the maximising control (the paper's), n classifies over an n x n grid")
     ap.add_argument("--control-data", default="gradients", choices=["dataset", "gradients"],
                     help="u_psi's samples: H_nu's data, or new ones at the solved value's gradients")
+    ap.add_argument("--widen", type=float, nargs=6, default=None, metavar="W",
+                    help="train DeepReach (and Ham-NN's data) on the box extended by W_i past both faces of each "
+                         "coordinate (0 for the heading); verification stays on the paper's box")
+    ap.add_argument("--focus-fraction", type=float, default=0.5,
+                    help="with --widen: the share of each iteration's states drawn in the paper's box")
     ap.add_argument("--samples", type=int, default=300_000)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
@@ -143,7 +150,8 @@ def main() -> None:
     pretrain = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points, pretrain_iters=pretrain,
                            counter_end=max(1, args.iterations - pretrain), iterations=args.iterations, lr=args.lr,
-                           lr_decay=args.decay, value_scale=args.value_scale, checkpoint_every=500)
+                           lr_decay=args.decay, value_scale=args.value_scale, checkpoint_every=500,
+                           widen=args.widen, focus_fraction=args.focus_fraction if args.widen else 0.75)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
                        fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
                        augment_rounds=args.augment_rounds, control_grid=args.control_grid,
@@ -162,7 +170,8 @@ def main() -> None:
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, {args.iterations:,} "
         f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
-        f"{args.value_scale:g}. Ham-NN: "
+        f"{args.value_scale:g}{WIDEN_TEXT.format(w=args.widen, f=100 * args.focus_fraction) if args.widen else ''}. "
+        f"Ham-NN: "
         f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
         f"{args.augment_rounds} augmentation round(s), u_psi 64-64 "
         f"{CONTROL_TEXT[args.control_grid > 0].format(n=args.control_grid)} on "

@@ -3,6 +3,7 @@ dimensions, the failure margin l(x) and the horizon T."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -120,6 +121,19 @@ class ReachProblem:
     def periods(self) -> tuple[float, ...]:
         """The period of each periodic dimension, in the order of ``periodic_dims``."""
         return tuple(self.state_box.high[d] - self.state_box.low[d] for d in self.periodic_dims)
+
+    def widened(self, by) -> ReachProblem:
+        """The same problem on a box extended by ``by[i] >= 0`` past both faces of each
+        coordinate (0 on periodic ones): a solver's domain that holds trajectories
+        leaving the region of interest through an outflow face."""
+        by = tuple(float(b) for b in by)
+        if len(by) != self.state_dim or not all(math.isfinite(b) and b >= 0 for b in by):
+            raise ValueError(f"widen by one finite amount >= 0 per state coordinate ({self.state_dim}), got {by}")
+        if any(by[d] for d in self.periodic_dims):
+            raise ValueError(f"periodic coordinates {self.periodic_dims} cannot be widened, got {by}")
+        box = Box(tuple(lo - b for lo, b in zip(self.state_box.low, by)),
+                  tuple(hi + b for hi, b in zip(self.state_box.high, by)))
+        return dataclasses.replace(self, state_box=box)
 
     def wrap_difference(self, dx: torch.Tensor) -> torch.Tensor:
         """Map differences of periodic coordinates into [-P/2, P/2): dx [..., n]."""

@@ -51,7 +51,8 @@ class HamNNSettings:
     them. control_data: where u_psi learns, "dataset" (every sample H_nu saw) or
     "gradients" (``augment_states`` new states at the final solved value's
     gradients over the horizon, where the safe policy queries it; the paper's
-    car trains u_psi on value-gradient samples). augment_rounds: Remark 1's rounds (each
+    car trains u_psi on value-gradient samples; with a control_grid these are
+    drawn with one random control each, since the grid relabels them). augment_rounds: Remark 1's rounds (each
     labels ``augment_states`` new uniform states at the solved value's
     gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
     retrains H_nu and solves again).
@@ -83,7 +84,7 @@ class HamNNSettings:
             raise ValueError("margin and calibrated_margin must be >= 0")
         if self.margin and self.calibrated_margin:
             raise ValueError("give a uniform margin or a calibrated_margin, not both")
-        if self.control_grid < 0 or self.control_grid == 1:
+        if not isinstance(self.control_grid, int) or self.control_grid < 0 or self.control_grid == 1:
             raise ValueError(f"control_grid must be 0 (regression) or >= 2 nodes per axis, got {self.control_grid}")
         if self.control_data not in CONTROL_DATA:
             raise ValueError(f"control_data must be one of {CONTROL_DATA}, got {self.control_data!r}")

@@ -105,8 +105,11 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
             hs = replace(hs, augment_rounds=int(augment_rounds))
         if work_dir is not None:
             Path(work_dir).mkdir(parents=True, exist_ok=True)
+        # H_nu must hold wherever the solver asks it: on a widened DeepReach box, learn there.
+        widen = deepreach.widen if solver == "deepreach" and deepreach is not None else None
+        domain = replace(problem if widen is None else problem.widened(widen), horizon=horizon)
         with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as wd:
-            value, learned, learned_info = _ham_nn(box, problem, hs, seed, Path(wd), solve_with, compile, progress)
+            value, learned, learned_info = _ham_nn(box, domain, hs, seed, Path(wd), solve_with, compile, progress)
     else:
         value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
     provenance = {
@@ -157,7 +160,9 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
         info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
     if hs.control_data == "gradients":  # u_psi learns where the safe policy will ask it: at the value's gradients
         t0 = time.perf_counter()
-        control_data = augmentation_data(box, problem, value, hs, seed + hs.augment_rounds + 1,
+        # A grid classifier relabels every sample over its grid: draw one control per state, not n_controls.
+        labelled = replace(hs, n_controls=1, refine_steps=0) if hs.control_grid else hs
+        control_data = augmentation_data(box, problem, value, labelled, seed + hs.augment_rounds + 1,
                                          out_dir=work_dir / "control_data", times=(0.0, *quarter), progress=progress,
                                          compile=compile)
         collect_s = time.perf_counter() - t0

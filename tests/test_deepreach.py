@@ -1,6 +1,7 @@
 """DeepReach: the exact boundary condition, the derivatives, training, resuming, files."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -145,6 +146,32 @@ def test_focus_draws_its_share_in_the_focus_box_and_the_rest_everywhere():
         DeepReachSettings(focus_fraction=0.0)
 
 
+def test_a_widened_box_trains_past_the_faces_and_keeps_its_focus_on_the_problem_box():
+    from reach.deepreach.train import _sampler
+
+    p, hamiltonian = dubins_problem(), dubins_hamiltonian()
+    wide = p.widened((1.0, 0.5, 0.0))
+    assert wide.state_box.low == (-4.0, -3.5, -math.pi) and wide.state_box.high == (4.0, 3.5, math.pi)
+    assert wide.horizon == p.horizon and wide.periodic_dims == p.periodic_dims
+    for bad, match in [((1.0, 1.0, 0.5), "periodic"), ((-1.0, 0.0, 0.0), ">= 0"), ((1.0,), "per state")]:
+        with pytest.raises(ValueError, match=match):
+            p.widened(bad)
+    s = DeepReachSettings(width=16, hidden_layers=1, numpoints=300, pretrain_iters=5, counter_end=20,
+                          iterations=30, lr=1e-3, value_scale=50.0, widen=(1.0, 0.5, 0.0), focus_fraction=0.5)
+    value = train_value(p, hamiltonian, s, progress=False)
+    assert value.low.tolist() == [-4.0, -3.5, -math.pi]
+    assert tuple(value.info["settings"]["focus_low"]) == (-3.0, -3.0, -math.pi)
+    outside = torch.tensor([[3.6, 0.0, 0.0], [3.9, 0.0, 0.0]])  # past the problem's face, inside the widened box
+    assert bool(value.contains(outside).all())
+    assert float(value.value(outside)[0]) != float(value.value(outside)[1])  # not clamped to the face
+    # half of each iteration's states in the problem's box, the rest over the widened one
+    focused = replace(s, focus_low=p.state_box.low, focus_high=p.state_box.high)
+    x = _sampler(wide, focused, torch.Generator().manual_seed(0), "cpu")()
+    assert bool((x[:150, :2].abs() <= 3.0).all()) and float(x[150:, 0].abs().max()) > 3.0
+    with pytest.raises(ValueError, match="finite and >= 0"):
+        DeepReachSettings(widen=(0.0, -1.0, 0.0))
+
+
 def test_a_gradient_penalty_flattens_the_value_along_its_coordinate():
     p, hamiltonian = dubins_problem(), dubins_hamiltonian()
     base = dict(width=16, hidden_layers=1, numpoints=300, pretrain_iters=5, counter_end=60, iterations=120,
@@ -167,8 +194,8 @@ def test_a_checkpoint_tag_without_the_new_options_is_the_old_one():
     old = {"width", "hidden_layers", "omega", "numpoints", "pretrain_iters", "counter_end", "iterations", "lr",
            "lr_decay", "value_scale", "checkpoint_every", "seed"}
     assert set(_tagged(DeepReachSettings())) == old  # checkpoints from before focus and penalty resume
-    focused = DeepReachSettings(focus_low=(0.0,), focus_high=(1.0,), gradient_penalty=(1.0,))
-    assert set(_tagged(focused)) == old | {"focus_low", "focus_high", "focus_fraction", "gradient_penalty"}
+    focused = DeepReachSettings(focus_low=(0.0,), focus_high=(1.0,), gradient_penalty=(1.0,), widen=(0.0,))
+    assert set(_tagged(focused)) == old | {"focus_low", "focus_high", "focus_fraction", "gradient_penalty", "widen"}
 
 
 def test_bad_settings_and_times_raise():

@@ -229,7 +229,7 @@ def test_a_grid_classifier_picks_one_of_two_tied_controls_where_a_regression_ave
     assert torch.equal(control_grid(PROBLEM, 5)[:, 0], torch.linspace(-1, 1, 5, dtype=torch.float64))
     with pytest.raises(ValueError, match="black box"):
         learn_control(base, d, PROBLEM, HamNNSettings(control_grid=3), work_dir=tmp_path / "x", progress=False)
-    for bad in (dict(control_grid=1), dict(control_grid=-2), dict(control_data="everywhere")):
+    for bad in (dict(control_grid=1), dict(control_grid=-2), dict(control_grid=2.5), dict(control_data="everywhere")):
         with pytest.raises(ValueError, match="control_"):
             HamNNSettings(**bad)
 
@@ -242,6 +242,8 @@ def test_u_psi_learns_at_the_value_gradients_on_a_grid(nn_certificate, tmp_path)
                                         work_dir=tmp_path, progress=False)
     control = cert.provenance["ham_nn"]["control"]
     assert control["u_samples"] == 1500 and (tmp_path / "control_data" / "manifest.json").exists()
+    # the grid relabels every sample, so the collection drew one control per state, unrefined
+    assert Dataset.load(tmp_path / "control_data").settings["n_controls"] == 1
     grid = control_grid(cert.problem, 3).tolist()
     assert cert.learned.control_set == grid
     u = cert.safe_action(torch.tensor([[-3.0, 0.5, 2.0, 0.3, 0.1], [4.0, -2.0, -1.0, 1.0, -0.2]]))
@@ -397,3 +399,22 @@ def test_a_classifier_u_psi_picks_from_a_finite_control_set(tmp_path):
     assert torch.equal(NeuralHamiltonian.load(tmp_path).optimal_control(d.x[:50], d.p[:50]), u[:50])
     with pytest.raises(ValueError, match="control_set"):
         train_control(d, PROBLEM, control_set=[[0.5]], progress=False)
+
+
+def test_ham_nn_learns_on_the_widened_box_deepreach_trains_on(tmp_path):
+    """H_nu and u_psi must hold where the solver asks them: on DeepReach's widened box."""
+    from reach.deepreach import DeepReachSettings
+
+    env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
+    hs = HamNNSettings(n_states=1000, n_controls=20, chunk_states=1000, hidden=(8,), vertices=4,
+                       fit=FitSettings(epochs=1), control_hidden=(8,), control_fit=FitSettings(epochs=1),
+                       augment_rounds=0, control_data="gradients", control_grid=3)
+    dr = DeepReachSettings(width=16, hidden_layers=1, numpoints=200, pretrain_iters=2, counter_end=5, iterations=8,
+                           widen=(1.0, 1.0, 0.0, 0.0, 0.0))
+    cert = safe_gym.compute_certificate(env, method="ham-nn", solver="deepreach", deepreach=dr, ham_nn=hs,
+                                        work_dir=tmp_path, progress=False)
+    high = env.unwrapped.state_high
+    assert cert.problem.state_box.high[0] == high[0] and float(cert.value_function.high[0]) == high[0] + 1.0
+    for part in ("data", "control_data"):
+        x = Dataset.load(tmp_path / part).x
+        assert float(x[:, 0].max()) > high[0] + 0.5 and float(x[:, 2].max()) <= high[2]

@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import torch
@@ -61,6 +61,15 @@ class DeepReachSettings:
     and V = l then satisfies the residual almost everywhere: a PINN cannot tell
     that spurious solution from the viscosity one. Penalising the gradient
     there removes it. None (default): no penalty.
+
+    widen: one amount >= 0 per state coordinate (0 on periodic ones): the
+    network is trained on the problem's box extended by it past both faces
+    (``ReachProblem.widened``), and, unless a focus box is given, a share
+    ``focus_fraction`` of each iteration's states is drawn in the problem's own
+    box. Why: a state near an outflow face (the car's lateral speed, which a
+    slide carries past +-2 m/s) has its value decided outside the box, where
+    an unwidened network is never trained; the NeuralValue then answers, and
+    clamps, on the widened box. None (default): the problem's box.
     """
 
     width: int = 256
@@ -79,6 +88,7 @@ class DeepReachSettings:
     focus_high: tuple[float, ...] | None = None
     focus_fraction: float = 0.75
     gradient_penalty: tuple[float, ...] | None = None
+    widen: tuple[float, ...] | None = None
 
     def __post_init__(self) -> None:
         if min(self.width, self.numpoints, self.counter_end, self.iterations, self.checkpoint_every) < 1:
@@ -97,6 +107,10 @@ class DeepReachSettings:
             object.__setattr__(self, "gradient_penalty", tuple(float(v) for v in self.gradient_penalty))
             if not all(math.isfinite(v) and v >= 0 for v in self.gradient_penalty):
                 raise ValueError("gradient_penalty weights must be finite and >= 0")
+        if self.widen is not None:
+            object.__setattr__(self, "widen", tuple(float(v) for v in self.widen))
+            if not all(math.isfinite(v) and v >= 0 for v in self.widen):
+                raise ValueError("widen amounts must be finite and >= 0")
         if self.focus_low is not None:
             object.__setattr__(self, "focus_low", tuple(float(v) for v in self.focus_low))
             object.__setattr__(self, "focus_high", tuple(float(v) for v in self.focus_high))
@@ -136,6 +150,10 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     """
     s = settings or DeepReachSettings()
     device = torch.device(device or "cpu")
+    if s.widen is not None:  # train on the widened box, focused on the problem's own
+        if s.focus_low is None:
+            s = replace(s, focus_low=problem.state_box.low, focus_high=problem.state_box.high)
+        problem = problem.widened(s.widen)
     torch.manual_seed(s.seed)  # the network's initialisation
     net = SIREN(input_dim(problem.state_dim, problem.periodic_dims), s.width, s.hidden_layers, s.omega).to(device)
     scale = s.value_scale or _auto_scale(problem)
@@ -190,7 +208,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
 
 
 def _tagged(s: DeepReachSettings) -> dict:
-    """The settings a checkpoint is tied to. The focus and penalty options are left out when
+    """The settings a checkpoint is tied to. The focus, penalty and widening options are left out when
     unused, so a checkpoint written before they existed still resumes."""
     tagged = asdict(s)
     if s.focus_low is None:
@@ -198,6 +216,8 @@ def _tagged(s: DeepReachSettings) -> dict:
             del tagged[key]
     if s.gradient_penalty is None:
         del tagged["gradient_penalty"]
+    if s.widen is None:
+        del tagged["widen"]
     return tagged
 
 
