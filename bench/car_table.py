@@ -20,6 +20,15 @@ and right tie: a regression averages them. ``--control-data gradients
 --control-grid 15`` trains u_psi where the policy asks it (at the value's
 gradients) as a classifier over a 15 x 15 control grid.
 
+With that policy, what limits mu at 1e-3 is the value near the lateral-speed
+faces: of the 300 highest-V failures of a 20k-iteration certificate re-rolled
+with the black-box argmax, all that failed again had slid past U_y = +-2 m/s
+first (of random failures, 14 %),
+where an unwidened network is never trained. ``--widen 0 0 0 0 2 0.5`` trains
+DeepReach, and Ham-NN's data, on U_y in [-4, 4] and r in [-2.5, 2.5] (half of
+each iteration's states in the paper's box; the default) and verifies on the
+paper's box.
+
 The paper's sizes (SIREN 3x256, 10k points, 100k+ iterations; 1M states x 10k
 controls) are GPU sizes; the defaults here are what two CPU cores afford in
 about an hour, stated in the output. ``--work-dir`` keeps the data, checkpoints
@@ -114,12 +123,12 @@ def main() -> None:
     ap.add_argument("--methods", nargs="+", default=["ham-ca", "ham-nn"])
     ap.add_argument("--width", type=int, default=128)
     ap.add_argument("--layers", type=int, default=3)
-    ap.add_argument("--points", type=int, default=3000)
+    ap.add_argument("--points", type=int, default=4000)
     ap.add_argument("--iterations", type=int, default=40_000)
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--decay", type=float, default=0.99995)
     ap.add_argument("--value-scale", type=float, default=350.0, help="c in V = l + tau c O (the paper's car: 7 / 0.02)")
-    ap.add_argument("--states", type=int, default=200_000)
+    ap.add_argument("--states", type=int, default=400_000)
     ap.add_argument("--controls", type=int, default=2000)
     ap.add_argument("--epochs", type=int, default=60)
     ap.add_argument("--augment-rounds", type=int, default=0)
@@ -127,9 +136,10 @@ def main() -> None:
                     help="u_psi: 0 regresses the maximising control (the paper's), n classifies over an n x n grid")
     ap.add_argument("--control-data", default="gradients", choices=["dataset", "gradients"],
                     help="u_psi's samples: H_nu's data, or new ones at the solved value's gradients")
-    ap.add_argument("--widen", type=float, nargs=6, default=None, metavar="W",
+    ap.add_argument("--widen", type=float, nargs=6, default=[0.0, 0.0, 0.0, 0.0, 2.0, 0.5], metavar="W",
                     help="train DeepReach (and Ham-NN's data) on the box extended by W_i past both faces of each "
-                         "coordinate (0 for the heading); verification stays on the paper's box")
+                         "coordinate (0 for the heading; all 0: the paper's box); verification stays on the "
+                         "paper's box")
     ap.add_argument("--focus-fraction", type=float, default=0.5,
                     help="with --widen: the share of each iteration's states drawn in the paper's box")
     ap.add_argument("--samples", type=int, default=300_000)
@@ -151,7 +161,8 @@ def main() -> None:
     dr = DeepReachSettings(width=args.width, hidden_layers=args.layers, numpoints=args.points, pretrain_iters=pretrain,
                            counter_end=max(1, args.iterations - pretrain), iterations=args.iterations, lr=args.lr,
                            lr_decay=args.decay, value_scale=args.value_scale, checkpoint_every=500,
-                           widen=args.widen, focus_fraction=args.focus_fraction if args.widen else 0.75)
+                           widen=args.widen if any(args.widen) else None,
+                           focus_fraction=args.focus_fraction if any(args.widen) else 0.75)
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
                        fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
                        augment_rounds=args.augment_rounds, control_grid=args.control_grid,
@@ -162,6 +173,7 @@ def main() -> None:
         for method in args.methods:
             rows[method] = run(env, method, dr, hs, args.samples, work, args.hold)
     info = machine()
+    widened = WIDEN_TEXT.format(w=args.widen, f=100 * args.focus_fraction) if any(args.widen) else ""
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__,
               "ham_nn": hs.to_json(), "samples": args.samples, **rows, "paper": PAPER}
     lines = [
@@ -170,8 +182,7 @@ def main() -> None:
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, {args.iterations:,} "
         f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
-        f"{args.value_scale:g}{WIDEN_TEXT.format(w=args.widen, f=100 * args.focus_fraction) if args.widen else ''}. "
-        f"Ham-NN: "
+        f"{args.value_scale:g}{widened}. Ham-NN: "
         f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
         f"{args.augment_rounds} augmentation round(s), u_psi 64-64 "
         f"{CONTROL_TEXT[args.control_grid > 0].format(n=args.control_grid)} on "
