@@ -69,7 +69,7 @@ def cmd_certify(args) -> int:
                                      args.calibrated_margin, args.control_grid, args.control_data)):
         raise SystemExit("--states, --controls, --epochs, --margin, --calibrated-margin, --control-grid, "
                          "--control-data and --work-dir are for --method ham-nn")
-    given = {k: getattr(args, k) for k in ("iterations", "width", "points")}
+    given = {k: getattr(args, k) for k in ("iterations", "width", "points", "widen")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
 
@@ -78,9 +78,10 @@ def cmd_certify(args) -> int:
         pretrain = min(d.pretrain_iters, iterations // 10)
         learned["deepreach"] = DeepReachSettings(
             width=given["width"] or d.width, numpoints=given["points"] or d.numpoints, iterations=iterations,
-            pretrain_iters=pretrain, counter_end=max(1, iterations - pretrain))
+            pretrain_iters=pretrain, counter_end=max(1, iterations - pretrain), widen=given["widen"],
+            focus_fraction=0.5 if given["widen"] else d.focus_fraction)
     elif any(v is not None for v in given.values()):
-        raise SystemExit("--iterations, --width and --points are for --solver deepreach")
+        raise SystemExit("--iterations, --width, --points and --widen are for --solver deepreach")
     cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
                                         grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
                                         accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
@@ -180,6 +181,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "1000 or a tenth at tau = 0, the rest under the curriculum)")
     p.add_argument("--width", type=int, help="deepreach: SIREN width (default 256)")
     p.add_argument("--points", type=int, help="deepreach: states per iteration (default 10000)")
+    p.add_argument("--widen", type=float, nargs="+", metavar="W", help="deepreach: train on the box extended by W_i "
+                   "past both faces of coordinate i (0 on periodic ones), half of each iteration's states in the "
+                   "env's box; the certificate keeps the env's box")
     p.add_argument("-o", "--output", required=True, help="certificate directory to write")
     p.set_defaults(run=cmd_certify)
 

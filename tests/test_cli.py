@@ -54,10 +54,12 @@ def test_certify_ham_nn_writes_its_networks(tmp_path):
 def test_certify_with_deepreach_then_evaluate(tmp_path):
     out = tmp_path / "dr.cert"
     printed = safe_gym_cli("certify", "bicycle", "--solver", "deepreach", "--iterations", "20", "--width", "16",
-                           "--points", "100", "-o", str(out))
+                           "--points", "100", "--widen", "1", "1", "0", "0", "0", "-o", str(out))
     assert "DeepReach" in printed
     manifest = json.loads((out / "manifest.json").read_text())
     assert manifest["value_kind"] == "NeuralValue" and manifest["provenance"]["deepreach"]["pretrain_iters"] == 2
+    assert manifest["provenance"]["deepreach"]["widen"] == [1.0, 1.0, 0.0, 0.0, 0.0]
+    assert manifest["problem"]["state_high"][0] == 5.0  # the env's box; the network's is wider
     table = json.loads(safe_gym_cli("evaluate", "bicycle", "--certificate", str(out), "--episodes", "1",
                                     "--format", "json"))
     assert table[1]["episodes"] == 1
