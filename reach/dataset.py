@@ -46,6 +46,7 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from reach._checks import as_batch
+from reach._digest import tensor_digest
 from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.problem import ReachProblem
@@ -139,7 +140,7 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
                 "state_box": [list(problem.state_box.low), list(problem.state_box.high)],
                 "control_box": [list(problem.control_box.low), list(problem.control_box.high)],
                 "periodic_dims": list(problem.periodic_dims), "dt": getattr(blackbox, "dt", None),
-                "states": _digest(states), "gradients": _digest(gradients)}
+                "states": tensor_digest(states), "gradients": tensor_digest(gradients)}
     fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
     out = Path(out_dir)
     n_chunks = -(-n_states // chunk_states)
@@ -354,12 +355,6 @@ def _write_json(path: Path, data: dict) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
     os.replace(tmp, path)
-
-
-def _digest(t: torch.Tensor | None) -> str | None:
-    if t is None:
-        return None
-    return hashlib.sha256(t.detach().cpu().double().contiguous().numpy().tobytes()).hexdigest()
 
 
 def _no_margin(x):

@@ -17,6 +17,8 @@ from safetensors.torch import load_file, save_file
 from torch import nn
 from tqdm.auto import tqdm
 
+from reach._digest import tensor_digest
+
 __all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint"]
 
 Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (pred, target, weight) -> [B]
@@ -123,8 +125,9 @@ def _cosine(s: FitSettings, epoch: int) -> float:
 
 
 def _tag(settings, inputs, targets, weights) -> str:
-    sums = [float(t.double().sum()) for t in (inputs, targets, weights)]
-    return json.dumps({"settings": asdict(settings), "shape": list(inputs.shape), "sums": sums}, sort_keys=True)
+    digests = [tensor_digest(t) for t in (inputs, targets, weights)]
+    return json.dumps({"settings": asdict(settings), "shape": list(inputs.shape), "digests": digests},
+                      sort_keys=True)
 
 
 def save_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer, state: dict,

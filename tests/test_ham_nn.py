@@ -199,6 +199,28 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
         assert torch.equal(a, b)
 
 
+
+def test_a_checkpoint_is_the_same_training_whatever_the_thread_count():
+    # A sum of 8M floats differs in its last bits between one and two threads; the tag
+    # must not, or a resume with another thread count is refused as another training.
+    from reach.training import _tag
+
+    x = torch.randn(1_000_000, 8, generator=torch.Generator().manual_seed(0))
+    y, w = x[:, :1].clone(), torch.ones(len(x))
+    settings = FitSettings(epochs=1)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = _tag(settings, x, y, w)
+        torch.set_num_threads(2)
+        two = _tag(settings, x, y, w)
+    finally:
+        torch.set_num_threads(threads)
+    assert one == two
+    x[123, 4] = torch.nextafter(x[123, 4], torch.tensor(10.0))  # one unit in the last place
+    assert _tag(settings, x, y, w) != one
+
+
 class Swerve:
     """x' = (u^2, 0): with p = (1, 0) steering hard either way is best (u = -1 and u = 1 tie)."""
 

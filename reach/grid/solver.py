@@ -28,6 +28,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
+from reach._digest import tensor_digest
 from reach.grid.grid import Grid
 from reach.grid.upwind import BOUNDARIES, SCHEMES
 from reach.grid.value import GridValue
@@ -212,8 +213,7 @@ def _initial_values(grid, initial, device, dtype, chunk_size) -> torch.Tensor:
 
 def _fingerprint(grid, settings, horizon, stops, values, alpha, dtype) -> str:
     """What a checkpoint must match to be resumed: the problem, the settings, l and alpha."""
-    digest = [float(values.double().sum()), float(values.double().abs().sum())]
-    digest += [float(torch.as_tensor(a).double().sum()) for a in alpha]
+    digest = [tensor_digest(values)] + [tensor_digest(a) for a in alpha]
     return json.dumps({"grid": grid.to_json(), "settings": asdict(settings), "horizon": horizon, "stops": stops,
                        "dtype": str(dtype), "digest": digest}, sort_keys=True)
 
