@@ -27,6 +27,20 @@ shows the network the mirror image of the world whenever r^c < 0 and mirrors
 its action back (``envs.quadruped.mirror``), so it learns one turning direction
 from the experience of both. With turn-only commands (no mirror) PPO learned to
 turn one way within 0.9M steps and not the other, which is why the mirror exists.
+
+``frame="travel"`` changes what the command means: the yaw rate turns a travel
+heading psi (psi' = r^c, kept by the env, drawn at reset uniform around the
+torso's yaw) and v_x^c is the speed along it; the torso may face anywhere. The
+reward's errors are then |v_par - v^c| + |v_perp| of the torso's world velocity
+in psi's frame, less TORSO_RATE_WEIGHT |torso yaw rate| (the torso should not
+spin; nothing pulls it to face psi). The observation's command part is
+``travel_features``: v^c (cos, sin) of psi seen from the torso, (cos, sin) of
+that angle alone (the direction matters at v^c = 0 too) and r^c. Why: the Ant's
+four legs sit symmetrically round its torso, so it can walk any way without
+turning; a heading that the policy keeps turns exactly at the commanded rate,
+and the body only has to bend its path after it, which is the lateral
+acceleration a robot that turns must make too. Every PPO run that tracked the
+torso's own yaw rate walked without turning or turned without walking.
 """
 
 from __future__ import annotations
@@ -40,7 +54,8 @@ from gymnasium import spaces
 from envs.quadruped import mirror as mirroring
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM, Body
 
-__all__ = ["COMMAND_HIGH", "COMMAND_LOW", "LocomotionEnv", "draw_command", "tracking_reward"]
+__all__ = ["COMMAND_HIGH", "COMMAND_LOW", "FRAMES", "LocomotionEnv", "draw_command", "tracking_reward",
+           "along_across", "travel_features", "travel_reward"]
 
 # The command box the policy is trained on: forward speed [m/s], yaw rate [rad/s].
 COMMAND_LOW = (0.0, -1.0)
@@ -51,6 +66,8 @@ YAW_WEIGHT = 0.5
 # "turns": the shares of each kind of command drawn (see draw_command).
 TURN_MIX = dict(zero=0.1, turn=0.35, straight=0.2)
 COMMAND_MIXES = ("uniform", "turns", "in_place")
+FRAMES = ("torso", "travel")
+TORSO_RATE_WEIGHT = 0.1
 
 
 def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform") -> np.ndarray:
@@ -72,7 +89,11 @@ def draw_command(rng: np.random.Generator, low, high, commands: str = "uniform")
     return rng.uniform(low, high)
 
 
-def _check_options(low, high, command_period, yaw_weight, commands) -> None:
+def _check_options(low, high, command_period, yaw_weight, commands, frame="torso", mirror=False) -> None:
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    if frame == "travel" and (mirror or commands != "uniform"):
+        raise ValueError("frame='travel' turns its heading exactly: it takes commands='uniform' and no mirror")
     if low.shape != (2,) or high.shape != (2,) or not np.all(np.isfinite(low) & np.isfinite(high) & (low <= high)):
         raise ValueError(f"the command box is two finite pairs with low <= high, got {low}, {high}")
     if not (math.isfinite(command_period) and command_period > 0):
@@ -94,21 +115,46 @@ def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, l
                  - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
 
 
+def travel_features(command, travel: float, yaw: float) -> np.ndarray:
+    """The command as a travel-frame policy sees it: [v cos a, v sin a, cos a, sin a, r] with
+    a = travel - yaw, the travel heading seen from the torso."""
+    a = travel - yaw
+    c, s = math.cos(a), math.sin(a)
+    return np.array([command[0] * c, command[0] * s, c, s, command[1]])
+
+
+def along_across(velocity_xy, travel: float) -> tuple[float, float]:
+    """A world-frame ground velocity's components along and across the heading ``travel``."""
+    c, s = math.cos(travel), math.sin(travel)
+    return c * velocity_xy[0] + s * velocity_xy[1], -s * velocity_xy[0] + c * velocity_xy[1]
+
+
+def travel_reward(velocity_xy, travel: float, command, vertical: float, tilt_rate: float, torso_rate: float,
+                  action, last_action) -> float:
+    """The travel frame's reward: the world velocity's errors along and across the heading."""
+    along, across = along_across(velocity_xy, travel)
+    error = abs(along - command[0]) + abs(across) + TORSO_RATE_WEIGHT * abs(torso_rate)
+    return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
+                 - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
+
+
 class LocomotionEnv(gym.Env):
     metadata = {"render_modes": []}
 
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
-                 commands: str = "uniform", mirror: bool = False) -> None:
+                 commands: str = "uniform", mirror: bool = False, frame: str = "torso") -> None:
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
-        _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands)
+        _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands, frame, mirror)
+        self.frame, self.travel = frame, 0.0
         self.body = Body(frame_skip)
         self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
         self.max_steps = int(max_steps)
         self.action_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
-        self.observation_space = spaces.Box(-np.inf, np.inf, (PROPRIO_DIM + 2,), np.float32)
+        n_command = 5 if frame == "travel" else 2
+        self.observation_space = spaces.Box(-np.inf, np.inf, (PROPRIO_DIM + n_command,), np.float32)
         self.command = np.zeros(2)
         self._steps = 0
 
@@ -117,6 +163,8 @@ class LocomotionEnv(gym.Env):
         self.body.stand(self.np_random)
         self._steps = 0
         self._draw_command()
+        if self.frame == "travel":  # drawn last: the torso frame's stream of numbers is unchanged
+            self.travel = self.body.yaw() + self.np_random.uniform(-math.pi, math.pi)
         return self._obs(), {"command": self.command.copy()}
 
     def step(self, action):
@@ -128,14 +176,22 @@ class LocomotionEnv(gym.Env):
         fallen = self.body.fallen()
         rot = self.body.rotation()
         angular_world = rot @ self.body.data.qvel[3:6]
-        reward = tracking_reward(self.body.twist(), self.command, self.body.data.qvel[2],
-                                 float(angular_world[0] ** 2 + angular_world[1] ** 2), self.body.last_action,
-                                 previous, self.yaw_weight)
+        tilt_rate = float(angular_world[0] ** 2 + angular_world[1] ** 2)
+        if self.frame == "travel":
+            self.travel = _wrap(self.travel + self.command[1] * self.body.policy_dt)
+            reward = travel_reward(self.body.data.qvel[:2], self.travel, self.command, self.body.data.qvel[2],
+                                   tilt_rate, float(angular_world[2]), self.body.last_action, previous)
+        else:
+            reward = tracking_reward(self.body.twist(), self.command, self.body.data.qvel[2], tilt_rate,
+                                     self.body.last_action, previous, self.yaw_weight)
         if fallen:
             reward -= FALL_PENALTY
         if self._steps % self.command_steps == 0:
             self._draw_command()
         info = {"command": self.command.copy(), "twist": np.array(self.body.twist())}
+        if self.frame == "travel":
+            info["travel"] = self.travel
+            info["along_across"] = np.array(along_across(self.body.data.qvel[:2], self.travel))
         return self._obs(), reward, fallen, self._steps >= self.max_steps, info
 
     def _draw_command(self) -> None:
@@ -146,5 +202,12 @@ class LocomotionEnv(gym.Env):
         return self.mirror and self.command[1] < 0
 
     def _obs(self) -> np.ndarray:
+        if self.frame == "travel":
+            features = travel_features(self.command, self.travel, self.body.yaw())
+            return np.concatenate([self.body.proprioception(), features]).astype(np.float32)
         obs = np.concatenate([self.body.proprioception(), self.command])
         return (mirroring.observation(obs) if self._mirrored() else obs).astype(np.float32)
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi

@@ -9,6 +9,7 @@ a few microseconds, which matters in the black box's worker processes.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -80,32 +81,56 @@ class LowLevelPolicy:
 
 
 def tracking_error(policy: LowLevelPolicy, commands, seconds: float = 4.0, settle: float = 1.0,
-                   seed: int = 0) -> dict:
+                   seed: int = 0, frame: str | None = None) -> dict:
     """Hold each command for ``seconds`` from a standing start; after ``settle``
-    seconds, the mean |v_x - v_x^c| and |r - r^c|, and the falls, per command and overall."""
+    seconds, the mean |v_x - v_x^c| and |r - r^c|, and the falls, per command and overall.
+
+    A travel-frame policy (``meta["frame"] == "travel"``, see ``envs.quadruped.locomotion``)
+    turns its heading exactly, so it is measured by its speed along the heading and
+    across it instead (``v_error``, ``lateral_error``), each command from four headings
+    (0, 90, 180, -90 degrees from the torso's)."""
     from envs.quadruped.locomotion import LocomotionEnv
 
-    env = LocomotionEnv(command_period=1e9, max_steps=10 ** 9)
+    frame = frame or policy.meta.get("frame", "torso")
+    env = LocomotionEnv(command_period=1e9, max_steps=10 ** 9, frame=frame)
+    headings = (0.0, math.pi / 2, math.pi, -math.pi / 2) if frame == "travel" else (None,)
     rows = []
     for k, command in enumerate(np.asarray(commands, np.float64)):
-        env.reset(seed=seed + k)
-        env.command = command.copy()
-        env.body.last_command = command.copy()
-        obs = env._obs()
-        steps, settle_steps = round(seconds / env.body.policy_dt), round(settle / env.body.policy_dt)
-        dv, dr, fell = [], [], False
-        for i in range(steps):
-            obs, _, fallen, _, info = env.step(policy.act(obs))
-            if fallen:
-                fell = True
-                break
-            if i >= settle_steps:
+        for heading in headings:
+            rows.append(_hold(env, policy, command, heading, seconds, settle, seed + k))
+    ok = [r for r in rows if not r["fell"]]
+    second = "lateral_error" if frame == "travel" else "yaw_rate_error"
+    return {"per_command": rows, "falls": len(rows) - len(ok),
+            "v_error": float(np.mean([r["v_error"] for r in ok])) if ok else None,
+            second: float(np.mean([r[second] for r in ok])) if ok else None}
+
+
+def _hold(env, policy: LowLevelPolicy, command, heading, seconds: float, settle: float, seed: int) -> dict:
+    env.reset(seed=seed)
+    env.command = command.copy()
+    env.body.last_command = command.copy()
+    if heading is not None:
+        env.travel = env.body.yaw() + heading
+    obs = env._obs()
+    steps, settle_steps = round(seconds / env.body.policy_dt), round(settle / env.body.policy_dt)
+    dv, dr, fell = [], [], False
+    for i in range(steps):
+        obs, _, fallen, _, info = env.step(policy.act(obs))
+        if fallen:
+            fell = True
+            break
+        if i >= settle_steps:
+            if heading is None:
                 vx, _, r = info["twist"]
                 dv.append(abs(vx - command[0]))
                 dr.append(abs(r - command[1]))
-        rows.append({"command": command.tolist(), "fell": fell, "v_error": float(np.mean(dv)) if dv else None,
-                     "yaw_rate_error": float(np.mean(dr)) if dr else None})
-    ok = [r for r in rows if not r["fell"]]
-    return {"per_command": rows, "falls": len(rows) - len(ok),
-            "v_error": float(np.mean([r["v_error"] for r in ok])) if ok else None,
-            "yaw_rate_error": float(np.mean([r["yaw_rate_error"] for r in ok])) if ok else None}
+            else:
+                along, across = info["along_across"]
+                dv.append(abs(along - command[0]))
+                dr.append(abs(across))
+    row = {"command": command.tolist(), "fell": fell, "v_error": float(np.mean(dv)) if dv else None}
+    if heading is None:
+        row["yaw_rate_error"] = float(np.mean(dr)) if dr else None
+    else:
+        row.update(heading=heading, lateral_error=float(np.mean(dr)) if dr else None)
+    return row

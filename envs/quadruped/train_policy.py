@@ -14,6 +14,7 @@ bit-identical to an uninterrupted one); the checkpoint records the env's options
 ``--init CHECKPOINT`` starts a new run from another run's networks and normalisers.
 ``--export`` writes the actor as a ``LowLevelPolicy`` file with its measured
 tracking error (and, with ``--mirror``, the flag that makes it act mirrored on r^c < 0).
+``--frame travel`` trains the travel-frame policy of ``envs.quadruped.locomotion``.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from tqdm import tqdm
 
 from envs.quadruped import mirror
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM
-from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, COMMAND_MIXES, YAW_WEIGHT, LocomotionEnv
+from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, COMMAND_MIXES, FRAMES, YAW_WEIGHT, LocomotionEnv
 from envs.quadruped.policy import LowLevelPolicy, tracking_error
 
 CHECKPOINT = "checkpoint.safetensors"
@@ -194,6 +195,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         model.get_env().seed(seed + model.num_timesteps)
     elif init:
         load_checkpoint(Path(init), model, meta, weights_only=True)
+        if init_mirrored and env_kwargs.get("frame") == "travel":
+            raise ValueError("--init-mirrored mirrors a torso-frame policy; a travel-frame run has no mirror")
         if init_mirrored:
             mirror_model(model)
     started, done = time.perf_counter(), model.num_timesteps
@@ -239,6 +242,8 @@ def main() -> None:
     ap.add_argument("--mirror", action="store_true",
                     help="train through the left-right mirror: the network sees r^c >= 0 only")
     ap.add_argument("--command-period", type=float, default=3.0, help="seconds between new training commands")
+    ap.add_argument("--frame", choices=FRAMES, default="torso",
+                    help="travel: the yaw rate turns a heading the policy walks along, torso free (locomotion.py)")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
@@ -246,22 +251,22 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
-                      command_period=args.command_period)
+                      command_period=args.command_period, frame=args.frame)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
     print(json.dumps(info))
     if args.export:
         policy = actor(model)
-        policy.meta["mirror"] = args.mirror
+        policy.meta.update(mirror=args.mirror, frame=args.frame)
         report = tracking_error(policy, command_grid())
+        keys = ("v_error", "lateral_error" if args.frame == "travel" else "yaw_rate_error", "falls")
         policy.meta.update(trained=info, command_low=list(COMMAND_LOW), command_high=list(COMMAND_HIGH),
-                           frame_skip=5, env=env_kwargs,
-                           tracking={k: report[k] for k in ("v_error", "yaw_rate_error", "falls")})
+                           frame_skip=5, env=env_kwargs, tracking={k: report[k] for k in keys})
         if args.init:
             policy.meta["init"] = {"checkpoint": args.init, **_header_of(Path(args.init))}
         policy.save(args.export)
         (work_dir / "tracking.json").write_text(json.dumps(report, indent=1))
-        print(json.dumps({k: report[k] for k in ("v_error", "yaw_rate_error", "falls")}))
+        print(json.dumps({k: report[k] for k in keys}))
 
 
 if __name__ == "__main__":

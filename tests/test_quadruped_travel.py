@@ -1,0 +1,96 @@
+"""The travel frame of the low-level policy's training env: the command turns a heading
+the policy walks along, whatever way the torso faces."""
+
+import math
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mujoco")
+
+from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM  # noqa: E402
+from envs.quadruped.locomotion import (  # noqa: E402
+    ALIVE,
+    TORSO_RATE_WEIGHT,
+    LocomotionEnv,
+    travel_features,
+    travel_reward,
+)
+from envs.quadruped.policy import LowLevelPolicy, tracking_error  # noqa: E402
+
+
+def test_travel_env_passes_the_checkers():
+    from gymnasium.utils.env_checker import check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    check_env(LocomotionEnv(frame="travel"), skip_render_check=True)
+    sb3_check_env(LocomotionEnv(frame="travel"))
+    assert LocomotionEnv(frame="travel").observation_space.shape == (PROPRIO_DIM + 5,)
+
+
+def test_the_heading_turns_exactly_at_the_commanded_rate_and_the_policy_sees_it_from_the_torso():
+    env = LocomotionEnv(frame="travel", command_period=1e9)
+    env.reset(seed=3)
+    env.command = np.array([1.0, 0.8])
+    start = env.travel
+    for _ in range(10):
+        obs, _, _, _, info = env.step(np.zeros(ACTION_DIM))
+    turned = (info["travel"] - start + math.pi) % (2 * math.pi) - math.pi
+    assert turned == pytest.approx(10 * 0.8 * env.body.policy_dt, abs=1e-12)
+    a = env.travel - env.body.yaw()
+    np.testing.assert_allclose(obs[PROPRIO_DIM:], [math.cos(a), math.sin(a), math.cos(a), math.sin(a), 0.8],
+                               atol=1e-6)
+    np.testing.assert_allclose(travel_features([2.0, -0.5], 0.3, 0.3), [2.0, 0.0, 1.0, 0.0, -0.5])
+
+
+def test_travel_reward_charges_the_speed_errors_along_and_across_the_heading():
+    zero = np.zeros(ACTION_DIM)
+    heading = 0.7
+    along = 1.2 * np.array([math.cos(heading), math.sin(heading)])
+    across = 0.4 * np.array([-math.sin(heading), math.cos(heading)])
+    on_command = travel_reward(along, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero)
+    assert on_command == pytest.approx(ALIVE)
+    assert travel_reward(along + across, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero) == pytest.approx(ALIVE - 0.4)
+    assert travel_reward(0.5 * along, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero) == pytest.approx(ALIVE - 0.6)
+    spinning = travel_reward(along, heading, [1.2, 0.0], 0.0, 0.0, 2.0, zero, zero)
+    assert spinning == pytest.approx(ALIVE - 2.0 * TORSO_RATE_WEIGHT)
+
+
+def test_the_torso_frame_is_unchanged_and_bad_frames_are_refused():
+    a, b = LocomotionEnv(), LocomotionEnv(frame="torso")
+    np.testing.assert_array_equal(a.reset(seed=1)[0], b.reset(seed=1)[0])
+    assert a.observation_space.shape == (PROPRIO_DIM + 2,)
+    for kwargs, match in [(dict(frame="world"), "frame must be one of"),
+                          (dict(frame="travel", mirror=True), "no mirror"),
+                          (dict(frame="travel", commands="turns"), "commands='uniform'")]:
+        with pytest.raises(ValueError, match=match):
+            LocomotionEnv(**kwargs)
+
+
+def test_a_travel_policy_is_measured_along_and_across_its_heading_from_four_headings():
+    rng = np.random.default_rng(0)
+    n = PROPRIO_DIM + 5
+    policy = LowLevelPolicy(np.zeros(n), np.ones(n), [0.1 * rng.normal(size=(ACTION_DIM, n))], [np.zeros(ACTION_DIM)],
+                            meta={"frame": "travel"})
+    report = tracking_error(policy, [[0.5, 0.0]], seconds=0.5, settle=0.2)
+    assert len(report["per_command"]) == 4 and "lateral_error" in report and "yaw_rate_error" not in report
+    assert sorted(r["heading"] for r in report["per_command"]) == sorted([0.0, math.pi / 2, math.pi, -math.pi / 2])
+    ok = [r for r in report["per_command"] if not r["fell"]]
+    assert ok and all(r["v_error"] >= 0 and r["lateral_error"] >= 0 for r in ok)
+    torso = LowLevelPolicy(np.zeros(n - 3), np.ones(n - 3), [0.1 * rng.normal(size=(ACTION_DIM, n - 3))],
+                           [np.zeros(ACTION_DIM)])
+    report = tracking_error(torso, [[0.5, 0.0], [0.0, 0.5]], seconds=0.5, settle=0.2)
+    assert len(report["per_command"]) == 2 and "yaw_rate_error" in report and "lateral_error" not in report
+
+
+def test_a_travel_run_trains_records_its_frame_and_refuses_the_mirror(tmp_path):
+    import json
+
+    from envs.quadruped.train_policy import _header_of, train
+
+    model, info = train(512, tmp_path / "a", n_envs=2, progress=False, env_kwargs=dict(frame="travel"))
+    assert info["steps"] >= 512 and model.observation_space.shape == (PROPRIO_DIM + 5,)
+    assert json.loads(_header_of(tmp_path / "a" / "checkpoint.safetensors")["env"]) == {"frame": "travel"}
+    with pytest.raises(ValueError, match="no mirror"):
+        train(0, tmp_path / "b", n_envs=2, progress=False, env_kwargs=dict(frame="travel"),
+              init=tmp_path / "a" / "checkpoint.safetensors", init_mirrored=True)
