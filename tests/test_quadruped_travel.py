@@ -43,6 +43,16 @@ def test_the_heading_turns_exactly_at_the_commanded_rate_and_the_policy_sees_it_
     np.testing.assert_allclose(travel_features([2.0, -0.5], 0.3, 0.3), [2.0, 0.0, 1.0, 0.0, -0.5])
 
 
+def test_travel_spread_bounds_the_reset_heading_around_the_torso():
+    env = LocomotionEnv(frame="travel", travel_spread=0.0)
+    env.reset(seed=2)
+    assert env.travel == env.body.yaw()
+    env = LocomotionEnv(frame="travel", travel_spread=0.2)
+    for seed in range(5):
+        env.reset(seed=seed)
+        assert abs(env.travel - env.body.yaw()) <= 0.2
+
+
 def test_travel_reward_charges_the_speed_errors_along_and_across_the_heading():
     zero = np.zeros(ACTION_DIM)
     heading = 0.7
@@ -62,7 +72,9 @@ def test_the_torso_frame_is_unchanged_and_bad_frames_are_refused():
     assert a.observation_space.shape == (PROPRIO_DIM + 2,)
     for kwargs, match in [(dict(frame="world"), "frame must be one of"),
                           (dict(frame="travel", mirror=True), "no mirror"),
-                          (dict(frame="travel", commands="turns"), "commands='uniform'")]:
+                          (dict(frame="travel", commands="turns"), "commands='uniform'"),
+                          (dict(frame="travel", travel_spread=-0.1), "travel_spread"),
+                          (dict(frame="travel", travel_spread=float("nan")), "travel_spread")]:
         with pytest.raises(ValueError, match=match):
             LocomotionEnv(**kwargs)
 

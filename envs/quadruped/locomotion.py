@@ -29,8 +29,8 @@ from the experience of both. With turn-only commands (no mirror) PPO learned to
 turn one way within 0.9M steps and not the other, which is why the mirror exists.
 
 ``frame="travel"`` changes what the command means: the yaw rate turns a travel
-heading psi (psi' = r^c, kept by the env, drawn at reset uniform around the
-torso's yaw) and v_x^c is the speed along it; the torso may face anywhere. The
+heading psi (psi' = r^c, kept by the env, drawn at reset within
+``travel_spread`` of the torso's yaw) and v_x^c is the speed along it; the torso may face anywhere. The
 reward's errors are then |v_par - v^c| + |v_perp| of the torso's world velocity
 in psi's frame, less TORSO_RATE_WEIGHT |torso yaw rate| (the torso should not
 spin; nothing pulls it to face psi). The observation's command part is
@@ -40,7 +40,9 @@ four legs sit symmetrically round its torso, so it can walk any way without
 turning; a heading that the policy keeps turns exactly at the commanded rate,
 and the body only has to bend its path after it, which is the lateral
 acceleration a robot that turns must make too. Every PPO run that tracked the
-torso's own yaw rate walked without turning or turned without walking.
+torso's own yaw rate walked without turning or turned without walking. Not learnt
+yet either: seven runs (up to 3.9M steps, from scratch or warm-started from the
+walker) ended standing still, which this reward favours (README, the quadruped).
 """
 
 from __future__ import annotations
@@ -143,11 +145,14 @@ class LocomotionEnv(gym.Env):
 
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
-                 commands: str = "uniform", mirror: bool = False, frame: str = "torso") -> None:
+                 commands: str = "uniform", mirror: bool = False, frame: str = "torso",
+                 travel_spread: float = math.pi) -> None:
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
         _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands, frame, mirror)
-        self.frame, self.travel = frame, 0.0
+        if not (math.isfinite(travel_spread) and 0 <= travel_spread <= math.pi):
+            raise ValueError(f"travel_spread must be in [0, pi], got {travel_spread}")
+        self.frame, self.travel, self.travel_spread = frame, 0.0, float(travel_spread)
         self.body = Body(frame_skip)
         self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
@@ -164,7 +169,7 @@ class LocomotionEnv(gym.Env):
         self._steps = 0
         self._draw_command()
         if self.frame == "travel":  # drawn last: the torso frame's stream of numbers is unchanged
-            self.travel = self.body.yaw() + self.np_random.uniform(-math.pi, math.pi)
+            self.travel = self.body.yaw() + self.np_random.uniform(-self.travel_spread, self.travel_spread)
         return self._obs(), {"command": self.command.copy()}
 
     def step(self, action):

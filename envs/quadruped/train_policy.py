@@ -23,6 +23,7 @@ import argparse
 import functools
 import inspect
 import json
+import math
 import os
 import time
 from pathlib import Path
@@ -244,6 +245,8 @@ def main() -> None:
     ap.add_argument("--command-period", type=float, default=3.0, help="seconds between new training commands")
     ap.add_argument("--frame", choices=FRAMES, default="torso",
                     help="travel: the yaw rate turns a heading the policy walks along, torso free (locomotion.py)")
+    ap.add_argument("--travel-spread", type=float, default=math.pi,
+                    help="travel frame: the reset's heading is within this of the torso's yaw (rad)")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
@@ -251,7 +254,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
-                      command_period=args.command_period, frame=args.frame)
+                      command_period=args.command_period, frame=args.frame, travel_spread=args.travel_spread)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
     print(json.dumps(info))
