@@ -106,3 +106,13 @@ def test_a_travel_run_trains_records_its_frame_and_refuses_the_mirror(tmp_path):
     with pytest.raises(ValueError, match="no mirror"):
         train(0, tmp_path / "b", n_envs=2, progress=False, env_kwargs=dict(frame="travel"),
               init=tmp_path / "a" / "checkpoint.safetensors", init_mirrored=True)
+
+
+def test_the_walker_refuses_a_travel_frame_policy():
+    from envs.quadruped.walker import Walker
+
+    n = PROPRIO_DIM + 5
+    policy = LowLevelPolicy(np.zeros(n), np.ones(n), [np.zeros((ACTION_DIM, n))], [np.zeros(ACTION_DIM)],
+                            meta={"frame": "travel"})
+    with pytest.raises(ValueError, match="torso-frame"):
+        Walker(policy)

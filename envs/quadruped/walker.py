@@ -27,6 +27,9 @@ class Walker:
     def __init__(self, policy: LowLevelPolicy | None = None, frame_skip: int = 5) -> None:
         self.body = Body(frame_skip)
         self.policy = policy or LowLevelPolicy.load()
+        if self.policy.meta.get("frame", "torso") != "torso":
+            raise ValueError("the Walker (and Quadruped-v0) drives torso-frame policies; a travel-frame policy "
+                             "(train_policy --frame travel) keeps a heading the full state does not hold yet")
 
     def policy_steps(self, seconds: float) -> int:
         steps = round(seconds / self.body.policy_dt)
