@@ -62,6 +62,8 @@ def test_travel_reward_charges_the_speed_errors_along_and_across_the_heading():
     assert on_command == pytest.approx(ALIVE)
     assert travel_reward(along + across, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero) == pytest.approx(ALIVE - 0.4)
     assert travel_reward(0.5 * along, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero) == pytest.approx(ALIVE - 0.6)
+    light = travel_reward(along + across, heading, [1.2, 0.0], 0.0, 0.0, 0.0, zero, zero, across_weight=0.25)
+    assert light == pytest.approx(ALIVE - 0.1)
     spinning = travel_reward(along, heading, [1.2, 0.0], 0.0, 0.0, 2.0, zero, zero)
     assert spinning == pytest.approx(ALIVE - 2.0 * TORSO_RATE_WEIGHT)
 
@@ -74,7 +76,8 @@ def test_the_torso_frame_is_unchanged_and_bad_frames_are_refused():
                           (dict(frame="travel", mirror=True), "no mirror"),
                           (dict(frame="travel", commands="turns"), "commands='uniform'"),
                           (dict(frame="travel", travel_spread=-0.1), "travel_spread"),
-                          (dict(frame="travel", travel_spread=float("nan")), "travel_spread")]:
+                          (dict(frame="travel", travel_spread=float("nan")), "travel_spread"),
+                          (dict(frame="travel", across_weight=-1.0), "across_weight")]:
         with pytest.raises(ValueError, match=match):
             LocomotionEnv(**kwargs)
 

@@ -132,10 +132,13 @@ def along_across(velocity_xy, travel: float) -> tuple[float, float]:
 
 
 def travel_reward(velocity_xy, travel: float, command, vertical: float, tilt_rate: float, torso_rate: float,
-                  action, last_action) -> float:
-    """The travel frame's reward: the world velocity's errors along and across the heading."""
+                  action, last_action, across_weight: float = 1.0) -> float:
+    """The travel frame's reward: the world velocity's errors along and across the heading.
+    With ``across_weight`` w < 1 a walk phi off the heading at the commanded speed costs
+    v^c (1 - cos phi + w |sin phi|): at w = 0 a walk in a random direction costs what
+    standing does (v^c on average), so standing is no longer the safe bet."""
     along, across = along_across(velocity_xy, travel)
-    error = abs(along - command[0]) + abs(across) + TORSO_RATE_WEIGHT * abs(torso_rate)
+    error = abs(along - command[0]) + across_weight * abs(across) + TORSO_RATE_WEIGHT * abs(torso_rate)
     return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
                  - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
 
@@ -146,13 +149,16 @@ class LocomotionEnv(gym.Env):
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
                  commands: str = "uniform", mirror: bool = False, frame: str = "torso",
-                 travel_spread: float = math.pi) -> None:
+                 travel_spread: float = math.pi, across_weight: float = 1.0) -> None:
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
         _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands, frame, mirror)
         if not (math.isfinite(travel_spread) and 0 <= travel_spread <= math.pi):
             raise ValueError(f"travel_spread must be in [0, pi], got {travel_spread}")
+        if not (math.isfinite(across_weight) and across_weight >= 0):
+            raise ValueError(f"across_weight must be finite and >= 0, got {across_weight}")
         self.frame, self.travel, self.travel_spread = frame, 0.0, float(travel_spread)
+        self.across_weight = float(across_weight)
         self.body = Body(frame_skip)
         self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
@@ -185,7 +191,8 @@ class LocomotionEnv(gym.Env):
         if self.frame == "travel":
             self.travel = _wrap(self.travel + self.command[1] * self.body.policy_dt)
             reward = travel_reward(self.body.data.qvel[:2], self.travel, self.command, self.body.data.qvel[2],
-                                   tilt_rate, float(angular_world[2]), self.body.last_action, previous)
+                                   tilt_rate, float(angular_world[2]), self.body.last_action, previous,
+                                   self.across_weight)
         else:
             reward = tracking_reward(self.body.twist(), self.command, self.body.data.qvel[2], tilt_rate,
                                      self.body.last_action, previous, self.yaw_weight)

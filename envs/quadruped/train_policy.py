@@ -247,6 +247,8 @@ def main() -> None:
                     help="travel: the yaw rate turns a heading the policy walks along, torso free (locomotion.py)")
     ap.add_argument("--travel-spread", type=float, default=math.pi,
                     help="travel frame: the reset's heading is within this of the torso's yaw (rad)")
+    ap.add_argument("--across-weight", type=float, default=1.0,
+                    help="travel frame: the weight of the speed across the heading in the reward")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
@@ -254,7 +256,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
-                      command_period=args.command_period, frame=args.frame, travel_spread=args.travel_spread)
+                      command_period=args.command_period, frame=args.frame, travel_spread=args.travel_spread,
+                      across_weight=args.across_weight)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
     print(json.dumps(info))
