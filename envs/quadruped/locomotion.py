@@ -41,8 +41,8 @@ turning; a heading that the policy keeps turns exactly at the commanded rate,
 and the body only has to bend its path after it, which is the lateral
 acceleration a robot that turns must make too. Every PPO run that tracked the
 torso's own yaw rate walked without turning or turned without walking. Not learnt
-yet either: seven runs (up to 3.9M steps, from scratch or warm-started from the
-walker) ended standing still, which this reward favours (README, the quadruped).
+yet either: nine runs (up to 3.9M steps, from scratch or warm-started from the
+walker, ``across_weight`` 1 or 0) ended without tracking (README, the quadruped).
 """
 
 from __future__ import annotations
