@@ -109,12 +109,17 @@ def _check_options(low, high, command_period, yaw_weight, commands, frame="torso
                          f"the box's yaw rates must reach -0.3 and 0.3, got [{low[1]}, {high[1]}]")
 
 
+def _reward(error: float, vertical: float, tilt_rate: float, action, last_action) -> float:
+    """The stay-up bonus less the tracking error and the small penalties both frames share."""
+    return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
+                 - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
+
+
 def tracking_reward(twist, command, vertical: float, tilt_rate: float, action, last_action,
                     yaw_weight: float = YAW_WEIGHT) -> float:
     vx, vy, yaw_rate = twist
     error = abs(vx - command[0]) + 0.5 * abs(vy) + yaw_weight * abs(yaw_rate - command[1])
-    return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
-                 - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
+    return _reward(error, vertical, tilt_rate, action, last_action)
 
 
 def travel_features(command, travel: float, yaw: float) -> np.ndarray:
@@ -139,8 +144,7 @@ def travel_reward(velocity_xy, travel: float, command, vertical: float, tilt_rat
     standing does (v^c on average), so standing is no longer the safe bet."""
     along, across = along_across(velocity_xy, travel)
     error = abs(along - command[0]) + across_weight * abs(across) + TORSO_RATE_WEIGHT * abs(torso_rate)
-    return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
-                 - 0.005 * np.sum(np.square(np.subtract(action, last_action))))
+    return _reward(error, vertical, tilt_rate, action, last_action)
 
 
 class LocomotionEnv(gym.Env):
