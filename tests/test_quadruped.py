@@ -26,12 +26,12 @@ def test_set_step_read_is_reproducible_bit_for_bit():
             other.apply(a)
         runs.append(other.get_full())
     assert np.array_equal(runs[0], runs[1]) and not np.array_equal(runs[0], start)
-    np.testing.assert_array_equal(runs[0][-10:-2], actions[-1])  # the policy's memory travels with the state
+    np.testing.assert_array_equal(runs[0][-11:-3], actions[-1])  # the policy's memory travels with the state
 
 
 def test_set_full_rejects_bad_states():
     body = Body()
-    with pytest.raises(ValueError, match="39"):
+    with pytest.raises(ValueError, match="40"):
         body.set_full(np.zeros(5))
     bad = np.zeros(FULL_DIM)
     bad[0] = np.nan

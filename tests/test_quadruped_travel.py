@@ -82,14 +82,17 @@ def test_the_torso_frame_is_unchanged_and_bad_frames_are_refused():
             LocomotionEnv(**kwargs)
 
 
-def test_a_travel_policy_is_measured_along_and_across_its_heading_from_four_headings():
+def test_a_travel_policy_is_measured_along_and_across_its_heading_from_headings_round_the_torso():
     rng = np.random.default_rng(0)
     n = PROPRIO_DIM + 5
     policy = LowLevelPolicy(np.zeros(n), np.ones(n), [0.1 * rng.normal(size=(ACTION_DIM, n))], [np.zeros(ACTION_DIM)],
                             meta={"frame": "travel"})
-    report = tracking_error(policy, [[0.5, 0.0]], seconds=0.5, settle=0.2)
+    report = tracking_error(policy, [[0.5, 0.0]], seconds=0.5, settle=0.2, headings=4)
     assert len(report["per_command"]) == 4 and "lateral_error" in report and "yaw_rate_error" not in report
-    assert sorted(r["heading"] for r in report["per_command"]) == sorted([0.0, math.pi / 2, math.pi, -math.pi / 2])
+    assert [r["heading"] for r in report["per_command"]] == pytest.approx([0.0, math.pi / 2, math.pi, 1.5 * math.pi])
+    assert len(tracking_error(policy, [[0.5, 0.0]], seconds=0.1, settle=0.0)["per_command"]) == 12
+    with pytest.raises(ValueError, match="headings"):
+        tracking_error(policy, [[0.5, 0.0]], headings=0)
     ok = [r for r in report["per_command"] if not r["fell"]]
     assert ok and all(r["v_error"] >= 0 and r["lateral_error"] >= 0 for r in ok)
     torso = LowLevelPolicy(np.zeros(n - 3), np.ones(n - 3), [0.1 * rng.normal(size=(ACTION_DIM, n - 3))],
@@ -111,11 +114,80 @@ def test_a_travel_run_trains_records_its_frame_and_refuses_the_mirror(tmp_path):
               init=tmp_path / "a" / "checkpoint.safetensors", init_mirrored=True)
 
 
-def test_the_walker_refuses_a_travel_frame_policy():
+def travel_policy(quarter_turns=False, seed=0):
+    rng = np.random.default_rng(seed)
+    n = PROPRIO_DIM + 5
+    return LowLevelPolicy(np.zeros(n), np.ones(n), [0.05 * rng.normal(size=(ACTION_DIM, n))], [np.zeros(ACTION_DIM)],
+                          meta={"frame": "travel", "quarter_turns": quarter_turns})
+
+
+@pytest.mark.parametrize("quarter_turns", [False, True])
+def test_the_walker_drives_a_travel_policy_as_its_training_env_does(quarter_turns):
+    """Walker and LocomotionEnv from one state, one policy, one command: the same body (up to
+    the env's float32 observations) and the same heading, turned at the commanded rate."""
+    from envs.quadruped.body import HEADING
     from envs.quadruped.walker import Walker
 
-    n = PROPRIO_DIM + 5
-    policy = LowLevelPolicy(np.zeros(n), np.ones(n), [np.zeros((ACTION_DIM, n))], [np.zeros(ACTION_DIM)],
-                            meta={"frame": "travel"})
-    with pytest.raises(ValueError, match="torso-frame"):
-        Walker(policy)
+    policy = travel_policy(quarter_turns)
+    walker = Walker(policy)
+    assert walker.frame == ("quarters" if quarter_turns else "travel")
+    env = LocomotionEnv(frame="travel", command_period=1e9)  # the policy relabels, not the env
+    env.reset(seed=3)
+    command = np.array([0.8, 0.5])
+    env.command, env.travel = command.copy(), env.body.yaw() + 2.0
+    env.body.last_command = command.copy()
+    full = env.body.get_full()
+    full[HEADING] = env.travel
+    walker.body.set_full(full)
+    walker.walk(command, 6)
+    obs = env._obs()
+    for _ in range(6):
+        obs, *_ = env.step(policy.act(obs))
+    np.testing.assert_allclose(walker.body.get_full()[:HEADING], env.body.get_full()[:HEADING], atol=1e-6)
+    assert walker.body.heading == pytest.approx(env.travel, abs=1e-12)
+    assert walker.body.heading == pytest.approx(full[HEADING] + 6 * 0.05 * 0.5, abs=1e-12)
+
+
+def test_a_travel_run_starts_from_the_walker_and_fits_its_critic_first(tmp_path):
+
+    import torch
+
+    from envs.quadruped.policy import POLICY_FILE
+    from envs.quadruped.train_policy import _header_of, actor, make_model, train, walker_start
+
+    walker = LowLevelPolicy.load()
+    model = make_model(2, 0, "dummy", dict(frame="travel"))
+    walker_start(model, walker)
+    env = LocomotionEnv(frame="travel")
+    env.reset(seed=0)
+    env.command, env.travel = np.array([1.0, 0.3]), env.body.yaw()  # a = 0: the walker's own command
+    np.testing.assert_allclose(actor(model).act(env._obs()),
+                               walker.act(np.concatenate([env.body.proprioception(), env.command])), atol=1e-6)
+    kwargs = dict(n_envs=2, progress=False, env_kwargs=dict(frame="travel", quarter_turns=True))
+    model, _ = train(1024, tmp_path / "w", init_walker=POLICY_FILE, critic_warmup=2048, **kwargs)
+    trained = actor(model)
+    for w, w0 in zip(trained.weights[1:], walker.weights[1:]):  # the actor frozen, the critic learning
+        np.testing.assert_array_equal(w, w0)
+    assert torch.all(model.policy.log_std == -1.0)
+    header = _header_of(tmp_path / "w" / "checkpoint.safetensors")
+    assert header["init_walker"] == str(POLICY_FILE) and header["critic_warmup"] == 2048
+    with pytest.raises(ValueError, match="travel-frame run"):
+        train(0, tmp_path / "t", n_envs=2, progress=False, init_walker=POLICY_FILE)
+    with pytest.raises(ValueError, match="give one"):
+        train(0, tmp_path / "b", init=tmp_path / "w" / "checkpoint.safetensors", init_walker=POLICY_FILE, **kwargs)
+    with pytest.raises(ValueError, match="critic_warmup"):
+        train(0, tmp_path / "c", critic_warmup=-1, **kwargs)
+
+
+def test_quadruped_v0_under_a_travel_policy_reads_the_travel_heading():
+    from envs.quadruped.env import QuadrupedEnv
+    from envs.quadruped.latent import Autoencoder, feature_count
+
+    env = QuadrupedEnv(policy=travel_policy(True), encoder=Autoencoder(feature_count("quarters")))
+    x = np.array([-1.0, 0.5, 2.0, 0.6, -0.1, 0.3, 0.0, 0.0])
+    env.reset(seed=0, options={"state": x})
+    np.testing.assert_allclose(env.state[:6], x[:6], atol=1e-12)  # heading, speeds along it, its rate
+    env.step(np.array([1.0, -0.5]))
+    assert env.state[2] == pytest.approx(2.0 - 0.5 * 0.1, abs=1e-12) and env.state[5] == -0.5
+    with pytest.raises(ValueError, match="22 features"):
+        QuadrupedEnv(policy=travel_policy(), encoder=Autoencoder())

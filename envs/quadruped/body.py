@@ -12,10 +12,12 @@ Frames. ``yaw`` is the heading of the torso's x axis in the ground plane;
 turned by yaw: v_x forward, v_y to the left), ``yaw_rate`` the world-z angular
 velocity. A tracking command is (v_x, yaw_rate).
 
-A full state, ``FULL_DIM`` = 39 numbers: qpos (15: torso position, quaternion
+A full state, ``FULL_DIM`` = 40 numbers: qpos (15: torso position, quaternion
 w x y z, 8 joint angles), qvel (14: world linear velocity, body angular
-velocity, 8 joint rates) and the policy's memory: its last action (8) and the
-last command (2). Setting it and stepping is deterministic (MuJoCo is).
+velocity, 8 joint rates) and the policy's memory: its last action (8), the travel
+heading (1, at ``HEADING``: the world direction a travel-frame policy walks along,
+see ``envs.quadruped.locomotion``; a torso-frame policy leaves it alone) and the last
+command (2). Setting it and stepping is deterministic (MuJoCo is).
 """
 
 from __future__ import annotations
@@ -26,12 +28,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-__all__ = ["ACTION_DIM", "FULL_DIM", "PROPRIO_DIM", "Body", "heading_frame_velocity", "model_path", "yaw_of"]
+__all__ = ["ACTION_DIM", "FULL_DIM", "HEADING", "PROPRIO_DIM", "Body", "heading_frame_velocity", "model_path", "yaw_of"]
 
 ACTION_DIM = 8
 NQ, NV = 15, 14
-MEMORY = ACTION_DIM + 2  # last action, last command
+MEMORY = ACTION_DIM + 1 + 2  # last action, travel heading, last command
 FULL_DIM = NQ + NV + MEMORY
+HEADING = NQ + NV + ACTION_DIM  # the travel heading's index in a full state
 PROPRIO_DIM = 1 + 3 + 3 + 3 + 8 + 8 + ACTION_DIM  # z, gravity, velocity, angular velocity, q, qdot, last action
 FEET = ("left_ankle_geom", "right_ankle_geom", "third_ankle_geom", "fourth_ankle_geom")
 HEALTHY_Z = (0.26, 1.0)  # torso height outside this: fallen (or jumping), as Gymnasium's Ant
@@ -68,6 +71,7 @@ class Body:
         self.policy_dt = self.frame_skip * float(self.model.opt.timestep)
         self.last_action = np.zeros(ACTION_DIM)
         self.last_command = np.zeros(2)
+        self.heading = 0.0
         floor = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
         self._floor = floor
         self._feet = [mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in FEET]
@@ -76,7 +80,7 @@ class Body:
     # -- the full state ---------------------------------------------------------------
 
     def get_full(self) -> np.ndarray:
-        return np.concatenate([self.data.qpos, self.data.qvel, self.last_action, self.last_command])
+        return np.concatenate([self.data.qpos, self.data.qvel, self.last_action, [self.heading], self.last_command])
 
     def set_full(self, full) -> None:
         full = np.asarray(full, dtype=np.float64)
@@ -87,7 +91,8 @@ class Body:
         self.data.qpos[3:7] /= max(np.linalg.norm(full[3:7]), 1e-12)
         self.data.qvel[:] = full[NQ:NQ + NV]
         self.last_action = full[NQ + NV:NQ + NV + ACTION_DIM].copy()
-        self.last_command = full[NQ + NV + ACTION_DIM:].copy()
+        self.heading = float(full[HEADING])
+        self.last_command = full[HEADING + 1:].copy()
         mujoco.mj_forward(self.model, self.data)
 
     def stand(self, rng: np.random.Generator, noise: float = 0.1) -> None:

@@ -8,7 +8,7 @@ outside the box is clipped to it; a NaN or a wrong length raises ValueError.
 State and observation: the condensed state x_c = (p_x, p_y, yaw, v_x, v_y,
 yaw_rate, z_1, z_2) of ``envs.quadruped.latent`` (positions in m, velocities in
 the heading frame, z the autoencoder's summary of the legs). The full MuJoCo
-state (qpos, qvel and the policy's memory, 39 numbers) is ``full_state``, and
+state (qpos, qvel and the policy's memory, 40 numbers) is ``full_state``, and
 ``reset(options={"full_state": f})`` puts the body in it exactly. A condensed
 state cannot fix the legs: ``reset(options={"state": x_c})`` sets the torso's
 position, heading and velocities from x_c and draws the legs as the paper's
@@ -40,8 +40,8 @@ import torch
 from gymnasium import spaces
 
 from envs._task import safety_info
-from envs.quadruped.body import FULL_DIM, NQ
-from envs.quadruped.latent import CONDENSED_NAMES, Autoencoder, condensed
+from envs.quadruped.body import FULL_DIM, HEADING, NQ
+from envs.quadruped.latent import CONDENSED_NAMES, Autoencoder, condensed, feature_count
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import LowLevelPolicy
 from envs.quadruped.walker import Walker
@@ -117,6 +117,11 @@ class QuadrupedEnv(gym.Env):
                  encoder: Autoencoder | None = None, visits: dict | None = None) -> None:
         self.walker = Walker(policy)
         self.encoder = encoder or Autoencoder.load()
+        self.frame = self.walker.frame
+        n_in = self.encoder.encoder[0].in_features
+        if n_in != feature_count(self.frame):
+            raise ValueError(f"the autoencoder reads {n_in} features; a {self.frame}-frame policy's states give "
+                             f"{feature_count(self.frame)} (train one under this policy: train_latent --policy)")
         self.policy_steps = self.walker.policy_steps(control_dt)
         self.dt = self.sim_dt = float(control_dt)
         self.obstacles = np.asarray(obstacles, dtype=np.float64).reshape(-1, 2)
@@ -167,7 +172,7 @@ class QuadrupedEnv(gym.Env):
         self.walker.policy.save(policy_path)  # the policy this env walks with, whatever its origin
         visits = collect_visits(out_dir / "visits", seed=seed, dt=self.dt, policy_path=policy_path, progress=progress,
                                 **self.visit_settings)
-        x, x_next, ok = condensed_visits(visits, self.encoder)
+        x, x_next, ok = condensed_visits(visits, self.encoder, self.frame)
         diff = x_next - x[:, None, :]
         diff[..., 2] = (diff[..., 2] + math.pi) % (2 * math.pi) - math.pi
         return {"x": x[ok], "flows": diff[ok] / self.dt, "controls": COMMANDS.copy(), "corners": list(CORNERS)}
@@ -211,14 +216,17 @@ class QuadrupedEnv(gym.Env):
 
     def _read(self) -> np.ndarray:
         body = self.walker.body
-        return condensed(body, self.encoder, body.get_full())
+        return condensed(body, self.encoder, body.get_full(), self.frame)
 
     def _obs(self) -> np.ndarray:
         return np.clip(self._x, self.observation_space.low, self.observation_space.high).astype(np.float32)
 
     def _lift(self, x: np.ndarray) -> np.ndarray:
         """A full state with x's torso position, heading and velocities, and legs drawn
-        as the paper's verification draws them (the torso at the model's initial height)."""
+        as the paper's verification draws them (the torso at the model's initial height).
+        Under a travel-frame policy x's heading and velocities are the travel heading's,
+        x's yaw rate is the last commanded one, and the torso's yaw is drawn round the
+        heading, uniformly (the torso's direction is part of the legs' state then)."""
         if x.shape != (8,) or not np.all(np.isfinite(x)):
             raise ValueError(f"a quadruped state is 8 finite numbers {CONDENSED_NAMES}, got {x}")
         model = self.walker.body.model
@@ -226,12 +234,17 @@ class QuadrupedEnv(gym.Env):
         full = np.zeros(FULL_DIM)
         full[:NQ] = stand
         full[0:2] = x[0:2]
-        full[3:7] = [math.cos(x[2] / 2), 0.0, 0.0, math.sin(x[2] / 2)]
+        yaw = x[2]
         legs = stand[7:] * self.np_random.uniform(*LEG_SCALE, NQ - 7)
         full[7:NQ] = np.clip(legs, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
         c, s = math.cos(x[2]), math.sin(x[2])
         full[NQ:NQ + 2] = [c * x[3] - s * x[4], s * x[3] + c * x[4]]
-        full[NQ + 5] = x[5]  # body z = world z for an upright torso
+        if self.frame == "torso":
+            full[NQ + 5] = x[5]  # body z = world z for an upright torso
+        else:
+            yaw = x[2] + self.np_random.uniform(-math.pi, math.pi)
+            full[HEADING], full[-1] = x[2], x[5]
+        full[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
         return full
 
 

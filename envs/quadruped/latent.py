@@ -10,6 +10,14 @@ MSE(x, x^) + MSE(x', x^') + 0.3 (MSE(z, z') + |z|^2 + |z'|^2) with x' the state
 and of its successor stay close (a slow coordinate) and near 0. Two warm-up
 epochs see only contacts and command (the joints zeroed), then the joints
 come in with the learning rate reset (1e-3 then 1e-4, x0.9 per epoch).
+
+Under a travel-frame policy (``envs.quadruped.locomotion``) the robot walks along a
+travel heading psi, the torso free to face anywhere: x_c's heading is psi, its
+velocities are along and across psi, and its yaw rate is psi's, the last commanded
+one. The angle a = psi - yaw of the torso is then part of the fast state: the
+autoencoder also reads (cos a, sin a) (``FEATURES`` + 2 numbers), and for a policy
+with quarter turns (``envs.quadruped.quarter_turn``) it reads the body as the policy
+does, its legs relabelled so that |a| <= 45 degrees.
 """
 
 from __future__ import annotations
@@ -21,37 +29,63 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from envs.quadruped import quarter_turn
 from envs.quadruped._files import load_arrays, save_arrays
-from envs.quadruped.body import NQ, Body, heading_frame_velocity, yaw_of
+from envs.quadruped.body import HEADING, NQ, Body, heading_frame_velocity, yaw_of
 
-__all__ = ["CONDENSED_NAMES", "FEATURES", "LATENT_FILE", "Autoencoder", "condensed", "features",
-           "train_autoencoder"]
+__all__ = ["CONDENSED_NAMES", "FEATURES", "FRAMES", "LATENT_FILE", "Autoencoder", "condensed", "features",
+           "feature_count", "rigid_part", "train_autoencoder"]
 
 CONDENSED_NAMES = ("px", "py", "yaw", "vx", "vy", "yaw_rate", "z1", "z2")
 FEATURES = 4 + 2 + 8 + 8
 LATENT_FILE = Path(__file__).with_name("data") / "latent.safetensors"
 JOINTS = slice(4 + 2, 4 + 2 + 16)  # the joint part of a feature vector
+# How a low-level policy reads its command (``envs.quadruped.walker.Walker.frame``).
+FRAMES = ("torso", "travel", "quarters")
 
 
-def features(body: Body, full) -> np.ndarray:
+def feature_count(frame: str = "torso") -> int:
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    return FEATURES if frame == "torso" else FEATURES + 2
+
+
+def features(body: Body, full, frame: str = "torso") -> np.ndarray:
     """The autoencoder's input for one full state (sets ``body`` to it)."""
+    feature_count(frame)
     body.set_full(full)
     full = np.asarray(full, np.float64)
-    return np.concatenate([body.contacts(), full[-2:], 0.1 * full[7:NQ], 0.1 * full[NQ + 6:NQ + 14]])
+    contacts, joints, rates = body.contacts(), full[7:NQ], full[NQ + 6:NQ + 14]
+    if frame == "torso":
+        return np.concatenate([contacts, full[-2:], 0.1 * joints, 0.1 * rates])
+    a = full[HEADING] - body.yaw()
+    if frame == "quarters":  # the legs as the policy sees them: renamed k places round the torso
+        k = int(np.mod(np.rint(a / (math.pi / 2)), 4))
+        for _ in range(k):
+            contacts, joints, rates = np.roll(contacts, -1), quarter_turn.joints(joints), quarter_turn.joints(rates)
+        a -= k * math.pi / 2
+    return np.concatenate([contacts, full[-2:], 0.1 * joints, 0.1 * rates, [math.cos(a), math.sin(a)]])
 
 
-def rigid_part(full) -> np.ndarray:
-    """(p_x, p_y, yaw, v_x, v_y, yaw_rate) of full states [..., 39]."""
+def rigid_part(full, frame: str = "torso") -> np.ndarray:
+    """(p_x, p_y, yaw, v_x, v_y, yaw_rate) of full states [..., 40]: the torso's yaw,
+    velocities in its heading frame and yaw rate; under a travel-frame policy the travel
+    heading, velocities along and across it, and its rate (the last commanded yaw rate)."""
+    travel = feature_count(frame) != FEATURES
     full = np.asarray(full, np.float64)
     flat = full.reshape(-1, full.shape[-1])
     out = np.empty((len(flat), 6))
     for i, f in enumerate(flat):
         w, x, y, z = f[3:7] / np.linalg.norm(f[3:7])
-        yaw = yaw_of((w, x, y, z))
-        vx, vy = heading_frame_velocity(yaw, f[NQ], f[NQ + 1])
-        # world-z row of the rotation matrix, applied to the body angular velocity
-        row = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
-        out[i] = (f[0], f[1], yaw, vx, vy, row @ f[NQ + 3:NQ + 6])
+        if travel:
+            heading, rate = f[HEADING], f[-1]
+        else:
+            heading = yaw_of((w, x, y, z))
+            # world-z row of the rotation matrix, applied to the body angular velocity
+            row = np.array([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)])
+            rate = row @ f[NQ + 3:NQ + 6]
+        vx, vy = heading_frame_velocity(heading, f[NQ], f[NQ + 1])
+        out[i] = (f[0], f[1], heading, vx, vy, rate)
     return out.reshape(*full.shape[:-1], 6)
 
 
@@ -79,7 +113,7 @@ class Autoencoder(torch.nn.Module):
         if not path.exists():
             raise FileNotFoundError(f"no autoencoder at {path}: train one with train_autoencoder")
         arrays, meta = load_arrays(path, "autoencoder", ("encoder.0.weight",))
-        model = cls()
+        model = cls(arrays["encoder.0.weight"].shape[1])
         try:
             model.load_state_dict({k: torch.from_numpy(v) for k, v in arrays.items()})
         except RuntimeError as e:
@@ -97,14 +131,14 @@ def _stack(sizes) -> torch.nn.Sequential:
     return torch.nn.Sequential(*layers)
 
 
-def condensed(body: Body, encoder: Autoencoder, full) -> np.ndarray:
+def condensed(body: Body, encoder: Autoencoder, full, frame: str = "torso") -> np.ndarray:
     """x_c [8] of one full state (sets ``body`` to it)."""
-    return np.concatenate([rigid_part(full), encoder.encode(features(body, full)[None])[0]])
+    return np.concatenate([rigid_part(full, frame), encoder.encode(features(body, full, frame)[None])[0]])
 
 
 def train_autoencoder(x: np.ndarray, x_next: np.ndarray, epochs: int = 30, batch: int = 10_000, seed: int = 0,
                       warmup: int = 2, progress: bool = True) -> tuple[Autoencoder, dict]:
-    """x [N, 22] features of visited states, x_next [N, K, 22] of their K successors."""
+    """x [N, F] features of visited states, x_next [N, K, F] of their K successors."""
     gen = torch.Generator().manual_seed(seed)
     torch.manual_seed(seed)
     model = Autoencoder(x.shape[1])

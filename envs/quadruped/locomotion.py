@@ -54,10 +54,11 @@ import numpy as np
 from gymnasium import spaces
 
 from envs.quadruped import mirror as mirroring
+from envs.quadruped import quarter_turn
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM, Body
 
 __all__ = ["COMMAND_HIGH", "COMMAND_LOW", "FRAMES", "LocomotionEnv", "draw_command", "tracking_reward",
-           "along_across", "travel_features", "travel_reward"]
+           "along_across", "travel_features", "travel_reward", "wrap"]
 
 # The command box the policy is trained on: forward speed [m/s], yaw rate [rad/s].
 COMMAND_LOW = (0.0, -1.0)
@@ -153,7 +154,7 @@ class LocomotionEnv(gym.Env):
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
                  commands: str = "uniform", mirror: bool = False, frame: str = "torso",
-                 travel_spread: float = math.pi, across_weight: float = 1.0) -> None:
+                 travel_spread: float = math.pi, across_weight: float = 1.0, quarter_turns: bool = False) -> None:
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
         _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands, frame, mirror)
@@ -163,6 +164,9 @@ class LocomotionEnv(gym.Env):
             raise ValueError(f"across_weight must be finite and >= 0, got {across_weight}")
         self.frame, self.travel, self.travel_spread = frame, 0.0, float(travel_spread)
         self.across_weight = float(across_weight)
+        if quarter_turns and frame != "travel":
+            raise ValueError("quarter_turns relabels the legs by the travel heading: it needs frame='travel'")
+        self.quarter_turns, self._quarters = bool(quarter_turns), 0
         self.body = Body(frame_skip)
         self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
@@ -186,6 +190,8 @@ class LocomotionEnv(gym.Env):
         previous = self.body.last_action.copy()
         if self._mirrored():
             action = mirroring.action(np.clip(action, -1.0, 1.0))
+        if self.quarter_turns:
+            action = quarter_turn.action_back(np.clip(action, -1.0, 1.0), self._quarters)
         self.body.apply(action)
         self._steps += 1
         fallen = self.body.fallen()
@@ -193,7 +199,7 @@ class LocomotionEnv(gym.Env):
         angular_world = rot @ self.body.data.qvel[3:6]
         tilt_rate = float(angular_world[0] ** 2 + angular_world[1] ** 2)
         if self.frame == "travel":
-            self.travel = _wrap(self.travel + self.command[1] * self.body.policy_dt)
+            self.travel = wrap(self.travel + self.command[1] * self.body.policy_dt)
             reward = travel_reward(self.body.data.qvel[:2], self.travel, self.command, self.body.data.qvel[2],
                                    tilt_rate, float(angular_world[2]), self.body.last_action, previous,
                                    self.across_weight)
@@ -220,10 +226,15 @@ class LocomotionEnv(gym.Env):
     def _obs(self) -> np.ndarray:
         if self.frame == "travel":
             features = travel_features(self.command, self.travel, self.body.yaw())
-            return np.concatenate([self.body.proprioception(), features]).astype(np.float32)
+            obs = np.concatenate([self.body.proprioception(), features])
+            if self.quarter_turns:  # the network sees the heading within 45 degrees of its torso axis
+                self._quarters = int(quarter_turn.quarters(obs))
+                obs = quarter_turn.turned(obs, self._quarters)
+            return obs.astype(np.float32)
         obs = np.concatenate([self.body.proprioception(), self.command])
         return (mirroring.observation(obs) if self._mirrored() else obs).astype(np.float32)
 
 
-def _wrap(angle: float) -> float:
+def wrap(angle: float) -> float:
+    """An angle in [-pi, pi)."""
     return (angle + math.pi) % (2 * math.pi) - math.pi

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from envs.quadruped.body import ACTION_DIM, FULL_DIM, NQ, NV, PROPRIO_DIM
+from envs.quadruped.body import ACTION_DIM, FULL_DIM, HEADING, NQ, NV, PROPRIO_DIM
 
 __all__ = ["action", "full_state", "observation"]
 
@@ -79,5 +79,6 @@ def full_state(full) -> np.ndarray:
     out[..., NQ + 3:NQ + 6] = full[..., NQ + 3:NQ + 6] * _PSEUDO  # body angular velocity
     out[..., NQ + 6:NQ + NV] = joints(full[..., NQ + 6:NQ + NV])
     out[..., NQ + NV:NQ + NV + ACTION_DIM] = action(full[..., NQ + NV:NQ + NV + ACTION_DIM])
+    out[..., HEADING] = -full[..., HEADING]  # a world direction, as the yaw
     out[..., -1] = -full[..., -1]
     return out

@@ -25,7 +25,10 @@ class LowLevelPolicy:
     """Deterministic actor: a = clip(W_k tanh(... tanh(W_1 norm(obs) + b_1) ...) + b_k, -1, 1).
 
     A policy trained through the mirror (``meta["mirror"]``, see ``envs.quadruped.mirror``)
-    acts on a negative commanded yaw rate as the mirror image of itself on the positive one.
+    acts on a negative commanded yaw rate as the mirror image of itself on the positive one;
+    a travel-frame policy trained with quarter turns (``meta["quarter_turns"]``, see
+    ``envs.quadruped.quarter_turn``) acts on the body relabelled so that it walks within
+    45 degrees of its torso axis.
     """
 
     def __init__(self, mean, var, weights, biases, *, clip_obs: float = 10.0, epsilon: float = 1e-8,
@@ -45,6 +48,10 @@ class LowLevelPolicy:
         obs = np.asarray(obs, np.float64)
         if obs.shape[-1:] != (self.obs_dim,) or obs.ndim > 2 or not np.isfinite(obs).all():
             raise ValueError(f"observations must be finite, [{self.obs_dim}] or [B, {self.obs_dim}]; got {obs.shape}")
+        if self.meta.get("quarter_turns"):
+            from envs.quadruped import quarter_turn  # as the mirror: it needs the body's layout
+
+            return quarter_turn.act(self._net, obs)
         if not self.meta.get("mirror"):
             return self._net(obs)
         from envs.quadruped import mirror  # imported here: the mirror needs the MuJoCo body's layout
@@ -81,26 +88,31 @@ class LowLevelPolicy:
 
 
 def tracking_error(policy: LowLevelPolicy, commands, seconds: float = 4.0, settle: float = 1.0,
-                   seed: int = 0, frame: str | None = None) -> dict:
+                   seed: int = 0, frame: str | None = None, headings: int = 12) -> dict:
     """Hold each command for ``seconds`` from a standing start; after ``settle``
     seconds, the mean |v_x - v_x^c| and |r - r^c|, and the falls, per command and overall.
 
     A travel-frame policy (``meta["frame"] == "travel"``, see ``envs.quadruped.locomotion``)
     turns its heading exactly, so it is measured by its speed along the heading and
-    across it instead (``v_error``, ``lateral_error``), each command from four headings
-    (0, 90, 180, -90 degrees from the torso's)."""
+    across it instead (``v_error``, ``lateral_error``), each command from ``headings``
+    headings evenly round the torso (12: every 30 degrees; a quarter-turn policy then meets
+    its torso axis and 30 degrees either side of it)."""
     from envs.quadruped.locomotion import LocomotionEnv
 
     frame = frame or policy.meta.get("frame", "torso")
     env = LocomotionEnv(command_period=1e9, max_steps=10 ** 9, frame=frame)
-    headings = (0.0, math.pi / 2, math.pi, -math.pi / 2) if frame == "travel" else (None,)
+    if frame == "travel" and not (isinstance(headings, int) and headings >= 1):
+        raise ValueError(f"headings is a positive whole number, got {headings!r}")
+    headings = tuple(2 * math.pi * i / headings for i in range(headings)) if frame == "travel" else (None,)
     rows = []
     for k, command in enumerate(np.asarray(commands, np.float64)):
         for heading in headings:
             rows.append(_hold(env, policy, command, heading, seconds, settle, seed + k))
     ok = [r for r in rows if not r["fell"]]
     second = "lateral_error" if frame == "travel" else "yaw_rate_error"
-    return {"per_command": rows, "falls": len(rows) - len(ok),
+    speeds = sorted({r["command"][0] for r in ok})  # standing still on speed v costs v
+    by_speed = {f"{v:g}": float(np.mean([r["v_error"] for r in ok if r["command"][0] == v])) for v in speeds}
+    return {"per_command": rows, "falls": len(rows) - len(ok), "v_error_by_speed": by_speed,
             "v_error": float(np.mean([r["v_error"] for r in ok])) if ok else None,
             second: float(np.mean([r[second] for r in ok])) if ok else None}
 

@@ -19,7 +19,9 @@ import torch
 
 from envs.quadruped.body import Body
 from envs.quadruped.latent import features, train_autoencoder
+from envs.quadruped.policy import LowLevelPolicy
 from envs.quadruped.visits import collect_visits
+from envs.quadruped.walker import Walker
 
 
 def main() -> None:
@@ -40,13 +42,13 @@ def main() -> None:
     visits = collect_visits(args.visits, args.chunks, args.runs_per_chunk, args.steps_per_run, args.seed,
                             workers=args.workers, policy_path=args.policy)
     collected = time.perf_counter() - started
-    body = Body()
-    x = np.stack([features(body, f) for f in visits["full"]])
-    x_next = np.stack([[features(body, f) for f in row] for row in visits["next"]])
+    body, frame = Body(), Walker(LowLevelPolicy.load(args.policy)).frame  # how the policy reads the body
+    x = np.stack([features(body, f, frame) for f in visits["full"]])
+    x_next = np.stack([[features(body, f, frame) for f in row] for row in visits["next"]])
     started = time.perf_counter()
     model, info = train_autoencoder(x, x_next, epochs=args.epochs, batch=args.batch, seed=args.seed)
     info.update(states=len(x), collect_seconds=collected, train_seconds=time.perf_counter() - started,
-                visits=str(args.visits), policy=str(args.policy or "shipped"))
+                visits=str(args.visits), policy=str(args.policy or "shipped"), frame=frame)
     model.save(args.export, **info)
     print(json.dumps({k: v for k, v in info.items() if k != "loss"}))
 

@@ -134,6 +134,45 @@ def mirror_model(model) -> None:
     rms.var = (np.abs(m_obs.numpy()) @ rms.var).astype(np.float64)
 
 
+def walker_start(model, walker: LowLevelPolicy, log_std: float = -1.0) -> None:
+    """Set a travel-frame model's actor to a torso-frame walker (an exported LowLevelPolicy):
+    its command columns (v^c, r^c) read v cos a and r, so at a = 0 the new actor is the
+    walker, and the other travel features start with weight 0. Their normaliser entries
+    get the spread of a within 45 degrees (quarter turns); the critic is left untrained."""
+    n_walker, n_model = PROPRIO_DIM + 2, model.observation_space.shape[0]
+    if walker.meta.get("frame", "torso") != "torso" or walker.meta.get("mirror") or walker.obs_dim != n_walker:
+        raise ValueError(f"--init-walker takes a torso-frame, unmirrored policy of {n_walker} inputs")
+    if n_model != PROPRIO_DIM + 5:
+        raise ValueError("--init-walker starts a travel-frame run (--frame travel)")
+    policy = model.policy
+    layers = [m for m in policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)] + [policy.action_net]
+    if [tuple(m.weight.shape) for m in layers[1:]] != [w.shape for w in walker.weights[1:]] or \
+            layers[0].weight.shape[0] != walker.weights[0].shape[0]:
+        raise ValueError("--init-walker needs a walker of this run's widths")
+    columns = list(range(PROPRIO_DIM)) + [PROPRIO_DIM, PROPRIO_DIM + 4]  # proprio, v^c -> v cos a, r^c -> r
+    first = np.zeros((walker.weights[0].shape[0], n_model))
+    first[:, columns] = walker.weights[0]
+    mean, var = np.zeros(n_model), np.ones(n_model)
+    mean[columns], var[columns] = walker.mean, walker._var
+    mean[PROPRIO_DIM + 2], var[PROPRIO_DIM + 2] = 0.9, 0.01  # cos a, |a| <= 45 degrees
+    var[PROPRIO_DIM + 1], var[PROPRIO_DIM + 3] = 0.1 * walker._var[PROPRIO_DIM], 0.17  # v sin a, sin a
+    with torch.no_grad():
+        for m, w, b in zip(layers, [first] + walker.weights[1:], walker.biases):
+            m.weight.copy_(torch.as_tensor(w, dtype=m.weight.dtype))
+            m.bias.copy_(torch.as_tensor(b, dtype=m.bias.dtype))
+        policy.log_std.fill_(log_std)
+    rms = model.get_env().obs_rms
+    rms.mean, rms.var, rms.count = mean, var, 1e5  # a large count: the walker's statistics move slowly
+
+
+def freeze_actor(model, frozen: bool) -> None:
+    """Train only the critic (PPO's policy loss then moves nothing): a warm-started actor
+    keeps walking while its new critic learns what that walking is worth."""
+    policy = model.policy
+    for p in [*policy.mlp_extractor.policy_net.parameters(), *policy.action_net.parameters(), policy.log_std]:
+        p.requires_grad_(not frozen)
+
+
 def _checkpoint_header(path) -> dict:
     """A train_policy checkpoint's header; a clear error for anything else."""
     from safetensors import SafetensorError, safe_open
@@ -172,10 +211,17 @@ def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
 
 def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
           checkpoint_every: int = 10, progress: bool = True, env_kwargs: dict | None = None,
-          init: Path | None = None, init_mirrored: bool = False):
+          init: Path | None = None, init_mirrored: bool = False, init_walker: Path | None = None,
+          critic_warmup: int = 0):
     """PPO for ``steps`` env steps in all; ``env_kwargs`` go to ``LocomotionEnv``;
     ``init``: a checkpoint to warm-start a new run from (ignored when resuming), with
-    ``init_mirrored`` its mirror image (``mirror_model``)."""
+    ``init_mirrored`` its mirror image (``mirror_model``); ``init_walker``: an exported
+    torso-frame policy to start a travel-frame run's actor from (``walker_start``), and
+    ``critic_warmup`` env steps with the actor frozen (``freeze_actor``) first."""
+    if init and init_walker:
+        raise ValueError("--init and --init-walker both say where to start: give one")
+    if critic_warmup < 0:
+        raise ValueError(f"critic_warmup is a number of env steps >= 0, got {critic_warmup}")
     from stable_baselines3.common.callbacks import BaseCallback
 
     work_dir.mkdir(parents=True, exist_ok=True)
@@ -189,6 +235,10 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         meta["init"] = str(init)
     if init_mirrored:
         meta["init_mirrored"] = True
+    if init_walker:
+        meta["init_walker"] = str(init_walker)
+    if critic_warmup:
+        meta["critic_warmup"] = int(critic_warmup)
     model = make_model(n_envs, seed, vec, env_kwargs)
     ckpt = work_dir / CHECKPOINT
     if ckpt.exists():
@@ -200,6 +250,9 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
             raise ValueError("--init-mirrored mirrors a torso-frame policy; a travel-frame run has no mirror")
         if init_mirrored:
             mirror_model(model)
+    elif init_walker:
+        walker_start(model, LowLevelPolicy.load(init_walker))
+    freeze_actor(model, model.num_timesteps < critic_warmup)
     started, done = time.perf_counter(), model.num_timesteps
     bar = tqdm(total=steps, initial=done, disable=not progress, unit="step", desc="PPO")
 
@@ -215,6 +268,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
             if episodes:
                 bar.set_postfix(ep_return=f"{np.mean([e['r'] for e in episodes]):.1f}",
                                 ep_length=f"{np.mean([e['l'] for e in episodes]):.0f}")
+            if self.model.num_timesteps >= critic_warmup:
+                freeze_actor(self.model, False)
             Checkpoints.rollouts += 1
             if Checkpoints.rollouts % checkpoint_every == 0:
                 save_checkpoint(ckpt, self.model, meta)
@@ -249,23 +304,28 @@ def main() -> None:
                     help="travel frame: the reset's heading is within this of the torso's yaw (rad)")
     ap.add_argument("--across-weight", type=float, default=1.0,
                     help="travel frame: the weight of the speed across the heading in the reward")
+    ap.add_argument("--quarter-turns", action="store_true",
+                    help="travel frame: relabel the legs so the network walks within 45 degrees of its torso axis")
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
+    ap.add_argument("--init-walker", help="travel frame: start the actor from this exported torso-frame policy")
+    ap.add_argument("--critic-warmup", type=int, default=0, help="env steps that train the critic only, first")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work_dir = Path(args.work_dir)
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
                       command_period=args.command_period, frame=args.frame, travel_spread=args.travel_spread,
-                      across_weight=args.across_weight)
+                      across_weight=args.across_weight, quarter_turns=args.quarter_turns)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
-                        env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored)
+                        env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored,
+                        init_walker=args.init_walker, critic_warmup=args.critic_warmup)
     print(json.dumps(info))
     if args.export:
         policy = actor(model)
-        policy.meta.update(mirror=args.mirror, frame=args.frame)
+        policy.meta.update(mirror=args.mirror, frame=args.frame, quarter_turns=args.quarter_turns)
         report = tracking_error(policy, command_grid())
-        keys = ("v_error", "lateral_error" if args.frame == "travel" else "yaw_rate_error", "falls")
+        keys = ("v_error", "lateral_error" if args.frame == "travel" else "yaw_rate_error", "falls", "v_error_by_speed")
         policy.meta.update(trained=info, command_low=list(COMMAND_LOW), command_high=list(COMMAND_HIGH),
                            frame_skip=5, env=env_kwargs, tracking={k: report[k] for k in keys})
         if args.init:

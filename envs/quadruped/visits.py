@@ -109,7 +109,7 @@ def collect_visits(out_dir, n_chunks: int = 40, runs_per_chunk: int = 5, steps_p
 
 
 def load_visits(out_dir) -> dict:
-    """full [N, 39], next [N, 6, 39] (one per command of COMMANDS), fell [N, 6], command [N, 2]."""
+    """full [N, 40], next [N, 6, 40] (one per command of COMMANDS), fell [N, 6], command [N, 2]."""
     out_dir = Path(out_dir)
     manifest = json.loads((out_dir / "manifest.json").read_text())
     parts = []
@@ -124,17 +124,18 @@ def load_visits(out_dir) -> dict:
     return out
 
 
-def condensed_visits(visits: dict, encoder) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def condensed_visits(visits: dict, encoder, frame: str = "torso") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """x_c of the visited states [N, 8], of their successors [N, 6, 8], and the mask
-    [N] of states none of whose branches fell (the ones to learn from)."""
+    [N] of states none of whose branches fell (the ones to learn from); ``frame``: the
+    walking policy's (``Walker.frame``)."""
     from envs.quadruped.body import Body
     from envs.quadruped.latent import features, rigid_part
 
     body = Body()
     full, nxt = visits["full"], visits["next"]
-    feats = np.stack([features(body, f) for f in full])
-    feats_next = np.stack([[features(body, f) for f in row] for row in nxt])
-    x = np.concatenate([rigid_part(full), encoder.encode(feats)], 1)
+    feats = np.stack([features(body, f, frame) for f in full])
+    feats_next = np.stack([[features(body, f, frame) for f in row] for row in nxt])
+    x = np.concatenate([rigid_part(full, frame), encoder.encode(feats)], 1)
     z_next = encoder.encode(feats_next.reshape(-1, feats.shape[1])).reshape(len(full), nxt.shape[1], -1)
-    x_next = np.concatenate([rigid_part(nxt), z_next], 2)
+    x_next = np.concatenate([rigid_part(nxt, frame), z_next], 2)
     return x, x_next, ~visits["fell"].astype(bool).any(1)

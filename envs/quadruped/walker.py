@@ -1,7 +1,10 @@
 """The body under its low-level policy: a twist command in, 0.1 s of walking out.
 
 ``Walker`` holds a command for a whole number of policy steps, the policy
-choosing the joint torques from proprioception and the command. ``transitions``
+choosing the joint torques from proprioception and the command. A travel-frame
+policy (``envs.quadruped.locomotion``, ``frame="travel"``) sees the command as
+``travel_features`` of the body's travel heading, which the walker turns at the
+commanded yaw rate after each policy step, as the training env does. ``transitions``
 runs many such queries from set full states in a pool of worker processes, each
 with its own MjData (MuJoCo releases nothing between processes, so both cores
 work).
@@ -16,6 +19,7 @@ from multiprocessing import get_context
 import numpy as np
 
 from envs.quadruped.body import FULL_DIM, Body
+from envs.quadruped.locomotion import travel_features, wrap
 from envs.quadruped.policy import POLICY_FILE, LowLevelPolicy
 
 __all__ = ["Walker", "transitions"]
@@ -27,9 +31,15 @@ class Walker:
     def __init__(self, policy: LowLevelPolicy | None = None, frame_skip: int = 5) -> None:
         self.body = Body(frame_skip)
         self.policy = policy or LowLevelPolicy.load()
-        if self.policy.meta.get("frame", "torso") != "torso":
-            raise ValueError("the Walker (and Quadruped-v0) drives torso-frame policies; a travel-frame policy "
-                             "(train_policy --frame travel) keeps a heading the full state does not hold yet")
+        self.travel = self.policy.meta.get("frame", "torso") == "travel"
+
+    @property
+    def frame(self) -> str:
+        """How the policy reads its command: "torso", "travel", or "quarters" (travel, the
+        legs relabelled by quarter turns: ``envs.quadruped.quarter_turn``)."""
+        if not self.travel:
+            return "torso"
+        return "quarters" if self.policy.meta.get("quarter_turns") else "travel"
 
     def policy_steps(self, seconds: float) -> int:
         steps = round(seconds / self.body.policy_dt)
@@ -42,10 +52,16 @@ class Walker:
         command = np.asarray(command, dtype=np.float64)
         self.body.last_command = command.copy()
         fell = False
+        body = self.body
         for _ in range(steps):
-            obs = np.concatenate([self.body.proprioception(), command])
-            self.body.apply(self.policy.act(obs))
-            fell = fell or self.body.fallen()
+            if self.travel:
+                obs = np.concatenate([body.proprioception(), travel_features(command, body.heading, body.yaw())])
+            else:
+                obs = np.concatenate([body.proprioception(), command])
+            body.apply(self.policy.act(obs))
+            if self.travel:
+                body.heading = wrap(body.heading + command[1] * body.policy_dt)
+            fell = fell or body.fallen()
         return fell
 
     def transition(self, full, command, steps: int) -> np.ndarray:
@@ -70,7 +86,7 @@ def _run(args) -> np.ndarray:
 
 def transitions(full, commands, seconds: float = 0.1, workers: int | None = None, policy_path=None,
                 pool: ProcessPoolExecutor | None = None) -> np.ndarray:
-    """Full states [B, 39] and commands [B, 2] -> full states ``seconds`` later [B, 39].
+    """Full states [B, 40] and commands [B, 2] -> full states ``seconds`` later [B, 40].
 
     Rows are split among ``workers`` processes (default: the cores); pass a
     ``pool`` from ``make_pool`` to reuse one across calls."""
