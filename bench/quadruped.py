@@ -189,8 +189,12 @@ def main() -> None:
                          "rate, z_1, z_2; all 0 for none)")
     ap.add_argument("--methods", nargs="+", choices=("ham-nn", "ham-ca"), default=["ham-nn", "ham-ca"],
                     help="the certificates to make (the demo needs ham-nn)")
+    ap.add_argument("--policy", help="the low-level policy file (default: the shipped walker)")
+    ap.add_argument("--encoder", help="its autoencoder file (default: the shipped one); give both or neither")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
+    if (args.policy is None) != (args.encoder is None):
+        ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
     if "ham-nn" not in args.methods:
         ap.error("--methods must include ham-nn: the filter demo runs on its certificate")
     if args.quick:
@@ -198,7 +202,8 @@ def main() -> None:
         args.iterations, args.width, args.points, args.samples, args.runs, args.beta = 200, 32, 500, 2000, 3, 0.2
     torch.set_num_threads(args.threads)
     visits = {"n_chunks": 2, "runs_per_chunk": 1, "steps_per_run": 100} if args.quick else {}
-    env = gym.make("safe_gym/Quadruped-v0", **({"visits": visits} if visits else {}))
+    files = {"policy": args.policy, "encoder": args.encoder} if args.policy else {}
+    env = gym.make("safe_gym/Quadruped-v0", **({"visits": visits} if visits else {}), **files)
     pre = min(1000, args.iterations // 10)
     dr = DeepReachSettings(width=args.width, numpoints=args.points, iterations=args.iterations, pretrain_iters=pre,
                            counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995,

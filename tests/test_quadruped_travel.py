@@ -164,13 +164,21 @@ def test_a_travel_run_starts_from_the_walker_and_fits_its_critic_first(tmp_path)
     np.testing.assert_allclose(actor(model).act(env._obs()),
                                walker.act(np.concatenate([env.body.proprioception(), env.command])), atol=1e-6)
     kwargs = dict(n_envs=2, progress=False, env_kwargs=dict(frame="travel", quarter_turns=True))
-    model, _ = train(1024, tmp_path / "w", init_walker=POLICY_FILE, critic_warmup=2048, **kwargs)
+    model, _ = train(1024, tmp_path / "w", init_walker=POLICY_FILE, critic_warmup=2048, learning_rate=5e-5,
+                     fixed_normaliser=True, **kwargs)
+    np.testing.assert_array_equal(model.get_env().obs_rms.mean[:PROPRIO_DIM], walker.mean[:PROPRIO_DIM])
+    assert model.learning_rate == 5e-5
     trained = actor(model)
     for w, w0 in zip(trained.weights[1:], walker.weights[1:]):  # the actor frozen, the critic learning
         np.testing.assert_array_equal(w, w0)
     assert torch.all(model.policy.log_std == -1.0)
     header = _header_of(tmp_path / "w" / "checkpoint.safetensors")
     assert header["init_walker"] == str(POLICY_FILE) and header["critic_warmup"] == 2048
+    assert header["fixed_normaliser"] and header["settings"]["learning_rate"] == 5e-5
+    with pytest.raises(ValueError, match="other settings"):  # a resume at another learning rate
+        train(2048, tmp_path / "w", init_walker=POLICY_FILE, critic_warmup=2048, fixed_normaliser=True, **kwargs)
+    with pytest.raises(ValueError, match="learning_rate"):
+        train(0, tmp_path / "d", learning_rate=0.0, **kwargs)
     with pytest.raises(ValueError, match="travel-frame run"):
         train(0, tmp_path / "t", n_envs=2, progress=False, init_walker=POLICY_FILE)
     with pytest.raises(ValueError, match="give one"):
@@ -191,3 +199,14 @@ def test_quadruped_v0_under_a_travel_policy_reads_the_travel_heading():
     assert env.state[2] == pytest.approx(2.0 - 0.5 * 0.1, abs=1e-12) and env.state[5] == -0.5
     with pytest.raises(ValueError, match="22 features"):
         QuadrupedEnv(policy=travel_policy(), encoder=Autoencoder())
+
+
+def test_quadruped_v0_takes_its_policy_and_autoencoder_as_files(tmp_path):
+    import gymnasium as gym
+
+    from envs.quadruped.latent import Autoencoder, feature_count
+
+    travel_policy(True).save(tmp_path / "p.safetensors")
+    Autoencoder(feature_count("quarters")).save(tmp_path / "z.safetensors")
+    env = gym.make("safe_gym/Quadruped-v0", policy=str(tmp_path / "p.safetensors"), encoder=tmp_path / "z.safetensors")
+    assert env.unwrapped.frame == "quarters" and env.reset(seed=0)[0].shape == (8,)

@@ -15,6 +15,13 @@ position, heading and velocities from x_c and draws the legs as the paper's
 verification does (standing pose, joint angles scaled by U[0.5, 1.5] and kept
 in the joints' ranges, joint rates zero); z then is what the autoencoder reads from them, not x_c's z.
 
+The low-level policy and the autoencoder (``policy=``, ``encoder=``: objects or
+files; by default the shipped walker and its autoencoder) go together: under a
+travel-frame policy (``envs.quadruped.locomotion``) x_c's heading is the travel
+heading, its velocities are along and across it, its yaw rate is the heading's
+(the last commanded), and the autoencoder reads the torso's angle to the heading
+as well (``envs.quadruped.latent``).
+
 Failure: inside any obstacle (the torso's centre within ``obstacle_radius`` of
 an obstacle's axis, l(x) = min_k |p - c_k| - r) or fallen (torso below 0.26 m,
 above 1 m, or tipped past ~73 degrees). l sees only the obstacles: a fall is not
@@ -113,10 +120,12 @@ class QuadrupedEnv(gym.Env):
     partial_state = True
 
     def __init__(self, control_dt: float = 0.1, obstacles=((0.0, 0.0),), obstacle_radius: float = OBSTACLE_RADIUS,
-                 goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0), policy: LowLevelPolicy | None = None,
-                 encoder: Autoencoder | None = None, visits: dict | None = None) -> None:
-        self.walker = Walker(policy)
-        self.encoder = encoder or Autoencoder.load()
+                 goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0),
+                 policy: LowLevelPolicy | str | Path | None = None, encoder: Autoencoder | str | Path | None = None,
+                 visits: dict | None = None) -> None:
+        # a file path keeps the env's arguments plain data (a certificate records them)
+        self.walker = Walker(LowLevelPolicy.load(policy) if isinstance(policy, (str, Path)) else policy)
+        self.encoder = Autoencoder.load(encoder) if isinstance(encoder, (str, Path)) else encoder or Autoencoder.load()
         self.frame = self.walker.frame
         n_in = self.encoder.encoder[0].in_features
         if n_in != feature_count(self.frame):

@@ -40,9 +40,17 @@ four legs sit symmetrically round its torso, so it can walk any way without
 turning; a heading that the policy keeps turns exactly at the commanded rate,
 and the body only has to bend its path after it, which is the lateral
 acceleration a robot that turns must make too. Every PPO run that tracked the
-torso's own yaw rate walked without turning or turned without walking. Not learnt
-yet either: nine runs (up to 3.9M steps, from scratch or warm-started from the
-walker, ``across_weight`` 1 or 0) ended without tracking (README, the quadruped).
+torso's own yaw rate walked without turning or turned without walking. Nine travel
+runs (up to 3.9M steps, from scratch or warm-started from the walker,
+``across_weight`` 1 or 0) ended without tracking (README, the quadruped): with the
+heading anywhere round the torso, walking straight ahead costs more than standing
+on average (v^c (1 + 2/pi) against v^c), so PPO unlearnt the walker's gait.
+
+``quarter_turns`` (travel frame only) shows the network the body with its legs
+relabelled by quarter turns (``envs.quadruped.quarter_turn``) so that the heading
+is within 45 degrees of its torso axis; the env maps its torques back. There,
+walking straight ahead costs v^c (1 - cos a + |sin a|), 0.47 v^c on average, and
+the walker's gait is worth keeping (``train_policy --init-walker``).
 """
 
 from __future__ import annotations

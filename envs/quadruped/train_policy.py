@@ -48,7 +48,7 @@ NET = dict(net_arch=dict(pi=[128, 128], vf=[128, 128]), log_std_init=-0.5)
 ENV_DEFAULTS = {k: p.default for k, p in inspect.signature(LocomotionEnv).parameters.items()}
 
 
-def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None):
+def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None, settings: dict | None = None):
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor, VecNormalize
 
@@ -56,7 +56,7 @@ def make_model(n_envs: int, seed: int, vec: str, env_kwargs: dict | None = None)
     make = functools.partial(LocomotionEnv, **(env_kwargs or {}))
     venv = VecNormalize(VecMonitor(kind([make for _ in range(n_envs)])), clip_obs=10.0, gamma=SETTINGS["gamma"])
     venv.seed(seed)
-    return PPO("MlpPolicy", venv, policy_kwargs=NET, seed=seed, verbose=0, device="cpu", **SETTINGS)
+    return PPO("MlpPolicy", venv, policy_kwargs=NET, seed=seed, verbose=0, device="cpu", **(settings or SETTINGS))
 
 
 def save_checkpoint(path: Path, model, meta: dict) -> None:
@@ -212,12 +212,18 @@ def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
 def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
           checkpoint_every: int = 10, progress: bool = True, env_kwargs: dict | None = None,
           init: Path | None = None, init_mirrored: bool = False, init_walker: Path | None = None,
-          critic_warmup: int = 0):
+          critic_warmup: int = 0, learning_rate: float = SETTINGS["learning_rate"], init_log_std: float = -1.0,
+          fixed_normaliser: bool = False):
     """PPO for ``steps`` env steps in all; ``env_kwargs`` go to ``LocomotionEnv``;
     ``init``: a checkpoint to warm-start a new run from (ignored when resuming), with
     ``init_mirrored`` its mirror image (``mirror_model``); ``init_walker``: an exported
     torso-frame policy to start a travel-frame run's actor from (``walker_start``), and
-    ``critic_warmup`` env steps with the actor frozen (``freeze_actor``) first."""
+    ``critic_warmup`` env steps with the actor frozen (``freeze_actor``) first, its
+    exploration noise ``init_log_std``; ``learning_rate`` replaces PPO's 3e-4 (a warm
+    start may want less); ``fixed_normaliser`` keeps the observation normaliser where it
+    starts (a warm-started actor's inputs then mean what they meant to the walker)."""
+    if not (math.isfinite(learning_rate) and learning_rate > 0):
+        raise ValueError(f"learning_rate must be a positive number, got {learning_rate}")
     if init and init_walker:
         raise ValueError("--init and --init-walker both say where to start: give one")
     if critic_warmup < 0:
@@ -226,7 +232,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
 
     work_dir.mkdir(parents=True, exist_ok=True)
     env_kwargs = dict(env_kwargs or {})
-    meta = {"seed": seed, "n_envs": n_envs, "settings": SETTINGS, "net": json.dumps(NET)}
+    settings = {**SETTINGS, "learning_rate": float(learning_rate)}
+    meta = {"seed": seed, "n_envs": n_envs, "settings": settings, "net": json.dumps(NET)}
     # options at their defaults stay out of the record, so checkpoints from before they existed resume
     env_kwargs = {k: v for k, v in env_kwargs.items() if ENV_DEFAULTS.get(k, object()) != v}
     if env_kwargs:
@@ -237,9 +244,13 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         meta["init_mirrored"] = True
     if init_walker:
         meta["init_walker"] = str(init_walker)
+        if init_log_std != -1.0:
+            meta["init_log_std"] = float(init_log_std)
     if critic_warmup:
         meta["critic_warmup"] = int(critic_warmup)
-    model = make_model(n_envs, seed, vec, env_kwargs)
+    if fixed_normaliser:
+        meta["fixed_normaliser"] = True
+    model = make_model(n_envs, seed, vec, env_kwargs, settings)
     ckpt = work_dir / CHECKPOINT
     if ckpt.exists():
         load_checkpoint(ckpt, model, meta)
@@ -251,8 +262,10 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         if init_mirrored:
             mirror_model(model)
     elif init_walker:
-        walker_start(model, LowLevelPolicy.load(init_walker))
+        walker_start(model, LowLevelPolicy.load(init_walker), init_log_std)
     freeze_actor(model, model.num_timesteps < critic_warmup)
+    if fixed_normaliser:
+        model.get_env().obs_rms.update = lambda batch: None  # VecNormalize's running statistics stay put
     started, done = time.perf_counter(), model.num_timesteps
     bar = tqdm(total=steps, initial=done, disable=not progress, unit="step", desc="PPO")
 
@@ -310,6 +323,9 @@ def main() -> None:
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--init-walker", help="travel frame: start the actor from this exported torso-frame policy")
     ap.add_argument("--critic-warmup", type=int, default=0, help="env steps that train the critic only, first")
+    ap.add_argument("--init-log-std", type=float, default=-1.0, help="--init-walker: the actor's log std to start at")
+    ap.add_argument("--fixed-normaliser", action="store_true", help="keep the observation normaliser fixed")
+    ap.add_argument("--learning-rate", type=float, default=SETTINGS["learning_rate"], help="PPO's (default 3e-4)")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -319,7 +335,9 @@ def main() -> None:
                       across_weight=args.across_weight, quarter_turns=args.quarter_turns)
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored,
-                        init_walker=args.init_walker, critic_warmup=args.critic_warmup)
+                        init_walker=args.init_walker, critic_warmup=args.critic_warmup,
+                        learning_rate=args.learning_rate, init_log_std=args.init_log_std,
+                        fixed_normaliser=args.fixed_normaliser)
     print(json.dumps(info))
     if args.export:
         policy = actor(model)
