@@ -396,3 +396,40 @@ def test_a_field_is_filtered_in_the_frame_of_the_obstacle_whose_box_holds_the_ro
     _, _, _, _, info = filtered.step(np.array([1.5, 0.0], np.float32))
     assert not info["safety"]["outside"] and info["safety"]["intervened"]  # inside the second obstacle's box
     assert info["safety"]["value"] == pytest.approx(cert.value_at(local))
+
+
+def test_the_shipped_travel_policy_walks_along_its_heading_whichever_way_the_torso_faces():
+    """Loaded from the package: settled 1 s with the heading round the torso (on its axis,
+    45 degrees off it where the legs' relabelling switches, sideways, behind), 2 s of 1 m/s
+    cover more than 1 m along the heading (measured: 0.55-1.81 m over 12 headings x 5 seeds,
+    1.24-1.81 on these four)."""
+    from envs.quadruped.policy import TRAVEL_POLICY_FILE
+    from envs.quadruped.walker import Walker
+
+    walker = Walker(LowLevelPolicy.load(TRAVEL_POLICY_FILE))
+    assert walker.frame == "quarters"
+    for seed, off in enumerate((0.0, np.pi / 4, np.pi / 2, -3 * np.pi / 4)):
+        walker.body.stand(np.random.default_rng(seed))
+        walker.body.heading = heading = walker.body.yaw() + off
+        walker.walk([0.0, 0.0], 20)
+        start = walker.body.data.qpos[:2].copy()
+        assert not walker.walk([1.0, 0.0], 40)
+        moved = walker.body.data.qpos[:2] - start
+        assert moved @ np.array([np.cos(heading), np.sin(heading)]) > 1.0
+
+
+def test_quadruped_v0_makes_from_the_shipped_travel_files():
+    import gymnasium as gym
+    from gymnasium.utils.env_checker import check_env
+
+    import safe_gym  # noqa: F401  (registers the ids)
+    from envs.quadruped.latent import TRAVEL_LATENT_FILE
+    from envs.quadruped.policy import TRAVEL_POLICY_FILE
+
+    env = gym.make("safe_gym/Quadruped-v0", policy=TRAVEL_POLICY_FILE, encoder=TRAVEL_LATENT_FILE)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (8,) and env.unwrapped.frame == "quarters"
+    heading = env.unwrapped.state[2]
+    env.step(np.array([1.0, 0.5]))
+    assert env.unwrapped.state[2] == pytest.approx(heading + 0.05, abs=1e-9)

@@ -33,12 +33,13 @@ from envs.quadruped import quarter_turn
 from envs.quadruped._files import load_arrays, save_arrays
 from envs.quadruped.body import HEADING, NQ, Body, heading_frame_velocity, yaw_of
 
-__all__ = ["CONDENSED_NAMES", "FEATURES", "FRAMES", "LATENT_FILE", "Autoencoder", "condensed", "features",
-           "feature_count", "rigid_part", "train_autoencoder"]
+__all__ = ["CONDENSED_NAMES", "FEATURES", "FRAMES", "LATENT_FILE", "TRAVEL_LATENT_FILE", "Autoencoder", "condensed",
+           "features", "feature_count", "rigid_part", "train_autoencoder"]
 
 CONDENSED_NAMES = ("px", "py", "yaw", "vx", "vy", "yaw_rate", "z1", "z2")
 FEATURES = 4 + 2 + 8 + 8
 LATENT_FILE = Path(__file__).with_name("data") / "latent.safetensors"
+TRAVEL_LATENT_FILE = LATENT_FILE.with_name("travel_latent.safetensors")  # for policy.TRAVEL_POLICY_FILE
 JOINTS = slice(4 + 2, 4 + 2 + 16)  # the joint part of a feature vector
 # How a low-level policy reads its command (``envs.quadruped.walker.Walker.frame``).
 FRAMES = ("torso", "travel", "quarters")

@@ -16,9 +16,11 @@ import numpy as np
 
 from envs.quadruped._files import load_arrays, save_arrays
 
-__all__ = ["POLICY_FILE", "LowLevelPolicy", "tracking_error"]
+__all__ = ["POLICY_FILE", "TRAVEL_POLICY_FILE", "LowLevelPolicy", "tracking_error"]
 
 POLICY_FILE = Path(__file__).with_name("data") / "policy.safetensors"
+# The travel-frame policy with quarter turns (envs.quadruped.locomotion, quarter_turn).
+TRAVEL_POLICY_FILE = POLICY_FILE.with_name("travel_policy.safetensors")
 
 
 class LowLevelPolicy:

@@ -15,7 +15,7 @@ axis or its negative (from ant.xml: ankle_2's (1, 1, 0) becomes (1, -1, 0), minu
 ankle_1's; ankle_3's (-1, 1, 0) becomes ankle_2's (1, 1, 0)), so ankles 1 and 3
 take the negated angles of ankles 2 and 4, and the ranges agree. Exact under the
 dynamics (a relabelled state stepped with relabelled torques stays the relabelled
-successor to 1e-8).
+successor to 1e-13 over 20 steps; the test asks 1e-8).
 
 The observation map is linear and defined on the observation itself: body-frame
 and heading-frame vectors turn by -90 degrees, the joints and torques are renamed,

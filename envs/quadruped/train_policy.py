@@ -14,7 +14,19 @@ bit-identical to an uninterrupted one); the checkpoint records the env's options
 ``--init CHECKPOINT`` starts a new run from another run's networks and normalisers.
 ``--export`` writes the actor as a ``LowLevelPolicy`` file with its measured
 tracking error (and, with ``--mirror``, the flag that makes it act mirrored on r^c < 0).
-``--frame travel`` trains the travel-frame policy of ``envs.quadruped.locomotion``.
+``--frame travel`` trains the travel-frame policy of ``envs.quadruped.locomotion``,
+with ``--quarter-turns`` through the legs' quarter-turn relabelling; ``--init-walker
+FILE`` starts its actor from an exported torso-frame walker (``walker_start``),
+``--critic-warmup N`` first fits the new critic for N steps with the actor frozen,
+and ``--learning-rate`` / ``--fixed-normaliser`` make the fine-tuning gentler. The
+shipped travel policy:
+
+    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+        --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
+        --learning-rate 5e-5 --steps 8212480 --work-dir runs/travel_policy
+    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+        --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
+        --learning-rate 5e-5 --work-dir runs/travel_policy --export envs/quadruped/data/travel_policy.safetensors
 """
 
 from __future__ import annotations
