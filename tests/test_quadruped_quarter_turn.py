@@ -69,6 +69,8 @@ def test_four_quarter_turns_are_the_identity_and_the_maps_check_widths():
                                np.stack([qt.turned(obs[i], i + 1) for i in range(3)]), atol=0)
     np.testing.assert_array_equal(qt.action_back(qt.action(act), 1), act)
     np.testing.assert_allclose(qt.turned(qt.turned(obs, 3), 1), obs, atol=1e-15)
+    np.testing.assert_array_equal(qt.turned(obs, 5), qt.turned(obs, 1))  # k is taken mod 4
+    np.testing.assert_array_equal(qt.action_back(act, -1), qt.action_back(act, 3))
     with pytest.raises(ValueError, match="travel-frame observation"):
         qt.observation(np.zeros(PROPRIO_DIM + 2))
     with pytest.raises(ValueError, match="full quadruped state"):

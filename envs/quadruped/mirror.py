@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from envs.quadruped import _signed
 from envs.quadruped.body import ACTION_DIM, FULL_DIM, HEADING, NQ, NV, PROPRIO_DIM
 
 __all__ = ["action", "full_state", "observation"]
@@ -37,16 +38,12 @@ _PSEUDO = np.array([-1.0, 1.0, -1.0])
 
 
 def joints(q) -> np.ndarray:
-    q = np.asarray(q, np.float64)
-    return q[..., _JOINT_SOURCE] * _JOINT_SIGN
+    return _signed.permute(q, _JOINT_SOURCE, _JOINT_SIGN)
 
 
 def action(a) -> np.ndarray:
     """Joint torques (actuator order, [..., 8]) mirrored; the map is its own inverse."""
-    a = np.asarray(a, np.float64)
-    if a.shape[-1:] != (ACTION_DIM,):
-        raise ValueError(f"joint torques are {ACTION_DIM} numbers, got {a.shape}")
-    return a[..., _ACTUATOR_SOURCE] * _ACTUATOR_SIGN
+    return _signed.torques(a, _ACTUATOR_SOURCE, _ACTUATOR_SIGN)
 
 
 def observation(obs) -> np.ndarray:

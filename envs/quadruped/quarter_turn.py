@@ -31,6 +31,7 @@ import math
 
 import numpy as np
 
+from envs.quadruped import _signed
 from envs.quadruped.body import ACTION_DIM, FULL_DIM, NQ, NV, PROPRIO_DIM
 
 __all__ = ["TRAVEL_OBS_DIM", "act", "action", "action_back", "full_state", "observation", "quarters", "turned"]
@@ -53,16 +54,12 @@ def _turn_xy(v: np.ndarray) -> np.ndarray:
 
 
 def joints(q) -> np.ndarray:
-    q = np.asarray(q, np.float64)
-    return q[..., _JOINT_SOURCE] * _JOINT_SIGN
+    return _signed.permute(q, _JOINT_SOURCE, _JOINT_SIGN)
 
 
 def action(a) -> np.ndarray:
     """Real joint torques (actuator order, [..., 8]) as the relabelled body's."""
-    a = np.asarray(a, np.float64)
-    if a.shape[-1:] != (ACTION_DIM,):
-        raise ValueError(f"joint torques are {ACTION_DIM} numbers, got {a.shape}")
-    return a[..., _ACTUATOR_SOURCE] * _ACTUATOR_SIGN
+    return _signed.torques(a, _ACTUATOR_SOURCE, _ACTUATOR_SIGN)
 
 
 def _action_back(a: np.ndarray) -> np.ndarray:
@@ -127,14 +124,15 @@ _BACK_POWERS = _powers(_action_back, ACTION_DIM)
 
 
 def _apply(powers: np.ndarray, x, k) -> np.ndarray:
-    x, k = np.asarray(x, np.float64), np.asarray(k, int)
+    x, k = np.asarray(x, np.float64), np.mod(np.asarray(k, int), 4)  # four quarter turns: the identity
     if k.ndim == 0:
         return x @ powers[k]
     return np.einsum("...i,...ij->...j", x, powers[k])
 
 
 def turned(obs, k) -> np.ndarray:
-    """Travel-frame observations relabelled k times (k per observation, 0-3)."""
+    """Travel-frame observations relabelled k times (k per observation, any whole number:
+    taken mod 4, since four relabellings give the same observation back)."""
     return _apply(_OBS_POWERS, obs, k)
 
 
