@@ -212,6 +212,22 @@ def test_quadruped_full_state_set_step_read_is_bit_exact(small_env):
     np.testing.assert_array_equal(runs[0][1], runs[1][1])
 
 
+def test_a_state_set_from_x_c_never_starts_inside_the_floor(small_env):
+    body = small_env.unwrapped.walker.body
+    stand = body.model.numeric("init_qpos").data[2]
+    raised = 0
+    for seed in range(12):
+        small_env.reset(seed=seed, options={"state": np.array([0.0, 0.0, 0.3, 0.5, 0.0, 0.0, 0.0, 0.0])})
+        gap = body.floor_gap()
+        assert gap >= -1e-9  # touching or above, never inside
+        z = body.data.qpos[2]
+        assert z >= stand - 1e-12  # raised, never lowered
+        raised += z > stand + 1e-6
+        if z > stand + 1e-6:
+            assert gap == pytest.approx(0.0, abs=1e-9)  # raised just until the lowest point touches
+    assert raised > 0
+
+
 def test_quadruped_state_from_x_c_sets_the_torso_and_failures_are_reported(small_env):
     x = np.array([1.0, -0.5, 0.7, 0.8, 0.1, -0.3, 0.0, 0.0])
     obs, _ = small_env.reset(seed=0, options={"state": x})

@@ -95,6 +95,22 @@ class Body:
         self.last_command = full[HEADING + 1:].copy()
         mujoco.mj_forward(self.model, self.data)
 
+    def floor_gap(self) -> float:
+        """Height of the body's lowest point above the floor (negative: inside it), at the
+        state set last; the Ant's geoms are spheres and capsules."""
+        lowest = math.inf
+        for g in range(self.model.ngeom):
+            if g == self._floor:
+                continue
+            radius, half = self.model.geom_size[g, 0], self.model.geom_size[g, 1]
+            reach = radius
+            if self.model.geom_type[g] == mujoco.mjtGeom.mjGEOM_CAPSULE:
+                reach += half * abs(self.data.geom_xmat[g, 8])  # the axis' z component
+            elif self.model.geom_type[g] != mujoco.mjtGeom.mjGEOM_SPHERE:
+                raise ValueError(f"floor_gap knows spheres and capsules; geom {g} is neither")
+            lowest = min(lowest, self.data.geom_xpos[g, 2] - reach)
+        return float(lowest - self.data.geom_xpos[self._floor, 2])
+
     def stand(self, rng: np.random.Generator, noise: float = 0.1) -> None:
         """Gymnasium's Ant reset: the model's initial pose (torso 0.75 m up, dropping onto
         its legs) with uniform noise on qpos and normal noise on qvel."""
