@@ -14,6 +14,10 @@ a trajectory plot. Verified certificates left in --work-dir are reused.
     python bench/quadruped.py              # the defaults below (hours on 2 cores)
     python bench/quadruped.py --iterations 8000 --samples 40000   # the sizes of the run in RESULTS.md
     python bench/quadruped.py --quick      # a smoke run
+
+On two cores the methods can certify side by side, one process each over one
+work dir (``--certify-only --threads 1 --methods ham-ca`` beside the same with
+ham-nn); a last run over that work dir reuses both and runs the demo.
 """
 
 from __future__ import annotations
@@ -191,11 +195,13 @@ def main() -> None:
                     help="the certificates to make (the demo needs ham-nn)")
     ap.add_argument("--policy", help="the low-level policy file (default: the shipped walker)")
     ap.add_argument("--encoder", help="its autoencoder file (default: the shipped one); give both or neither")
+    ap.add_argument("--certify-only", action="store_true",
+                    help="certify and verify --methods into --work-dir, then stop: no demo, no report")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if (args.policy is None) != (args.encoder is None):
         ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
-    if "ham-nn" not in args.methods:
+    if "ham-nn" not in args.methods and not args.certify_only:
         ap.error("--methods must include ham-nn: the filter demo runs on its certificate")
     if args.quick:
         # beta 0.2: 2,000 samples cannot certify eps = 1e-3 at 1e-10, and the demo needs a finite delta
@@ -215,6 +221,8 @@ def main() -> None:
     for method in args.methods:
         certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work)
         print(method, rows[method], flush=True)
+    if args.certify_only:
+        return
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
         raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
     nn = certs["ham-nn"]
