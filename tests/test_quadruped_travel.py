@@ -210,3 +210,54 @@ def test_quadruped_v0_takes_its_policy_and_autoencoder_as_files(tmp_path):
     Autoencoder(feature_count("quarters")).save(tmp_path / "z.safetensors")
     env = gym.make("safe_gym/Quadruped-v0", policy=str(tmp_path / "p.safetensors"), encoder=tmp_path / "z.safetensors")
     assert env.unwrapped.frame == "quarters" and env.reset(seed=0)[0].shape == (8,)
+
+
+def test_drawn_starts_begin_episodes_where_the_verification_draws_its_states():
+    from envs.quadruped.body import HEADING
+    from envs.quadruped.env import STATE_HIGH, STATE_LOW
+
+    box = [list(STATE_LOW), list(STATE_HIGH)]
+    env = LocomotionEnv(frame="travel", quarter_turns=True, drawn_starts=1.0, drawn_box=box)
+    speeds = []
+    for seed in range(6):
+        obs, _ = env.reset(seed=seed)
+        full = env.body.get_full()
+        assert env.travel == full[HEADING] and env.body.floor_gap() >= -1e-9
+        along, across = along_across_of(full, env.travel)
+        assert STATE_LOW[3] <= along <= STATE_HIGH[3] and STATE_LOW[4] <= across <= STATE_HIGH[4]
+        assert np.all(full[21:29] == 0.0)  # the joints still
+        speeds.append(along)
+        assert np.isfinite(obs).all() and env.step(np.zeros(ACTION_DIM))[0].shape == obs.shape
+    assert np.std(speeds) > 0.1  # moving, at drawn speeds
+    standing = LocomotionEnv(frame="travel", drawn_starts=0.0)
+    standing.reset(seed=0)
+    assert np.linalg.norm(standing.body.get_full()[15:17]) < 0.5  # the standing reset's noise only
+    for bad in (dict(drawn_starts=0.5), dict(drawn_starts=1.5, drawn_box=box),
+                dict(drawn_starts=0.5, drawn_box=[STATE_HIGH, STATE_LOW])):
+        with pytest.raises(ValueError, match="drawn"):
+            LocomotionEnv(frame="travel", **bad)
+
+
+def along_across_of(full, travel):
+    from envs.quadruped.locomotion import along_across
+
+    return np.array(along_across(full[15:17], travel))
+
+
+def test_a_shipped_policy_can_be_fine_tuned_from_its_file(tmp_path):
+    from envs.quadruped.policy import POLICY_FILE, TRAVEL_POLICY_FILE
+    from envs.quadruped.train_policy import _header_of, actor, train
+
+    shipped = LowLevelPolicy.load(TRAVEL_POLICY_FILE)
+    kwargs = dict(n_envs=2, progress=False, env_kwargs=dict(frame="travel", quarter_turns=True))
+    model, _ = train(512, tmp_path / "w", init_policy=TRAVEL_POLICY_FILE, critic_warmup=1024, **kwargs)
+    started = actor(model)
+    for w, w0 in zip(started.weights, shipped.weights):  # frozen through the critic's warm-up
+        np.testing.assert_array_equal(w, w0)
+    obs = np.random.default_rng(0).normal(size=(4, shipped.obs_dim))
+    np.testing.assert_allclose(started._net(obs), shipped._net(obs), atol=0.05)  # the normaliser barely moved
+    assert _header_of(tmp_path / "w" / "checkpoint.safetensors")["init_policy"] == str(TRAVEL_POLICY_FILE)
+    with pytest.raises(ValueError, match="init-policy takes"):  # a walker into a travel run
+        train(0, tmp_path / "a", init_policy=POLICY_FILE, **kwargs)
+    with pytest.raises(ValueError, match="give one"):
+        train(0, tmp_path / "b", init_policy=TRAVEL_POLICY_FILE, init_walker=POLICY_FILE, **kwargs)

@@ -48,8 +48,8 @@ import torch
 from gymnasium import spaces
 
 from envs._task import safety_info
-from envs.quadruped.body import FULL_DIM, HEADING, NQ
 from envs.quadruped.latent import CONDENSED_NAMES, Autoencoder, condensed, feature_count
+from envs.quadruped.lift import lift
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import LowLevelPolicy
 from envs.quadruped.walker import Walker
@@ -64,7 +64,6 @@ HORIZON = 1.0
 STATE_LOW = (-2.0, -2.0, -math.pi, -0.25, -0.5, -1.5, -0.3, -0.3)
 STATE_HIGH = (2.0, 2.0, math.pi, 1.75, 0.5, 1.5, 0.3, 0.3)
 GOAL_RADIUS = 0.3
-LEG_SCALE = (0.5, 1.5)  # joint angles of a state set from x_c: standing pose x U[0.5, 1.5]
 # The filter demo's field: three obstacles more than ``field_spacing()`` apart, the goal past them.
 FIELD = ((0.0, 0.0), (5.5, 0.8), (11.0, -0.8))
 FIELD_GOAL = (14.0, 0.0)
@@ -232,37 +231,10 @@ class QuadrupedEnv(gym.Env):
         return np.clip(self._x, self.observation_space.low, self.observation_space.high).astype(np.float32)
 
     def _lift(self, x: np.ndarray) -> np.ndarray:
-        """A full state with x's torso position, heading and velocities, and legs drawn
-        as the paper's verification draws them (the torso at the model's standing height,
-        raised where a drawn foot would be inside the floor).
-        Under a travel-frame policy x's heading and velocities are the travel heading's,
-        x's yaw rate is the last commanded one, and the torso's yaw is drawn round the
-        heading, uniformly (the torso's direction is part of the legs' state then)."""
+        """A full state with x's torso and drawn legs (``envs.quadruped.lift``)."""
         if x.shape != (8,) or not np.all(np.isfinite(x)):
             raise ValueError(f"a quadruped state is 8 finite numbers {CONDENSED_NAMES}, got {x}")
-        model = self.walker.body.model
-        stand = model.numeric("init_qpos").data  # the model's standing pose, torso 0.55 m up
-        full = np.zeros(FULL_DIM)
-        full[:NQ] = stand
-        full[0:2] = x[0:2]
-        yaw = x[2]
-        legs = stand[7:] * self.np_random.uniform(*LEG_SCALE, NQ - 7)
-        full[7:NQ] = np.clip(legs, model.jnt_range[1:, 0], model.jnt_range[1:, 1])
-        c, s = math.cos(x[2]), math.sin(x[2])
-        full[NQ:NQ + 2] = [c * x[3] - s * x[4], s * x[3] + c * x[4]]
-        if self.frame == "torso":
-            full[NQ + 5] = x[5]  # body z = world z for an upright torso
-        else:
-            yaw = x[2] + self.np_random.uniform(-math.pi, math.pi)
-            full[HEADING], full[-1] = x[2], x[5]
-        full[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
-        # Scaled legs reach below the standing feet (a foot inside the floor in 96 % of the
-        # draws, by more than 5 cm in 80 %): raise the torso until the lowest point touches it, so that no drawn state
-        # starts inside the ground (the contact solver would launch it).
-        body = self.walker.body
-        body.set_full(full)
-        full[2] -= min(0.0, body.floor_gap())
-        return full
+        return lift(self.walker.body, x, self.np_random, self.frame)
 
 
 def set_full_state(env: QuadrupedEnv, full) -> None:

@@ -51,6 +51,13 @@ relabelled by quarter turns (``envs.quadruped.quarter_turn``) so that the headin
 is within 45 degrees of its torso axis; the env maps its torques back. There,
 walking straight ahead costs v^c (1 - cos a + |sin a|), 0.47 v^c on average, and
 the walker's gait is worth keeping (``train_policy --init-walker``).
+
+``drawn_starts`` p: a share p of the episodes starts from a state drawn as the
+verification draws it (``envs.quadruped.lift``: x_c uniform in ``drawn_box``,
+the legs at random, the joints still, the torso already moving), not from the
+standing reset, so that the policy learns to recover from the states its
+certificate is verified from (the shipped travel policy falls from 2 % of them
+within the 1 s horizon).
 """
 
 from __future__ import annotations
@@ -64,6 +71,7 @@ from gymnasium import spaces
 from envs.quadruped import mirror as mirroring
 from envs.quadruped import quarter_turn
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM, Body
+from envs.quadruped.lift import lift
 
 __all__ = ["COMMAND_HIGH", "COMMAND_LOW", "FRAMES", "LocomotionEnv", "draw_command", "tracking_reward",
            "along_across", "travel_features", "travel_reward", "wrap"]
@@ -118,6 +126,18 @@ def _check_options(low, high, command_period, yaw_weight, commands, frame="torso
                          f"the box's yaw rates must reach -0.3 and 0.3, got [{low[1]}, {high[1]}]")
 
 
+def _check_drawn(drawn_starts, drawn_box) -> tuple:
+    if not (math.isfinite(drawn_starts) and 0 <= drawn_starts <= 1):
+        raise ValueError(f"drawn_starts is a probability in [0, 1], got {drawn_starts}")
+    if not drawn_starts:
+        return 0.0, None
+    box = None if drawn_box is None else np.asarray(drawn_box, dtype=np.float64)
+    if box is None or box.shape != (2, 8) or not np.all(np.isfinite(box) & (box[0] <= box[1])):
+        raise ValueError("drawn_starts needs drawn_box: x_c's box as (low, high), 8 finite numbers each, "
+                         f"low <= high (envs.quadruped.env.STATE_LOW, STATE_HIGH), got {drawn_box}")
+    return float(drawn_starts), box
+
+
 def _reward(error: float, vertical: float, tilt_rate: float, action, last_action) -> float:
     """The stay-up bonus less the tracking error and the small penalties both frames share."""
     return float(ALIVE - error - 0.1 * vertical ** 2 - 0.01 * tilt_rate - 0.005 * np.sum(np.square(action))
@@ -162,7 +182,8 @@ class LocomotionEnv(gym.Env):
     def __init__(self, command_low=COMMAND_LOW, command_high=COMMAND_HIGH, command_period: float = 3.0,
                  max_steps: int = 400, frame_skip: int = 5, yaw_weight: float = YAW_WEIGHT,
                  commands: str = "uniform", mirror: bool = False, frame: str = "torso",
-                 travel_spread: float = math.pi, across_weight: float = 1.0, quarter_turns: bool = False) -> None:
+                 travel_spread: float = math.pi, across_weight: float = 1.0, quarter_turns: bool = False,
+                 drawn_starts: float = 0.0, drawn_box=None) -> None:
         self.command_low = np.asarray(command_low, dtype=np.float64)
         self.command_high = np.asarray(command_high, dtype=np.float64)
         _check_options(self.command_low, self.command_high, command_period, yaw_weight, commands, frame, mirror)
@@ -175,6 +196,7 @@ class LocomotionEnv(gym.Env):
         if quarter_turns and frame != "travel":
             raise ValueError("quarter_turns relabels the legs by the travel heading: it needs frame='travel'")
         self.quarter_turns, self._quarters = bool(quarter_turns), 0
+        self.drawn_starts, self.drawn_box = _check_drawn(drawn_starts, drawn_box)
         self.body = Body(frame_skip)
         self.yaw_weight, self.commands, self.mirror = float(yaw_weight), commands, bool(mirror)
         self.command_steps = max(1, round(command_period / self.body.policy_dt))
@@ -187,8 +209,15 @@ class LocomotionEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
-        self.body.stand(self.np_random)
         self._steps = 0
+        if self.drawn_starts and self.np_random.random() < self.drawn_starts:
+            x = self.np_random.uniform(*self.drawn_box)
+            x[:2] = 0.0
+            lift(self.body, x, self.np_random, self.frame)  # the verification's draw (travel: heading x[2])
+            self._draw_command()
+            self.travel = x[2]
+            return self._obs(), {"command": self.command.copy()}
+        self.body.stand(self.np_random)
         self._draw_command()
         if self.frame == "travel":  # drawn last: the torso frame's stream of numbers is unchanged
             self.travel = self.body.yaw() + self.np_random.uniform(-self.travel_spread, self.travel_spread)

@@ -39,7 +39,7 @@ class LowLevelPolicy:
         self.weights = [np.asarray(w, np.float64) for w in weights]
         self.biases = [np.asarray(b, np.float64) for b in biases]
         self.clip_obs, self.epsilon, self.meta = float(clip_obs), float(epsilon), dict(meta or {})
-        self._var = np.asarray(var, np.float64)
+        self.var = np.asarray(var, np.float64)  # the normaliser's, as trained
 
     @property
     def obs_dim(self) -> int:
@@ -69,7 +69,7 @@ class LowLevelPolicy:
         return np.clip(h @ self.weights[-1].T + self.biases[-1], -1.0, 1.0)
 
     def save(self, path) -> None:
-        tensors = {"obs_mean": self.mean, "obs_var": self._var}
+        tensors = {"obs_mean": self.mean, "obs_var": self.var}
         for i, (w, b) in enumerate(zip(self.weights, self.biases)):
             tensors[f"layer{i}.weight"], tensors[f"layer{i}.bias"] = w, b
         header = {"clip_obs": self.clip_obs, "epsilon": self.epsilon, "layers": len(self.weights), **self.meta}

@@ -165,9 +165,9 @@ def walker_start(model, walker: LowLevelPolicy, log_std: float = -1.0) -> None:
     first = np.zeros((walker.weights[0].shape[0], n_model))
     first[:, columns] = walker.weights[0]
     mean, var = np.zeros(n_model), np.ones(n_model)
-    mean[columns], var[columns] = walker.mean, walker._var
+    mean[columns], var[columns] = walker.mean, walker.var
     mean[PROPRIO_DIM + 2], var[PROPRIO_DIM + 2] = 0.9, 0.01  # cos a, |a| <= 45 degrees
-    var[PROPRIO_DIM + 1], var[PROPRIO_DIM + 3] = 0.1 * walker._var[PROPRIO_DIM], 0.17  # v sin a, sin a
+    var[PROPRIO_DIM + 1], var[PROPRIO_DIM + 3] = 0.1 * walker.var[PROPRIO_DIM], 0.17  # v sin a, sin a
     with torch.no_grad():
         for m, w, b in zip(layers, [first] + walker.weights[1:], walker.biases):
             m.weight.copy_(torch.as_tensor(w, dtype=m.weight.dtype))
@@ -175,6 +175,29 @@ def walker_start(model, walker: LowLevelPolicy, log_std: float = -1.0) -> None:
         policy.log_std.fill_(log_std)
     rms = model.get_env().obs_rms
     rms.mean, rms.var, rms.count = mean, var, 1e5  # a large count: the walker's statistics move slowly
+
+
+def policy_start(model, policy: LowLevelPolicy, env_kwargs: dict, log_std: float = -1.0) -> None:
+    """Set a model's actor and observation normaliser to an exported LowLevelPolicy of the
+    same frame, relabelling and widths (a fine-tuning of a shipped policy whose checkpoint is
+    gone); the critic is left untrained (``--critic-warmup``)."""
+    frame, quarters = env_kwargs.get("frame", "torso"), bool(env_kwargs.get("quarter_turns", False))
+    if policy.meta.get("frame", "torso") != frame or bool(policy.meta.get("quarter_turns")) != quarters or \
+            policy.meta.get("mirror"):
+        raise ValueError(f"--init-policy takes an unmirrored {frame}-frame policy with quarter_turns={quarters}, "
+                         f"as this run trains; got frame={policy.meta.get('frame', 'torso')}, "
+                         f"quarter_turns={policy.meta.get('quarter_turns', False)}, mirror={policy.meta.get('mirror')}")
+    layers = [m for m in model.policy.mlp_extractor.policy_net if isinstance(m, torch.nn.Linear)]
+    layers.append(model.policy.action_net)
+    if [tuple(m.weight.shape) for m in layers] != [w.shape for w in policy.weights]:
+        raise ValueError("--init-policy needs a policy of this run's inputs and widths")
+    with torch.no_grad():
+        for m, w, b in zip(layers, policy.weights, policy.biases):
+            m.weight.copy_(torch.as_tensor(w, dtype=m.weight.dtype))
+            m.bias.copy_(torch.as_tensor(b, dtype=m.bias.dtype))
+        model.policy.log_std.fill_(log_std)
+    rms = model.get_env().obs_rms
+    rms.mean, rms.var, rms.count = policy.mean.copy(), policy.var.copy(), 1e5  # as walker_start
 
 
 def freeze_actor(model, frozen: bool) -> None:
@@ -224,20 +247,22 @@ def command_grid(low=COMMAND_LOW, high=COMMAND_HIGH, n: int = 4) -> np.ndarray:
 def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str = "dummy",
           checkpoint_every: int = 10, progress: bool = True, env_kwargs: dict | None = None,
           init: Path | None = None, init_mirrored: bool = False, init_walker: Path | None = None,
+          init_policy: Path | None = None,
           critic_warmup: int = 0, learning_rate: float = SETTINGS["learning_rate"], init_log_std: float = -1.0,
           fixed_normaliser: bool = False):
     """PPO for ``steps`` env steps in all; ``env_kwargs`` go to ``LocomotionEnv``;
     ``init``: a checkpoint to warm-start a new run from (ignored when resuming), with
     ``init_mirrored`` its mirror image (``mirror_model``); ``init_walker``: an exported
     torso-frame policy to start a travel-frame run's actor from (``walker_start``), and
+    ``init_policy``: an exported policy of the run's own kind to fine-tune (``policy_start``);
     ``critic_warmup`` env steps with the actor frozen (``freeze_actor``) first, its
     exploration noise ``init_log_std``; ``learning_rate`` replaces PPO's 3e-4 (a warm
     start may want less); ``fixed_normaliser`` keeps the observation normaliser where it
     starts (a warm-started actor's inputs then mean what they meant to the walker)."""
     if not (math.isfinite(learning_rate) and learning_rate > 0):
         raise ValueError(f"learning_rate must be a positive number, got {learning_rate}")
-    if init and init_walker:
-        raise ValueError("--init and --init-walker both say where to start: give one")
+    if sum(bool(x) for x in (init, init_walker, init_policy)) > 1:
+        raise ValueError("--init, --init-walker and --init-policy each say where to start: give one")
     if critic_warmup < 0:
         raise ValueError(f"critic_warmup is a number of env steps >= 0, got {critic_warmup}")
     from stable_baselines3.common.callbacks import BaseCallback
@@ -254,8 +279,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
         meta["init"] = str(init)
     if init_mirrored:
         meta["init_mirrored"] = True
-    if init_walker:
-        meta["init_walker"] = str(init_walker)
+    if init_walker or init_policy:
+        meta["init_walker" if init_walker else "init_policy"] = str(init_walker or init_policy)
         if init_log_std != -1.0:
             meta["init_log_std"] = float(init_log_std)
     if critic_warmup:
@@ -275,6 +300,8 @@ def train(steps: int, work_dir: Path, seed: int = 0, n_envs: int = 8, vec: str =
             mirror_model(model)
     elif init_walker:
         walker_start(model, LowLevelPolicy.load(init_walker), init_log_std)
+    elif init_policy:
+        policy_start(model, LowLevelPolicy.load(init_policy), env_kwargs, init_log_std)
     freeze_actor(model, model.num_timesteps < critic_warmup)
     if fixed_normaliser:
         model.get_env().obs_rms.update = lambda batch: None  # VecNormalize's running statistics stay put
@@ -334,8 +361,12 @@ def main() -> None:
     ap.add_argument("--init", help="warm-start a new run from this checkpoint's networks and normalisers")
     ap.add_argument("--init-mirrored", action="store_true", help="warm-start from the mirror image of --init")
     ap.add_argument("--init-walker", help="travel frame: start the actor from this exported torso-frame policy")
+    ap.add_argument("--init-policy", help="fine-tune this exported policy (the run's frame and widths)")
+    ap.add_argument("--drawn-starts", type=float, default=0.0,
+                    help="share of episodes that start from a verification draw (locomotion.py)")
     ap.add_argument("--critic-warmup", type=int, default=0, help="env steps that train the critic only, first")
-    ap.add_argument("--init-log-std", type=float, default=-1.0, help="--init-walker: the actor's log std to start at")
+    ap.add_argument("--init-log-std", type=float, default=-1.0,
+                    help="--init-walker, --init-policy: the actor's log std to start at")
     ap.add_argument("--fixed-normaliser", action="store_true", help="keep the observation normaliser fixed")
     ap.add_argument("--learning-rate", type=float, default=SETTINGS["learning_rate"], help="PPO's (default 3e-4)")
     ap.add_argument("--export", help="write the actor as a LowLevelPolicy file here, with its tracking error")
@@ -345,9 +376,14 @@ def main() -> None:
     env_kwargs = dict(yaw_weight=args.yaw_weight, commands=args.commands, mirror=args.mirror,
                       command_period=args.command_period, frame=args.frame, travel_spread=args.travel_spread,
                       across_weight=args.across_weight, quarter_turns=args.quarter_turns)
+    if args.drawn_starts:
+        from envs.quadruped.env import STATE_HIGH, STATE_LOW
+
+        env_kwargs.update(drawn_starts=args.drawn_starts, drawn_box=[list(STATE_LOW), list(STATE_HIGH)])
     model, info = train(args.steps, work_dir, args.seed, args.envs, args.vec, args.checkpoint_every,
                         env_kwargs=env_kwargs, init=args.init, init_mirrored=args.init_mirrored,
-                        init_walker=args.init_walker, critic_warmup=args.critic_warmup,
+                        init_walker=args.init_walker, init_policy=args.init_policy,
+                        critic_warmup=args.critic_warmup,
                         learning_rate=args.learning_rate, init_log_std=args.init_log_std,
                         fixed_normaliser=args.fixed_normaliser)
     print(json.dumps(info))
@@ -360,6 +396,9 @@ def main() -> None:
                            frame_skip=5, env=env_kwargs, tracking={k: report[k] for k in keys})
         if args.init:
             policy.meta["init"] = {"checkpoint": args.init, **_header_of(Path(args.init))}
+        for name in ("init_walker", "init_policy"):
+            if getattr(args, name):
+                policy.meta[name] = getattr(args, name)
         policy.save(args.export)
         (work_dir / "tracking.json").write_text(json.dumps(report, indent=1))
         print(json.dumps({k: report[k] for k in keys}))
