@@ -23,6 +23,7 @@ ham-nn); a last run over that work dir reuses both and runs the demo.
 from __future__ import annotations
 
 import argparse
+import time
 import warnings
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margi
 from reach.deepreach import DeepReachSettings
 from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
-from safe_gym.verification import verify_certificate
+from safe_gym.verification import FALLS, rollout_samples, verify_certificate
 
 PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
          "ham-ca": {"mu_1e-2": 16.96, "mu_1e-3": 34.01, "hours": 2.0}}
@@ -50,21 +51,27 @@ FAST_PENALTY = (0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0)
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
             work: Path) -> tuple:
-    """Certify and verify, or load the verified certificate an earlier run left in ``work``;
-    then verify a copy with falls judged by l alone (the paper's failure set), or load it."""
-    path = work / f"{method}.cert"
-    cert = load_verified(path, env, samples, beta)
-    if cert is None:
-        cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
-                                            work_dir=work / method)
-        verify_certificate(cert, env, samples, EPSILONS, beta)
-        cert.save(path)
-    by_l_path = work / f"{method}-falls-by-l.cert"
-    by_l = load_verified(by_l_path, env, samples, beta)
-    if by_l is None:
-        by_l = safe_gym.Certificate.load(path, env=env)
-        verify_certificate(by_l, env, samples, EPSILONS, beta, falls="margin")
-        by_l.save(by_l_path)
+    """Certify and verify, or load the verified certificates an earlier run left in ``work``:
+    one with falls as violations, a copy with falls judged by l alone (the paper's failure
+    set), both from the same rollouts."""
+    path, by_l_path = work / f"{method}.cert", work / f"{method}-falls-by-l.cert"
+    cert, by_l = load_verified(path, env, samples, beta), load_verified(by_l_path, env, samples, beta)
+    if cert is None or by_l is None:
+        made = work / f"{method}-unverified.cert"
+        if made.exists():
+            cert = safe_gym.Certificate.load(made, env=env)
+        else:
+            cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
+                                                work_dir=work / method)
+            cert.save(made)
+        started = time.perf_counter()  # one set of rollouts serves both fall rules
+        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS)
+        seconds = time.perf_counter() - started
+        by_l = safe_gym.Certificate.load(made, env=env)
+        for c, rule, where in ((cert, "violation", path), (by_l, "margin", by_l_path)):
+            verify_certificate(c, env, samples, EPSILONS, beta, falls=rule, samples=(values, costs[rule], hold),
+                               rollout_seconds=seconds)
+            c.save(where)
     row = row_of(cert)
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
     row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
 
-__all__ = ["env_rollouts", "rollout_samples", "verify_certificate"]
+__all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
 HOLDS = ("control_period", "step", "paper")  # see verify_certificate
@@ -26,14 +26,30 @@ PAPER_PERIOD = 0.0025  # s: the paper's verification re-evaluates the safe actio
 FALLS = ("violation", "margin")  # a fall is unsafe whatever V, or judged by l alone (the paper's failure set)
 
 
+def _check_falls(falls) -> None:
+    """One rule of FALLS, or a tuple of them (costs by each rule from the same rollouts)."""
+    rules = (falls,) if isinstance(falls, str) else tuple(falls)
+    if not rules or any(r not in FALLS for r in rules):
+        raise ValueError(f"falls must be one of {FALLS} or a tuple of them, got {falls!r}")
+
+
+def _by_rule(cost: np.ndarray, fell: np.ndarray, falls):
+    """J under the fall rule ``falls`` [N], or {rule: J} for a tuple of rules."""
+    def one(rule):
+        return torch.from_numpy(np.where(fell, FELL, cost) if rule == "violation" else cost)
+    return one(falls) if isinstance(falls, str) else {rule: one(rule) for rule in falls}
+
+
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
                     progress: bool = True, falls: str = "violation") -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
-    read the same samples."""
+    read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
+    set of rollouts (the rules differ only for envs that report falls)."""
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
+    _check_falls(falls)
     if cert.policy is None or cert._bound_to is not env.unwrapped:
         cert.bind(env)
     problem, box = cert.problem, cert._box
@@ -63,8 +79,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
     with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
         costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
-                              time_varying=hold == "paper", progress=bar.update)
-    return values, costs.double(), hold_steps
+                              time_varying=hold == "paper", progress=bar.update).double()
+    return values, costs if isinstance(falls, str) else {rule: costs for rule in falls}, hold_steps
 
 
 def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
@@ -82,11 +98,10 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     read after the reset [N, n]; J = min of l along each rollout [N], FELL where
     the env reported a failure l does not see: ``info["fell"]``; with
     ``falls="margin"`` such a rollout keeps the min of l up to its fall, the
-    paper's failure set). ``batch`` copies per worker run in lockstep, so the
-    policy sees batches.
+    paper's failure set; a tuple of rules: {rule: J} from the same rollouts).
+    ``batch`` copies per worker run in lockstep, so the policy sees batches.
     """
-    if falls not in FALLS:
-        raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
+    _check_falls(falls)
     states = states.double()
     parts = [(i, min(i + batch, len(states))) for i in range(0, len(states), batch)]
     payload = pickle.dumps((env.unwrapped, policy, margin))
@@ -110,10 +125,7 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     finally:
         if pool is not None:
             pool.shutdown()
-    cost = np.concatenate(costs)
-    if falls == "violation":
-        cost = np.where(np.concatenate(fell), FELL, cost)
-    return torch.from_numpy(np.concatenate(starts)), torch.from_numpy(cost)
+    return torch.from_numpy(np.concatenate(starts)), _by_rule(np.concatenate(costs), np.concatenate(fell), falls)
 
 
 _ROLLOUT: tuple | None = None
@@ -155,7 +167,8 @@ def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
                        epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
                        seed: int = 0, hold: str = "control_period", progress: bool = True,
-                       falls: str = "violation") -> list[Verification]:
+                       falls: str = "violation", samples: tuple | None = None,
+                       rollout_seconds: float | None = None) -> list[Verification]:
     """Verify ``cert`` on ``env`` at each epsilon; the certificate keeps the strictest.
 
     n_samples states are drawn uniformly in the certificate's box; from each,
@@ -170,6 +183,10 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     ``falls`` (envs that report ``info["fell"]``, rolled out through env copies):
     "violation" counts a fall as unsafe whatever V (the env's failure);
     "margin" judges the rollout by l alone (the paper's failure set).
+    ``samples``: (V, J, hold_steps) from ``rollout_samples`` with these settings, to
+    verify from rollouts already run (both fall rules from one set of rollouts:
+    ``rollout_samples(..., falls=FALLS)``, then each rule's J here); ``rollout_seconds``:
+    what they took, recorded as the verification's time.
     """
     if n_samples < 1 or not epsilons:
         raise ValueError("n_samples must be positive and epsilons non-empty")
@@ -182,8 +199,14 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     started = time.perf_counter()
     if falls not in FALLS:
         raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
-    values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
-                                                falls=falls)
+    if samples is None:
+        values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
+                                                    falls=falls)
+    else:
+        values, costs, hold_steps = samples
+        if len(values) != n_samples or len(costs) != n_samples:
+            raise ValueError(f"samples holds {len(values)} values and {len(costs)} costs; n_samples is {n_samples}")
+        started -= rollout_seconds or 0.0
     results = [select_delta(values.numpy(), costs.numpy(), eps, beta, rule) for eps in epsilons]
     strictest = min(results, key=lambda r: r.epsilon)
     cert.threshold, cert.epsilon, cert.beta = float(strictest.delta), strictest.epsilon, beta

@@ -320,8 +320,12 @@ def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
         before = float(margin(small_env.state))
         small_env.step(np.array([1.5, 0.0], np.float32))
         assert by_l[i].item() == pytest.approx(min(before, float(margin(small_env.state))))
-    with pytest.raises(ValueError, match="falls"):
-        env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls="ignore")
+    _, both = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1,
+                           falls=("violation", "margin"))  # both rules from one set of rollouts
+    assert torch.equal(both["violation"], violation) and torch.equal(both["margin"], by_l)
+    for bad in ("ignore", (), ("margin", "ignore")):
+        with pytest.raises(ValueError, match="falls"):
+            env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls=bad)
 
 
 @pytest.mark.parametrize("method", ["ham-ca", "ham-nn"])

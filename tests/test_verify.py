@@ -112,6 +112,16 @@ def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
     for bad in (dict(rule="both"), dict(epsilons=(0.0,)), dict(hold="never")):  # refused before any rollout
         with pytest.raises(ValueError):
             safe_gym.verify_certificate(cert, env, n_samples=10, progress=False, **bad)
+    # verified again from the same rollouts: the same delta, the rollouts' time recorded
+    from safe_gym.verification import FALLS, rollout_samples
+
+    values, costs, hold_steps = rollout_samples(cert, env, 3000, progress=False, falls=FALLS)
+    assert torch.equal(costs["violation"], costs["margin"])  # no falls in a closed-form black box
+    (again,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), samples=(values, costs["margin"], hold_steps),
+                                           rollout_seconds=12.5)
+    assert again.delta == r.delta and again.k == r.k and cert.provenance["verification"]["seconds"] >= 12.5
+    with pytest.raises(ValueError, match="n_samples"):
+        safe_gym.verify_certificate(cert, env, 2000, (1e-2,), samples=(values, costs["margin"], hold_steps))
 
 
 def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch):
