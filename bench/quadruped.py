@@ -89,7 +89,8 @@ def load_verified(path: Path, env, samples: int, beta: float):
 def row_of(cert) -> dict:
     """The table's figures, from what the certificate records of its making."""
     learned, check = cert.provenance["ham_nn"], cert.provenance["verification"]
-    # DeepReach's own clock runs on across resumed runs; the fits' clocks restart (small when resumed).
+    # DeepReach's and the fits' clocks run on across resumed runs; the visits' collection's restarts
+    # (small when it finds its chunks on disk).
     solve = cert.provenance["solver_info"]["seconds"]
     row = {"training_seconds": learned["collect_seconds"] + learned["h_seconds"] + learned["u_seconds"] + solve,
            "verification_seconds": check["seconds"], "solve_seconds": solve,

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -56,6 +57,8 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     (default 1) scale each sample. The model ends with the weights of its best
     validation epoch. ``checkpoint``: a file written atomically after every
     epoch; a fit finding one made with the same settings and data resumes.
+    The history's ``seconds`` is the epochs' time over every run of the fit,
+    ``resumed_seconds`` the part before this one (a resumed pipeline adds it to its clock).
     """
     n = inputs.shape[0]
     if targets.shape[0] != n or (weights is not None and weights.shape[0] != n):
@@ -71,9 +74,11 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     tag = _tag(settings, inputs, targets, weights)
     if checkpoint and Path(checkpoint).exists():
         state, best = load_checkpoint(checkpoint, tag, model, opt)
+    resumed = float(state.get("seconds", 0.0))  # the epochs' time in earlier runs (0 for older checkpoints)
+    state["seconds"] = resumed
     bar = tqdm(total=settings.epochs, initial=state["epoch"], disable=not progress, desc=desc, unit="epoch")
     while state["epoch"] < settings.epochs and state["epoch"] - state["best_epoch"] <= settings.patience:
-        epoch = state["epoch"]
+        epoch, epoch_started = state["epoch"], time.perf_counter()
         for group in opt.param_groups:
             group["lr"] = _cosine(settings, epoch)
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([settings.seed, epoch]).generate_state(1)[0]))
@@ -93,6 +98,7 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
             state["best"], state["best_epoch"] = val_loss, epoch
             best = {k: v.detach().clone() for k, v in model.state_dict().items()}
         state["epoch"] = epoch + 1
+        state["seconds"] += time.perf_counter() - epoch_started
         if checkpoint:
             save_checkpoint(checkpoint, tag, model, opt, state, best)
         bar.update(1)
@@ -101,7 +107,8 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     model.load_state_dict(best)
     model.eval()
     return {"best_val_loss": state["best"], "best_epoch": state["best_epoch"], "epochs_run": state["epoch"],
-            "history": state["history"], "n_train": len(train), "n_val": n_val}
+            "history": state["history"], "n_train": len(train), "n_val": n_val,
+            "seconds": state["seconds"], "resumed_seconds": resumed}
 
 
 def validation_split(n: int, settings: FitSettings) -> tuple[torch.Tensor, torch.Tensor]:

@@ -105,7 +105,7 @@ def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSetti
     h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit,
                                       architecture=settings.architecture, vertices=settings.vertices,
                                       checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
-    info = {"h_net": _summary(h_hist), "h_seconds": time.perf_counter() - started}
+    info = {"h_net": _summary(h_hist), "h_seconds": time.perf_counter() - started + h_hist["resumed_seconds"]}
     flow_bound = data.flow_abs_max.amax(0).tolist()
     estimator = NeuralHamiltonian(h_net, problem.control_box, dissipation=settings.dissipation,
                                   flow_bound=flow_bound, margin=settings.margin)
@@ -143,7 +143,8 @@ def learn_control(estimator: NeuralHamiltonian, data: Dataset, problem: ReachPro
         data = dataclasses.replace(data, u=grid[best])
     u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=grid,
                                   checkpoint=Path(work_dir) / "u_net.ckpt", progress=progress)
-    info = {"u_net": _summary(u_hist), "u_seconds": time.perf_counter() - started, "u_samples": len(data)}
+    info = {"u_net": _summary(u_hist), "u_seconds": time.perf_counter() - started + u_hist["resumed_seconds"],
+            "u_samples": len(data)}
     return estimator.with_control(u_net, None if grid is None else grid.tolist()), info
 
 
@@ -166,11 +167,11 @@ def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: H
     h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit, architecture="support",
                                       vertices=len(keep), checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
     info = {"samples": len(data), "controls": controls.tolist(), "h_net": _summary(h_hist),
-            "h_seconds": time.perf_counter() - started}
+            "h_seconds": time.perf_counter() - started + h_hist["resumed_seconds"]}
     started = time.perf_counter()
     u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=controls,
                                   checkpoint=work_dir / f"u_net_{tag}.ckpt", progress=progress)
-    info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started)
+    info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started + u_hist["resumed_seconds"])
     estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
                                   flow_bound=data.flow_abs_max.amax(0).tolist(), margin=settings.margin,
                                   control_set=controls.tolist())

@@ -195,6 +195,10 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
     resumed = model()
     history = fit(resumed, inputs, targets, loss, settings, checkpoint=tmp_path / "c", progress=False)
     assert history["epochs_run"] == 4
+    # the clock runs on across the runs: the two epochs before the cut are counted once
+    assert 0 < history["resumed_seconds"] < history["seconds"]
+    again = fit(model(), inputs, targets, loss, settings, checkpoint=tmp_path / "c", progress=False)
+    assert again["resumed_seconds"] == again["seconds"] == history["seconds"]  # nothing left to train
     for a, b in zip(whole.state_dict().values(), resumed.state_dict().values()):
         assert torch.equal(a, b)
 
