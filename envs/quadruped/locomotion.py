@@ -56,8 +56,9 @@ the walker's gait is worth keeping (``train_policy --init-walker``).
 verification draws it (``envs.quadruped.lift``: x_c uniform in ``drawn_box``,
 the legs at random, the joints still, the torso already moving), not from the
 standing reset, so that the policy learns to recover from the states its
-certificate is verified from (the shipped travel policy falls from 2 % of them
-within the 1 s horizon).
+certificate is verified from (within the 1 s horizon, under random commands, the
+shipped travel policy's first stage fell from 14 of 600 of them; its second stage,
+fine-tuned with p = 0.3, falls from 5 of 2,000).
 """
 
 from __future__ import annotations

@@ -18,15 +18,24 @@ tracking error (and, with ``--mirror``, the flag that makes it act mirrored on r
 with ``--quarter-turns`` through the legs' quarter-turn relabelling; ``--init-walker
 FILE`` starts its actor from an exported torso-frame walker (``walker_start``),
 ``--critic-warmup N`` first fits the new critic for N steps with the actor frozen,
-and ``--learning-rate`` / ``--fixed-normaliser`` make the fine-tuning gentler. The
-shipped travel policy:
+and ``--learning-rate`` / ``--fixed-normaliser`` make the fine-tuning gentler.
+``--init-policy FILE`` fine-tunes an exported policy of the run's own kind, and
+``--drawn-starts P`` starts a share P of the episodes from the verification's draw
+(``envs.quadruped.lift``). The shipped travel policy, in two stages (the first from
+the walker, the second from the first's export, on drawn starts too):
 
     python -m envs.quadruped.train_policy --frame travel --quarter-turns \
         --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
         --learning-rate 5e-5 --steps 8212480 --work-dir runs/travel_policy
     python -m envs.quadruped.train_policy --frame travel --quarter-turns \
         --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
-        --learning-rate 5e-5 --work-dir runs/travel_policy --export envs/quadruped/data/travel_policy.safetensors
+        --learning-rate 5e-5 --work-dir runs/travel_policy --export runs/travel_stage1.safetensors
+    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+        --init-policy runs/travel_stage1.safetensors --critic-warmup 100000 --learning-rate 5e-5 \
+        --drawn-starts 0.3 --steps 2334720 --work-dir runs/travel_drawn
+    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+        --init-policy runs/travel_stage1.safetensors --critic-warmup 100000 --learning-rate 5e-5 \
+        --drawn-starts 0.3 --work-dir runs/travel_drawn --export envs/quadruped/data/travel_policy.safetensors
 """
 
 from __future__ import annotations
