@@ -23,6 +23,7 @@ ham-nn); a last run over that work dir reuses both and runs the demo.
 from __future__ import annotations
 
 import argparse
+import json
 import time
 import warnings
 from pathlib import Path
@@ -60,6 +61,8 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
         made = work / f"{method}-unverified.cert"
         if made.exists():
             cert = safe_gym.Certificate.load(made, env=env)
+            if cert.provenance["deepreach"] != json.loads(json.dumps(dr.__dict__)):
+                raise SystemExit(f"{made} was made with other DeepReach settings: use another --work-dir")
         else:
             cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
                                                 work_dir=work / method)

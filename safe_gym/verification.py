@@ -28,7 +28,7 @@ FALLS = ("violation", "margin")  # a fall is unsafe whatever V, or judged by l a
 
 def _check_falls(falls) -> None:
     """One rule of FALLS, or a tuple of them (costs by each rule from the same rollouts)."""
-    rules = (falls,) if isinstance(falls, str) else tuple(falls)
+    rules = (falls,) if isinstance(falls, str) else tuple(falls) if isinstance(falls, (tuple, list)) else ()
     if not rules or any(r not in FALLS for r in rules):
         raise ValueError(f"falls must be one of {FALLS} or a tuple of them, got {falls!r}")
 

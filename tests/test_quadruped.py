@@ -226,6 +226,12 @@ def test_a_state_set_from_x_c_never_starts_inside_the_floor(small_env):
         if z > stand + 1e-6:
             assert gap == pytest.approx(0.0, abs=1e-9)  # raised just until the lowest point touches
     assert raised > 0
+    from envs.quadruped.lift import lift
+
+    for bad, match in ((dict(x=np.full(8, np.nan)), "8 finite"), (dict(x=np.zeros(7)), "8 finite"),
+                       (dict(x=np.zeros(8), frame="world"), "frame")):
+        with pytest.raises(ValueError, match=match):
+            lift(body, rng=np.random.default_rng(0), **bad)
 
 
 def test_quadruped_state_from_x_c_sets_the_torso_and_failures_are_reported(small_env):
@@ -323,7 +329,7 @@ def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
     _, both = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1,
                            falls=("violation", "margin"))  # both rules from one set of rollouts
     assert torch.equal(both["violation"], violation) and torch.equal(both["margin"], by_l)
-    for bad in ("ignore", (), ("margin", "ignore")):
+    for bad in ("ignore", (), ("margin", "ignore"), None):
         with pytest.raises(ValueError, match="falls"):
             env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls=bad)
 

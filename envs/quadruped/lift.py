@@ -17,6 +17,7 @@ from envs.quadruped.body import FULL_DIM, HEADING, NQ, Body
 __all__ = ["LEG_SCALE", "lift"]
 
 LEG_SCALE = (0.5, 1.5)  # joint angles of a drawn state: standing pose x U[0.5, 1.5]
+FRAMES = ("torso", "travel", "quarters")  # a policy's frame (Walker.frame); the last two draw alike
 
 
 def lift(body: Body, x, rng: np.random.Generator, frame: str = "torso") -> np.ndarray:
@@ -30,6 +31,8 @@ def lift(body: Body, x, rng: np.random.Generator, frame: str = "torso") -> np.nd
     x = np.asarray(x, dtype=np.float64)
     if x.shape != (8,) or not np.all(np.isfinite(x)):
         raise ValueError(f"a quadruped state x_c is 8 finite numbers, got {x}")
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES} (the policy's), got {frame!r}")
     model = body.model
     stand = model.numeric("init_qpos").data  # the model's standing pose, torso 0.55 m up
     full = np.zeros(FULL_DIM)
