@@ -8,8 +8,8 @@ fall counts as a violation, and a second verification judges falls by l alone,
 the paper's failure set), and report mu_eps beside the paper's row. Then the
 filter demo: the PD goal seeker through the obstacle field (FIELD) from random
 starts outside the verified BRT, with and without the SafetyFilterWrapper at
-delta(eps = 1e-3) (and at delta(1e-2)): failures, goal rate, time to goal, and
-a trajectory plot. Verified certificates left in --work-dir are reused.
+delta(eps = 1e-3) (and at delta(1e-3) with falls judged by l, and at delta(1e-2)):
+failures, goal rate, time to goal, and a trajectory plot. Verified certificates left in --work-dir are reused.
 
     python bench/quadruped.py              # the defaults below (hours on 2 cores)
     python bench/quadruped.py --iterations 8000 --samples 40000   # the sizes of the run in RESULTS.md
@@ -92,8 +92,8 @@ def load_verified(path: Path, env, samples: int, beta: float):
 def row_of(cert) -> dict:
     """The table's figures, from what the certificate records of its making."""
     learned, check = cert.provenance["ham_nn"], cert.provenance["verification"]
-    # DeepReach's and the fits' clocks run on across resumed runs; the visits' collection's restarts
-    # (small when it finds its chunks on disk).
+    # Every clock here runs on across resumed runs: DeepReach's, the fits', and the visits' collection's
+    # (its chunks keep their own; chunks from before they did count 0, and then the resumed run's own wall time).
     solve = cert.provenance["solver_info"]["seconds"]
     row = {"training_seconds": learned["collect_seconds"] + learned["h_seconds"] + learned["u_seconds"] + solve,
            "verification_seconds": check["seconds"], "solve_seconds": solve,
@@ -237,9 +237,13 @@ def main() -> None:
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
         raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
     nn = certs["ham-nn"]
-    demo = filter_demo(nn, args.runs, seed=0, thresholds={"filtered, delta(1e-3)": nn.threshold,
-                                                          "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]},
-                       outside=args.outside)
+    # The third threshold: delta(1e-3) verified with falls judged by l alone (the paper's failure set).
+    # A fall from a drawn state is the low-level policy's, not something V can predict, and at 1e-3
+    # the falls set delta; this row shows the filter at the paper's threshold, falls still counted.
+    thresholds = {"filtered, delta(1e-3)": nn.threshold, "filtered, delta(1e-3), falls by l":
+                  rows["ham-nn"]["by_l_delta_0.001"], "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]}
+    thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
+    demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
     figure = BENCH / "results" / "quadruped_filter.png"
     if not args.quick:
         plot(demo, figure)

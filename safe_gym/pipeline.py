@@ -89,7 +89,8 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as wd:
             t0 = time.perf_counter()
             transitions = visited(Path(wd) / "transitions", seed=seed, progress=progress)
-            collect_s = time.perf_counter() - t0
+            # the env's own count of its collection, where it keeps one, survives a resumed run
+            collect_s = transitions.pop("seconds", None) or time.perf_counter() - t0
             learned, learned_info = learn_from_transitions(transitions, problem, hs, work_dir=wd,
                                                            corners_only=method == "ham-ca", seed=seed,
                                                            progress=progress)

@@ -141,7 +141,9 @@ def test_pool_transitions_equal_in_process_ones(tmp_path):
 
 
 def test_visits_resume_to_the_same_collection(tmp_path):
-    from envs.quadruped.visits import COMMANDS, collect_visits, load_visits
+    from safetensors import safe_open
+
+    from envs.quadruped.visits import COMMANDS, collect_visits, collection_seconds, load_visits
 
     path = random_policy(tmp_path / "p.safetensors")
     args = dict(n_chunks=2, runs_per_chunk=1, steps_per_run=4, seed=1, workers=2, policy_path=path, progress=False)
@@ -149,6 +151,10 @@ def test_visits_resume_to_the_same_collection(tmp_path):
     (tmp_path / "v" / "visits_00001.safetensors").unlink()  # an interrupted collection
     again = collect_visits(tmp_path / "v", **args)
     assert all(np.array_equal(first[k], again[k]) for k in first)
+    chunk = [float(safe_open(str(tmp_path / "v" / f"visits_0000{c}.safetensors"), "np").metadata()["seconds"])
+             for c in (0, 1)]
+    # the resumed collection's cost counts the chunk it found on disk, not only the one it redid
+    assert min(chunk) > 0 and collection_seconds(tmp_path / "v", workers=2) == pytest.approx(sum(chunk) / 2)
     assert first["next"].shape[1:] == (len(COMMANDS), FULL_DIM) and len(first["full"]) == len(first["command"])
     with pytest.raises(ValueError, match="other settings"):
         collect_visits(tmp_path / "v", **{**args, "seed": 2})

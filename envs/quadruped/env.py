@@ -170,10 +170,11 @@ class QuadrupedEnv(gym.Env):
         """The data Ham-NN and Ham-CA learn from, for a body whose states are visited,
         not drawn: x [N, 8] visited x_c, flows [N, 6, 8] = (x_c' - x_c) / dt (yaw
         wrapped) under each of ``controls`` [6, 2] (the paper's six commands), and
-        ``corners``, the indices of Ham-CA's four. States with a fallen branch are
+        ``corners``, the indices of Ham-CA's four, and ``seconds``, the collection's
+        cost (``collection_seconds``: it counts resumed chunks). States with a fallen branch are
         left out. The collection (``envs.quadruped.visits``, sized by the env's
         ``visits=`` argument) resumes in ``out_dir``."""
-        from envs.quadruped.visits import COMMANDS, CORNERS, collect_visits, condensed_visits
+        from envs.quadruped.visits import COMMANDS, CORNERS, collect_visits, collection_seconds, condensed_visits
 
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -184,7 +185,9 @@ class QuadrupedEnv(gym.Env):
         x, x_next, ok = condensed_visits(visits, self.encoder, self.frame)
         diff = x_next - x[:, None, :]
         diff[..., 2] = (diff[..., 2] + math.pi) % (2 * math.pi) - math.pi
-        return {"x": x[ok], "flows": diff[ok] / self.dt, "controls": COMMANDS.copy(), "corners": list(CORNERS)}
+        seconds = collection_seconds(out_dir / "visits", self.visit_settings.get("workers", 2))
+        return {"x": x[ok], "flows": diff[ok] / self.dt, "controls": COMMANDS.copy(), "corners": list(CORNERS),
+                "seconds": seconds}
 
     # -- gymnasium ----------------------------------------------------------------------
 

@@ -16,11 +16,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import time
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
 from pathlib import Path
 
 import numpy as np
+from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 from tqdm import tqdm
 
@@ -29,7 +31,7 @@ from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import POLICY_FILE, LowLevelPolicy
 from envs.quadruped.walker import Walker
 
-__all__ = ["COMMANDS", "CORNERS", "collect_visits", "condensed_visits", "load_visits"]
+__all__ = ["COMMANDS", "CORNERS", "collect_visits", "collection_seconds", "condensed_visits", "load_visits"]
 
 # The paper's six commands (v in {high, 0} x yaw rate in {-high, 0, high}), in our command box.
 COMMANDS = np.array([[COMMAND_HIGH[0], COMMAND_LOW[1]], [COMMAND_HIGH[0], 0.0], [COMMAND_HIGH[0], COMMAND_HIGH[1]],
@@ -43,6 +45,7 @@ def _run_chunk(args) -> tuple[int, int]:
     path = Path(out_dir) / f"visits_{chunk:05d}.safetensors"
     if path.exists():
         return chunk, 0
+    started = time.perf_counter()
     rng = np.random.default_rng(np.random.SeedSequence([settings["seed"], chunk]))
     walker = Walker(LowLevelPolicy.load(settings["policy"]))
     dt, period, steps = settings["dt"], settings["period"], settings["steps_per_run"]
@@ -73,7 +76,8 @@ def _run_chunk(args) -> tuple[int, int]:
     arrays = {"full": np.stack(states), "next": np.stack(nexts), "fell": np.array(fells, np.uint8),
               "command": np.stack(current)}
     tmp = path.with_name(path.name + ".tmp")
-    save_file(arrays, str(tmp), metadata={"fingerprint": settings["fingerprint"]})
+    seconds = f"{time.perf_counter() - started:.3f}"  # the chunk's own clock survives a resumed collection
+    save_file(arrays, str(tmp), metadata={"fingerprint": settings["fingerprint"], "seconds": seconds})
     tmp.replace(path)
     return chunk, len(states)
 
@@ -122,6 +126,18 @@ def load_visits(out_dir) -> dict:
     if out["full"].shape[1] != FULL_DIM:
         raise ValueError(f"{out_dir} holds states of {out['full'].shape[1]} numbers, not {FULL_DIM}")
     return out
+
+
+def collection_seconds(out_dir, workers: int = 2) -> float:
+    """The collection's cost in wall seconds, however often it was resumed: the chunks' own
+    seconds summed over ``workers`` (what an uninterrupted collection on that many takes).
+    Chunks written before the chunks kept a clock count 0."""
+    out_dir = Path(out_dir)
+    total = 0.0
+    for path in sorted(out_dir.glob("visits_*.safetensors")):
+        with safe_open(str(path), "np") as f:
+            total += float((f.metadata() or {}).get("seconds", 0.0))
+    return total / max(int(workers), 1)
 
 
 def condensed_visits(visits: dict, encoder, frame: str = "torso") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
