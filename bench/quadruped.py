@@ -56,7 +56,7 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     one with falls as violations, a copy with falls judged by l alone (the paper's failure
     set), both from the same rollouts."""
     path, by_l_path = work / f"{method}.cert", work / f"{method}-falls-by-l.cert"
-    cert, by_l = load_verified(path, env, samples, beta), load_verified(by_l_path, env, samples, beta)
+    cert, by_l = (load_verified(p, env, samples, beta, dr) for p in (path, by_l_path))
     if cert is None or by_l is None:
         made = work / f"{method}-unverified.cert"
         if made.exists():
@@ -81,10 +81,14 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     return cert, row
 
 
-def load_verified(path: Path, env, samples: int, beta: float):
+def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings):
+    """The certificate at ``path`` if it was verified as asked (samples, beta), else None;
+    one made with other DeepReach settings stops the run rather than be reported as this one."""
     if not path.exists():
         return None
     cert = safe_gym.Certificate.load(path, env=env)
+    if cert.provenance["deepreach"] != json.loads(json.dumps(dr.__dict__)):
+        raise SystemExit(f"{path} was made with other DeepReach settings: use another --work-dir")
     done = cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta
     return cert if done else None
 
