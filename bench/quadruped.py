@@ -248,7 +248,9 @@ def main() -> None:
                   rows["ham-nn"]["by_l_delta_0.001"], "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]}
     thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
     demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
-    figure = BENCH / "results" / "quadruped_filter.png"
+    # a policy other than the default gets its own section and files: RESULTS.md keeps both
+    name = "quadruped" if args.policy is None else f"quadruped_{Path(args.policy).stem}"
+    figure = BENCH / "results" / f"{name}_filter.png"
     if not args.quick:
         plot(demo, figure)
     info = machine()
@@ -256,7 +258,8 @@ def main() -> None:
               "filter_outside": args.outside,
               "filter": {k: {m: v for m, v in d.items() if m != "runs"} for k, d in demo.items()}}
     lines = [
-        "## The quadruped (Table I's row) and its filter demo",
+        "## The quadruped (Table I's row) and its filter demo"
+        + ("" if args.policy is None else f": policy `{args.policy}`, autoencoder `{args.encoder}`"),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
@@ -279,7 +282,7 @@ def main() -> None:
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate in value mode with "
               f"`get_state=obstacle_frame_state`, `outside=\"{args.outside}\"`. "
-              "Plot: `bench/results/quadruped_filter.png`.", "",
+              f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
               "|---|---|---|---|---|---|"]
     for name, d in demo.items():
@@ -290,7 +293,7 @@ def main() -> None:
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
-        write("quadruped", result, markdown)
+        write(name, result, markdown)
 
 
 if __name__ == "__main__":
