@@ -249,8 +249,8 @@ def main() -> None:
     thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
     demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
     # a policy other than the default gets its own section and files: RESULTS.md keeps both
-    name = "quadruped" if args.policy is None else f"quadruped_{Path(args.policy).stem}"
-    figure = BENCH / "results" / f"{name}_filter.png"
+    section = "quadruped" if args.policy is None else f"quadruped_{Path(args.policy).stem}"
+    figure = BENCH / "results" / f"{section}_filter.png"
     if not args.quick:
         plot(demo, figure)
     info = machine()
@@ -293,7 +293,7 @@ def main() -> None:
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
-        write(name, result, markdown)
+        write(section, result, markdown)
 
 
 if __name__ == "__main__":
