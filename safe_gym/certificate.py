@@ -105,10 +105,27 @@ class Certificate:
         if wrong:
             raise ValueError(f"this certificate was computed for another problem: {', '.join(wrong)} differ. "
                              f"Certify this env (safe-gym certify) or load the certificate made for it.")
+        self._check_identity(env)
         kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
         if cert_id and kwargs != self.provenance.get("env_kwargs", kwargs):
             warnings.warn(f"env parameters {kwargs} differ from the certificate's "
                           f"{self.provenance.get('env_kwargs')}; the guarantee is for the latter", stacklevel=3)
+
+    def _check_identity(self, env) -> None:
+        """An env that names what it runs inside (``black_box_identity()``: the quadruped's policy
+        and autoencoder) must run what the certificate was made with."""
+        identity = getattr(env.unwrapped, "black_box_identity", None)
+        if identity is None:
+            return
+        theirs, mine = identity(), self.provenance.get("env_identity")
+        if mine is None:
+            warnings.warn(f"this certificate records no black-box identity (made before certificates did), so "
+                          f"it cannot be checked against the env's {theirs}", stacklevel=4)
+        elif mine != theirs:
+            wrong = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            raise ValueError(f"this certificate was computed for another black box: its {', '.join(wrong)} "
+                             f"{[mine.get(k) for k in wrong]} differ from the env's {[theirs.get(k) for k in wrong]}. "
+                             "Certify this env, or make the env with the files the certificate was made with.")
 
     # -- use ---------------------------------------------------------------------------
 

@@ -116,6 +116,8 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     provenance = {
         "env_id": env.spec.id if env.spec else type(env.unwrapped).__name__,
         "env_kwargs": _jsonable(env.spec.kwargs) if env.spec else {},
+        **({"env_identity": env.unwrapped.black_box_identity()}
+           if hasattr(env.unwrapped, "black_box_identity") else {}),
         "method": method, "solver": solver, "grid_shape": list(shape) if solver == "grid" else None,
         "deepreach": _jsonable((deepreach or DeepReachSettings()).__dict__) if solver == "deepreach" else None,
         "horizon": horizon,

@@ -364,6 +364,39 @@ def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_p
     cert.save(tmp_path / "c")
     loaded = safe_gym.Certificate.load(tmp_path / "c", env=small_env)
     assert loaded.value_at(x) == pytest.approx(cert.value_at(x))
+    assert cert.provenance["env_identity"] == small_env.black_box_identity()
+
+
+def test_a_certificate_refuses_an_env_that_runs_another_policy_or_autoencoder(small_env, tmp_path):
+    """The env's arguments do not name a default file's contents; the identity does."""
+    import safe_gym
+    from envs.quadruped.env import QuadrupedEnv
+    from envs.quadruped.latent import Autoencoder
+    from reach.deepreach import DeepReachSettings
+    from reach.training import FitSettings
+    from safe_gym.ham_nn import HamNNSettings
+
+    fit = FitSettings(epochs=1, batch_size=64)
+    hs = HamNNSettings(hidden=(8,), fit=fit, control_hidden=(8,), control_fit=fit)
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
+    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", ham_nn=hs, deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    cert.save(tmp_path / "c")
+    same = QuadrupedEnv(policy=LowLevelPolicy.load(random_policy(tmp_path / "same.safetensors")),
+                        encoder=small_env.encoder)  # the same weights from another file: the same black box
+    safe_gym.Certificate.load(tmp_path / "c", env=same)
+    other_policy = QuadrupedEnv(policy=LowLevelPolicy.load(random_policy(tmp_path / "p2.safetensors", seed=1)),
+                                encoder=small_env.encoder)
+    with pytest.raises(ValueError, match=r"another black box: its policy"):
+        safe_gym.Certificate.load(tmp_path / "c", env=other_policy)
+    fresh = Autoencoder().eval()  # fresh random weights
+    with pytest.raises(ValueError, match=r"another black box: its encoder"):
+        safe_gym.Certificate.load(tmp_path / "c", env=QuadrupedEnv(policy=small_env.walker.policy,
+                                                                    encoder=fresh))
+    del cert.provenance["env_identity"]  # a certificate from before identities: loads, with a warning
+    cert.save(tmp_path / "old")
+    with pytest.warns(UserWarning, match="no black-box identity"):
+        safe_gym.Certificate.load(tmp_path / "old", env=small_env)
 
 
 def test_the_shipped_policy_walks_forward_on_a_forward_command():

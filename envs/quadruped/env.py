@@ -163,6 +163,11 @@ class QuadrupedEnv(gym.Env):
     def failure_margin(self, x):
         return failure_margin(x, self.obstacles, self.obstacle_radius)
 
+    def black_box_identity(self) -> dict:
+        """What the env's arguments do not say: which policy and autoencoder it runs (a default
+        file can change). A certificate records it and refuses an env that runs others."""
+        return {"policy": self.walker.policy.fingerprint(), "encoder": self.encoder.fingerprint()}
+
     def goal_seeking_action(self) -> np.ndarray:
         return goal_seeking_action(self._x, self.goal)
 

@@ -22,6 +22,7 @@ does, its legs relabelled so that |a| <= 45 degrees.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
@@ -104,6 +105,14 @@ class Autoencoder(torch.nn.Module):
     @torch.no_grad()
     def encode(self, feats) -> np.ndarray:
         return self.encoder(torch.as_tensor(np.asarray(feats), dtype=torch.float32)).double().numpy()
+
+    def fingerprint(self) -> str:
+        """A digest of the weights (as ``LowLevelPolicy.fingerprint``: certificates record it)."""
+        h = hashlib.sha256()
+        for k, v in self.state_dict().items():
+            h.update(k.encode())
+            h.update(v.detach().cpu().numpy().tobytes())
+        return h.hexdigest()[:16]
 
     def save(self, path, **meta) -> None:
         save_arrays(path, {k: v.detach().numpy().copy() for k, v in self.state_dict().items()}, meta)

@@ -9,6 +9,8 @@ a few microseconds, which matters in the black box's worker processes.
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 from pathlib import Path
 
@@ -67,6 +69,17 @@ class LowLevelPolicy:
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             h = np.tanh(h @ w.T + b)
         return np.clip(h @ self.weights[-1].T + self.biases[-1], -1.0, 1.0)
+
+    def fingerprint(self) -> str:
+        """A digest of what the policy does (normaliser, layers, and the flags that change how it
+        acts), not of how it was trained: a certificate records it, so that one made under
+        another policy is not taken for this one's."""
+        h = hashlib.sha256()
+        for a in (self.mean, self.var, *self.weights, *self.biases):
+            h.update(np.ascontiguousarray(a, np.float64).tobytes())
+        acting = {k: self.meta.get(k) for k in ("mirror", "quarter_turns", "frame")}
+        h.update(json.dumps({"clip_obs": self.clip_obs, "epsilon": self.epsilon, **acting}, sort_keys=True).encode())
+        return h.hexdigest()[:16]
 
     def save(self, path) -> None:
         tensors = {"obs_mean": self.mean, "obs_var": self.var}
