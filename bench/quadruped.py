@@ -35,6 +35,7 @@ from _report import BENCH, command, machine, write
 
 import safe_gym
 from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margin, obstacle_frame_state
+from envs.quadruped.policy import TRAVEL_POLICY_FILE
 from reach.deepreach import DeepReachSettings
 from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
@@ -208,7 +209,8 @@ def main() -> None:
                          "rate, z_1, z_2; all 0 for none)")
     ap.add_argument("--methods", nargs="+", choices=("ham-nn", "ham-ca"), default=["ham-nn", "ham-ca"],
                     help="the certificates to make (the demo needs ham-nn)")
-    ap.add_argument("--policy", help="the low-level policy file (default: the shipped walker)")
+    ap.add_argument("--policy", help="the low-level policy file (default: Quadruped-v0's, the shipped travel policy; "
+                    "envs/quadruped/data/policy.safetensors for the walker)")
     ap.add_argument("--encoder", help="its autoencoder file (default: the shipped one); give both or neither")
     ap.add_argument("--certify-only", action="store_true",
                     help="certify and verify --methods into --work-dir, then stop: no demo, no report")
@@ -248,8 +250,9 @@ def main() -> None:
                   rows["ham-nn"]["by_l_delta_0.001"], "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]}
     thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
     demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
-    # a policy other than the default gets its own section and files: RESULTS.md keeps both
-    section = "quadruped" if args.policy is None else f"quadruped_{Path(args.policy).stem}"
+    # each policy file its own section and files (quadruped_<file's stem>): RESULTS.md keeps the walker's and
+    # the travel policy's side by side
+    section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}"
     figure = BENCH / "results" / f"{section}_filter.png"
     if not args.quick:
         plot(demo, figure)
@@ -259,7 +262,8 @@ def main() -> None:
               "filter": {k: {m: v for m, v in d.items() if m != "runs"} for k, d in demo.items()}}
     lines = [
         "## The quadruped (Table I's row) and its filter demo"
-        + ("" if args.policy is None else f": policy `{args.policy}`, autoencoder `{args.encoder}`"),
+        + (": the shipped travel policy (the default)" if args.policy is None
+           else f": policy `{args.policy}`, autoencoder `{args.encoder}`"),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "

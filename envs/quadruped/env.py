@@ -1,7 +1,8 @@
 """safe_gym/Quadruped-v0: walk the Ant to a goal past cylindrical obstacles by twist commands.
 
-Action: a twist command (v_x^c [m/s], yaw_rate^c [rad/s]) in the box the
-low-level policy was trained on; each step holds it for ``control_dt`` = 0.1 s
+Action: a twist command (v_x^c [m/s], yaw_rate^c [rad/s]; for a travel-frame
+policy, the default, the speed along the travel heading and the heading's turn
+rate) in the box the low-level policy was trained on; each step holds it for ``control_dt`` = 0.1 s
 (two policy steps of 0.05 s, the policy choosing the joint torques). A command
 outside the box is clipped to it; a NaN or a wrong length raises ValueError.
 
@@ -17,11 +18,14 @@ in the joints' ranges, joint rates zero; the torso raised where a foot would be
 inside the floor); z then is what the autoencoder reads from them, not x_c's z.
 
 The low-level policy and the autoencoder (``policy=``, ``encoder=``: objects or
-files; by default the shipped walker and its autoencoder) go together: under a
-travel-frame policy (``envs.quadruped.locomotion``) x_c's heading is the travel
-heading, its velocities are along and across it, its yaw rate is the heading's
-(the last commanded), and the autoencoder reads the torso's angle to the heading
-as well (``envs.quadruped.latent``).
+files) go together. By default: the shipped travel policy (``TRAVEL_POLICY_FILE``)
+and its autoencoder; ``policy=POLICY_FILE`` gives the shipped walker (the default
+until 2026-12-17), and an omitted ``encoder`` is the shipped one of the policy's
+kind (``LATENT_FILE`` for a torso-frame policy). Under a travel-frame policy
+(``envs.quadruped.locomotion``) x_c's heading is the travel heading, its
+velocities are along and across it, its yaw rate is the heading's (the last
+commanded), and the autoencoder reads the torso's angle to the heading as well
+(``envs.quadruped.latent``).
 
 Failure: inside any obstacle (the torso's centre within ``obstacle_radius`` of
 an obstacle's axis, l(x) = min_k |p - c_k| - r) or fallen (torso below 0.26 m,
@@ -48,10 +52,17 @@ import torch
 from gymnasium import spaces
 
 from envs._task import safety_info
-from envs.quadruped.latent import CONDENSED_NAMES, Autoencoder, condensed, feature_count
+from envs.quadruped.latent import (
+    CONDENSED_NAMES,
+    LATENT_FILE,
+    TRAVEL_LATENT_FILE,
+    Autoencoder,
+    condensed,
+    feature_count,
+)
 from envs.quadruped.lift import lift
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
-from envs.quadruped.policy import LowLevelPolicy
+from envs.quadruped.policy import TRAVEL_POLICY_FILE, LowLevelPolicy
 from envs.quadruped.walker import Walker
 
 __all__ = ["FIELD", "FIELD_GOAL", "QuadrupedEnv", "failure_margin", "field_spacing", "get_full_state",
@@ -123,10 +134,14 @@ class QuadrupedEnv(gym.Env):
                  goal=(2.5, 0.0), start_low=(-2.5, -1.0), start_high=(-2.0, 1.0),
                  policy: LowLevelPolicy | str | Path | None = None, encoder: Autoencoder | str | Path | None = None,
                  visits: dict | None = None) -> None:
-        # a file path keeps the env's arguments plain data (a certificate records them)
+        # a file path keeps the env's arguments plain data (a certificate records them, and the
+        # files' contents as black_box_identity)
+        policy = TRAVEL_POLICY_FILE if policy is None else policy
         self.walker = Walker(LowLevelPolicy.load(policy) if isinstance(policy, (str, Path)) else policy)
-        self.encoder = Autoencoder.load(encoder) if isinstance(encoder, (str, Path)) else encoder or Autoencoder.load()
         self.frame = self.walker.frame
+        if encoder is None:  # the shipped autoencoder of the policy's kind
+            encoder = LATENT_FILE if self.frame == "torso" else TRAVEL_LATENT_FILE
+        self.encoder = Autoencoder.load(encoder) if isinstance(encoder, (str, Path)) else encoder
         n_in = self.encoder.encoder[0].in_features
         if n_in != feature_count(self.frame):
             raise ValueError(f"the autoencoder reads {n_in} features; a {self.frame}-frame policy's states give "
