@@ -44,6 +44,7 @@ than ``field_spacing()`` apart.
 from __future__ import annotations
 
 import math
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -190,8 +191,9 @@ class QuadrupedEnv(gym.Env):
         """The data Ham-NN and Ham-CA learn from, for a body whose states are visited,
         not drawn: x [N, 8] visited x_c, flows [N, 6, 8] = (x_c' - x_c) / dt (yaw
         wrapped) under each of ``controls`` [6, 2] (the paper's six commands), and
-        ``corners``, the indices of Ham-CA's four, and ``seconds``, the collection's
-        cost (``collection_seconds``: it counts resumed chunks). States with a fallen branch are
+        ``corners``, the indices of Ham-CA's four, and ``seconds``, what the data cost
+        (reading x_c included; a resumed collection's chunks counted by their own clocks,
+        ``collection_seconds``). States with a fallen branch are
         left out. The collection (``envs.quadruped.visits``, sized by the env's
         ``visits=`` argument) resumes in ``out_dir``."""
         from envs.quadruped.visits import COMMANDS, CORNERS, collect_visits, collection_seconds, condensed_visits
@@ -200,12 +202,16 @@ class QuadrupedEnv(gym.Env):
         out_dir.mkdir(parents=True, exist_ok=True)
         policy_path = out_dir / "policy.safetensors"
         self.walker.policy.save(policy_path)  # the policy this env walks with, whatever its origin
+        started = time.perf_counter()
         visits = collect_visits(out_dir / "visits", seed=seed, dt=self.dt, policy_path=policy_path, progress=progress,
                                 **self.visit_settings)
+        collecting = time.perf_counter() - started
         x, x_next, ok = condensed_visits(visits, self.encoder, self.frame)
         diff = x_next - x[:, None, :]
         diff[..., 2] = (diff[..., 2] + math.pi) % (2 * math.pi) - math.pi
-        seconds = collection_seconds(out_dir / "visits", self.visit_settings.get("workers", 2))
+        # this call's wall time, its collection counted by the chunks' own clocks where that is more (a resume)
+        chunks = collection_seconds(out_dir / "visits", self.visit_settings.get("workers", 2))
+        seconds = time.perf_counter() - started - collecting + max(chunks, collecting)
         return {"x": x[ok], "flows": diff[ok] / self.dt, "controls": COMMANDS.copy(), "corners": list(CORNERS),
                 "seconds": seconds}
 
