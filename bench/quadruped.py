@@ -61,9 +61,7 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     if cert is None or by_l is None:
         made = work / f"{method}-unverified.cert"
         if made.exists():
-            cert = safe_gym.Certificate.load(made, env=env)
-            if cert.provenance["deepreach"] != json.loads(json.dumps(dr.__dict__)):
-                raise SystemExit(f"{made} was made with other DeepReach settings: use another --work-dir")
+            cert = _made_with(safe_gym.Certificate.load(made, env=env), dr, made)
         else:
             cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
                                                 work_dir=work / method)
@@ -83,15 +81,20 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
 
 
 def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings):
-    """The certificate at ``path`` if it was verified as asked (samples, beta), else None;
-    one made with other DeepReach settings stops the run rather than be reported as this one."""
+    """The certificate at ``path`` if it was verified as asked (samples, beta), else None
+    (and the run stops if DeepReach made it with other settings: ``_made_with``)."""
     if not path.exists():
         return None
-    cert = safe_gym.Certificate.load(path, env=env)
-    if cert.provenance["deepreach"] != json.loads(json.dumps(dr.__dict__)):
-        raise SystemExit(f"{path} was made with other DeepReach settings: use another --work-dir")
+    cert = _made_with(safe_gym.Certificate.load(path, env=env), dr, path)
     done = cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta
     return cert if done else None
+
+
+def _made_with(cert, dr: DeepReachSettings, path: Path):
+    """``cert``, if DeepReach made it with ``dr``; else the run stops rather than report it as this one."""
+    if cert.provenance.get("deepreach") != json.loads(json.dumps(dr.__dict__)):
+        raise SystemExit(f"{path} was made with other DeepReach settings: use another --work-dir")
+    return cert
 
 
 def row_of(cert) -> dict:

@@ -71,6 +71,8 @@ def main() -> None:
     args = ap.parse_args()
     if (args.policy is None) != (args.encoder is None):
         ap.error("--policy and --encoder go together")
+    if args.draws < 1:
+        ap.error(f"--draws must be at least 1, got {args.draws}")
     torch.set_num_threads(1)
     pairs = ([(args.policy, args.encoder)] if args.policy else
              [(TRAVEL_POLICY_FILE, TRAVEL_LATENT_FILE), (POLICY_FILE, LATENT_FILE)])
@@ -88,7 +90,9 @@ def main() -> None:
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
-        write("quadruped_falls", {"machine": info, "command": command(), "rows": rows}, markdown)
+        # one policy's run gets its own section, so that it does not replace the shipped pair's
+        section = "quadruped_falls" + (f"_{Path(args.policy).stem}" if args.policy else "")
+        write(section, {"machine": info, "command": command(), "rows": rows}, markdown)
 
 
 if __name__ == "__main__":

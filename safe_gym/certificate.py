@@ -118,6 +118,8 @@ class Certificate:
         if identity is None:
             return
         theirs, mine = identity(), self.provenance.get("env_identity")
+        if mine is not None and not (isinstance(mine, dict) and all(isinstance(v, str) for v in mine.values())):
+            raise ValueError(f"this certificate's env_identity is not a name -> fingerprint table: {mine!r}")
         if mine is None:
             warnings.warn(f"this certificate records no black-box identity (made before certificates did), so "
                           f"it cannot be checked against the env's {theirs}", stacklevel=4)

@@ -393,6 +393,9 @@ def test_a_certificate_refuses_an_env_that_runs_another_policy_or_autoencoder(sm
     with pytest.raises(ValueError, match=r"another black box: its encoder"):
         safe_gym.Certificate.load(tmp_path / "c", env=QuadrupedEnv(policy=small_env.walker.policy,
                                                                     encoder=fresh))
+    cert.provenance["env_identity"] = "6e180e9ca55503e0"  # not a table: a clear error, not an AttributeError
+    with pytest.raises(ValueError, match="env_identity is not"):
+        cert.bind(small_env)
     del cert.provenance["env_identity"]  # a certificate from before identities: loads, with a warning
     cert.save(tmp_path / "old")
     with pytest.warns(UserWarning, match="no black-box identity"):

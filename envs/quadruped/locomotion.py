@@ -58,7 +58,8 @@ the legs at random, the joints still, the torso already moving), not from the
 standing reset, so that the policy learns to recover from the states its
 certificate is verified from (within the 1 s horizon, under random commands, the
 shipped travel policy's first stage fell from 14 of 600 of them; its second stage,
-fine-tuned with p = 0.3, falls from 5 of 2,000).
+fine-tuned with p = 0.3, from 5 of 2,000, and from 13 of 10,000 in
+``bench/quadruped_falls.py``).
 """
 
 from __future__ import annotations
