@@ -93,10 +93,15 @@ def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) ->
     return cert, cert.provenance["car_table_seconds"]
 
 
-def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, work: str, hold: str) -> dict:
-    cert, train_s = certify(env, method, dr, hs, work)
-    row = {"training_seconds": train_s, "deepreach_seconds": cert.value_function.info["seconds"],
+def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: list[int], work: str,
+        hold: str) -> dict:
+    cert, wall = certify(env, method, dr, hs, work)
+    # Training = the sum of the parts' own clocks, which run on across resumed runs (DeepReach's, the
+    # fits', the collections'), so a certificate finished from an earlier run's checkpoints is counted
+    # whole; wall_seconds is the invocation's that made it.
+    row = {"wall_seconds": wall, "deepreach_seconds": cert.value_function.info["seconds"],
            "final_loss": cert.value_function.info["losses"][-1][1]}
+    row["training_seconds"] = row["deepreach_seconds"]
     if method == "ham-nn":
         info = cert.provenance["ham_nn"]
         row["data_seconds"] = info["collect"]["seconds"] + sum(r.get("augment_seconds", 0) for r in info["rounds"])
@@ -105,15 +110,23 @@ def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: int, wor
         if "control" in info:
             row["data_seconds"] += info["control"]["collect_seconds"]
             row["h_seconds"] += info["control"]["u_seconds"]
+        earlier_solves = sum(r["solve_seconds"] for r in info["rounds"][:-1])  # augmentation rounds' values
+        row["training_seconds"] += row["data_seconds"] + row["h_seconds"] + earlier_solves
     start = time.perf_counter()
-    values, costs, hold_steps = rollout_samples(cert, env, samples, hold=hold)
+    values, costs, hold_steps = rollout_samples(cert, env, max(samples), hold=hold)
     row["verification_seconds"] = time.perf_counter() - start
     row["hold"], row["hold_steps"] = hold, hold_steps
-    for rule in RULES:
-        results = [select_delta(values.numpy(), costs.numpy(), eps, 1e-10, rule) for eps in EPSILONS]
-        row[rule] = {f"mu_{eps:g}": r.mu for eps, r in zip(EPSILONS, results)}
-        row[rule].update({f"delta_{eps:g}": r.delta for eps, r in zip(EPSILONS, results)},
-                         unsafe_samples=results[0].unsafe_samples)
+    # Each N is verified on the first N rollouts of one uniform draw: the smaller N's samples are
+    # a uniform draw too, so each figure is a verification of its own, and they share their states.
+    row["verified"] = {}
+    for n in sorted(samples):
+        v, j = values[:n].numpy(), costs[:n].numpy()
+        row["verified"][str(n)] = by_rule = {}
+        for rule in RULES:
+            results = [select_delta(v, j, eps, 1e-10, rule) for eps in EPSILONS]
+            by_rule[rule] = {f"mu_{eps:g}": r.mu for eps, r in zip(EPSILONS, results)}
+            by_rule[rule].update({f"delta_{eps:g}": r.delta for eps, r in zip(EPSILONS, results)},
+                                 unsafe_samples=results[0].unsafe_samples)
     print(method, row, flush=True)
     return row
 
@@ -136,13 +149,21 @@ def main() -> None:
                     help="u_psi: 0 regresses the maximising control (the paper's), n classifies over an n x n grid")
     ap.add_argument("--control-data", default="gradients", choices=["dataset", "gradients"],
                     help="u_psi's samples: H_nu's data, or new ones at the solved value's gradients")
+    ap.add_argument("--control-hidden", type=int, nargs="+", default=[64, 64], metavar="WIDTH",
+                    help="u_psi's hidden layers")
+    ap.add_argument("--control-epochs", type=int, default=30, help="u_psi's epochs")
+    ap.add_argument("--control-states", type=int, default=None,
+                    help="with --control-data gradients: u_psi's new samples, and each augmentation round's "
+                         "(HamNNSettings.augment_states; default --states)")
     ap.add_argument("--widen", type=float, nargs=6, default=[0.0, 0.0, 0.0, 0.0, 2.0, 0.5], metavar="W",
                     help="train DeepReach (and Ham-NN's data) on the box extended by W_i past both faces of each "
                          "coordinate (0 for the heading; all 0: the paper's box); verification stays on the "
                          "paper's box")
     ap.add_argument("--focus-fraction", type=float, default=0.5,
                     help="with --widen: the share of each iteration's states drawn in the paper's box")
-    ap.add_argument("--samples", type=int, default=300_000)
+    ap.add_argument("--samples", type=int, nargs="+", default=[300_000],
+                    help="verification rollouts N; several: one draw of the largest, each N verified on its "
+                         "first N (300,000 is the paper code's N, 3,000,000 the paper's text)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
                     help="the verification rollouts' safe action: held for the env's control period, "
@@ -154,7 +175,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.quick:
         args.iterations, args.points, args.states, args.controls, args.epochs, args.samples = 200, 500, 5000, 100, 2, \
-            30_000
+            [30_000]
+    if min(args.samples) < 1:
+        ap.error(f"--samples must be positive, got {args.samples}")
     torch.set_num_threads(args.threads)
     env = gym.make("safe_gym/SlipCar-v0")
     pretrain = min(1000, args.iterations // 10)
@@ -166,7 +189,9 @@ def main() -> None:
     hs = HamNNSettings(n_states=args.states, n_controls=args.controls, chunk_states=min(10_000, args.states),
                        fit=FitSettings(epochs=args.epochs, batch_size=1024, patience=15),
                        augment_rounds=args.augment_rounds, control_grid=args.control_grid,
-                       control_data=args.control_data)
+                       control_data=args.control_data, control_hidden=tuple(args.control_hidden),
+                       control_fit=FitSettings(epochs=args.control_epochs, batch_size=1000),
+                       augment_states=args.control_states)
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work_dir or tmp
@@ -184,22 +209,26 @@ def main() -> None:
         f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
         f"{args.value_scale:g}{widened}. Ham-NN: "
         f"{args.states:,} states x {args.controls:,} controls, support H_nu 3x128, {args.epochs} epochs, "
-        f"{args.augment_rounds} augmentation round(s), u_psi 64-64 "
+        f"{args.augment_rounds} augmentation round(s), u_psi {'-'.join(map(str, args.control_hidden))} "
+        f"({args.control_epochs} epochs) "
         f"{CONTROL_TEXT[args.control_grid > 0].format(n=args.control_grid)} on "
-        f"{DATA_TEXT[args.control_data]}. Verification: N = {args.samples:,}, beta = 1e-10, "
+        f"{DATA_TEXT[args.control_data]}. Verification: N = {' and '.join(f'{n:,}' for n in sorted(args.samples))}"
+        f"{' (each N on the first N rollouts of one draw)' if len(args.samples) > 1 else ''}, beta = 1e-10, "
         f"{HOLD_TEXT[args.hold]}. mu = % of the box outside the verified safe set.",
         "",
-        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) "
+        "| method | N | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) "
         "| verification (s) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for name, r in rows.items():
-        j, c = r["joint"], r["conditional"]
-        lines.append(f"| {name} | {j['mu_0.01']:.2f} % | {j['mu_0.001']:.2f} % | {c['mu_0.01']:.2f} % / "
-                     f"{c['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | {r['verification_seconds']:.0f} |")
+        for n, by_rule in r["verified"].items():
+            j, c = by_rule["joint"], by_rule["conditional"]
+            lines.append(f"| {name} | {int(n):,} | {j['mu_0.01']:.2f} % | {j['mu_0.001']:.2f} % | "
+                         f"{c['mu_0.01']:.2f} % / {c['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
+                         f"{r['verification_seconds']:.0f} |")
     lines += [
-        "| Ham-NN, paper (GPU) | 3.48 % | 4.33 % | | 5400 | |",
-        "| Ham-CA, paper (GPU) | 3.91 % | 10.30 % | | 1800 | |",
+        "| Ham-NN, paper (GPU) | 300,000 (the code; the text: 3,000,000) | 3.48 % | 4.33 % | | 5400 | |",
+        "| Ham-CA, paper (GPU) | 300,000 (the code; the text: 3,000,000) | 3.91 % | 10.30 % | | 1800 | |",
         "",
         "Target (issue 6): Ham-NN at or below the paper's mu at both epsilons. Training: the run's own clock "
         "(data, H_nu, DeepReach, u_psi) on these 2 cores.",

@@ -57,11 +57,11 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     one with falls as violations, a copy with falls judged by l alone (the paper's failure
     set), both from the same rollouts."""
     path, by_l_path = work / f"{method}.cert", work / f"{method}-falls-by-l.cert"
-    cert, by_l = (load_verified(p, env, samples, beta, dr) for p in (path, by_l_path))
+    cert, by_l = (load_verified(p, env, samples, beta, dr, hs) for p in (path, by_l_path))
     if cert is None or by_l is None:
         made = work / f"{method}-unverified.cert"
         if made.exists():
-            cert = _made_with(safe_gym.Certificate.load(made, env=env), dr, made)
+            cert = _made_with(safe_gym.Certificate.load(made, env=env), dr, hs, made)
         else:
             cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
                                                 work_dir=work / method)
@@ -80,20 +80,23 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     return cert, row
 
 
-def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings):
+def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings, hs: HamNNSettings):
     """The certificate at ``path`` if it was verified as asked (samples, beta), else None
-    (and the run stops if DeepReach made it with other settings: ``_made_with``)."""
+    (and the run stops if it was made with other settings: ``_made_with``)."""
     if not path.exists():
         return None
-    cert = _made_with(safe_gym.Certificate.load(path, env=env), dr, path)
+    cert = _made_with(safe_gym.Certificate.load(path, env=env), dr, hs, path)
     done = cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta
     return cert if done else None
 
 
-def _made_with(cert, dr: DeepReachSettings, path: Path):
-    """``cert``, if DeepReach made it with ``dr``; else the run stops rather than report it as this one."""
+def _made_with(cert, dr: DeepReachSettings, hs: HamNNSettings, path: Path):
+    """``cert``, if it was made with DeepReach settings ``dr`` and Ham-NN settings ``hs`` (its
+    estimator's fits); else the run stops rather than report it as this one."""
     if cert.provenance.get("deepreach") != json.loads(json.dumps(dr.__dict__)):
         raise SystemExit(f"{path} was made with other DeepReach settings: use another --work-dir")
+    if (cert.provenance.get("ham_nn") or {}).get("settings") != json.loads(json.dumps(hs.to_json())):
+        raise SystemExit(f"{path} was made with other Ham-NN settings: use another --work-dir")
     return cert
 
 

@@ -153,20 +153,24 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
         part = [None if t is None else t[sl].double() for t in (states, gradients)]
         return i, *part, sl.stop - sl.start
 
-    started, done_queries = time.perf_counter(), 0
+    # seconds_total: the labelling's clock over every run, written after each chunk, so that a
+    # collection cut short and resumed still counts what its first part cost
+    before = manifest.get("info", {})
+    base = before.get("seconds_total", before.get("seconds_last_run", 0.0))
+    started, done_queries, chunks = time.perf_counter(), 0, 0
     bar = tqdm(total=n_states, initial=n_states - sum(inputs(i)[3] for i in todo),
                disable=not progress, unit="state", desc="Algorithm 1")
     for _, rows in _run(job, [inputs(i) for i in todo], backend, workers):
         done_queries += rows * (n_controls + 2 * problem.control_dim * refine_steps)
-        bar.update(rows)
-        bar.set_postfix_str(f"{done_queries / (time.perf_counter() - started):.3g} queries/s")
-    bar.close()
-    seconds = time.perf_counter() - started
-    if todo:
+        chunks += 1
+        seconds = time.perf_counter() - started
         manifest["info"] = {"seconds_last_run": seconds, "queries_last_run": done_queries,
                             "queries_per_second": done_queries / seconds if seconds > 0 else None,
-                            "chunks_last_run": len(todo)}
+                            "chunks_last_run": chunks, "seconds_total": base + seconds}
         _write_json(out / "manifest.json", manifest)
+        bar.update(rows)
+        bar.set_postfix_str(f"{done_queries / seconds:.3g} queries/s")
+    bar.close()
     return Dataset.load(out)
 
 

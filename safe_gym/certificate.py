@@ -123,11 +123,16 @@ class Certificate:
         if mine is None:
             warnings.warn(f"this certificate records no black-box identity (made before certificates did), so "
                           f"it cannot be checked against the env's {theirs}", stacklevel=4)
-        elif mine != theirs:
-            wrong = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+            return
+        wrong = sorted(k for k in mine if mine[k] != theirs.get(k))
+        if wrong:
             raise ValueError(f"this certificate was computed for another black box: its {', '.join(wrong)} "
-                             f"{[mine.get(k) for k in wrong]} differ from the env's {[theirs.get(k) for k in wrong]}. "
+                             f"{[mine[k] for k in wrong]} differ from the env's {[theirs.get(k) for k in wrong]}. "
                              "Certify this env, or make the env with the files the certificate was made with.")
+        unrecorded = sorted(set(theirs) - set(mine))
+        if unrecorded:  # made before the env named these parts: what it names is checked, these cannot be
+            warnings.warn(f"this certificate records no {', '.join(unrecorded)} of its black box (made before "
+                          f"the env named them), so those are not checked", stacklevel=4)
 
     # -- use ---------------------------------------------------------------------------
 

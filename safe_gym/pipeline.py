@@ -142,8 +142,9 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
                    chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, face_fraction=hs.face_fraction,
                    compile=compile,
                    progress=progress)
-    info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=time.perf_counter() - started),
-            "rounds": []}
+    # what the data cost: this call's wall time, or the labelling's own clock where a resumed collection makes it more
+    seconds = max(time.perf_counter() - started, data.info.get("seconds_total", 0.0))
+    info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}
     value = None
     quarter = [problem.horizon * k / 4 for k in (1, 2, 3)]  # the gradients' times, besides t = 0
     for r in range(hs.augment_rounds + 1):
@@ -153,7 +154,7 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
             extra = augmentation_data(box, problem, value, hs, seed + r, out_dir=work_dir / f"augment_{r}",
                                       times=(0.0, *quarter), progress=progress, compile=compile)
             data = data.merged(extra)
-            info["rounds"][-1]["augment_seconds"] = time.perf_counter() - t0
+            info["rounds"][-1]["augment_seconds"] = max(time.perf_counter() - t0, extra.info.get("seconds_total", 0.0))
         estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=work_dir, tag=str(r),
                                                 with_control=last and hs.control_data == "dataset", blackbox=box,
                                                 progress=progress)
@@ -168,7 +169,7 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
         control_data = augmentation_data(box, problem, value, labelled, seed + hs.augment_rounds + 1,
                                          out_dir=work_dir / "control_data", times=(0.0, *quarter), progress=progress,
                                          compile=compile)
-        collect_s = time.perf_counter() - t0
+        collect_s = max(time.perf_counter() - t0, control_data.info.get("seconds_total", 0.0))
         estimator, u_info = learn_control(estimator, control_data, problem, hs, work_dir=work_dir, blackbox=box,
                                           progress=progress)
         info["control"] = dict(u_info, collect_seconds=collect_s)

@@ -1,5 +1,6 @@
 """Ham-NN: Algorithm 1's collection, H_nu and u_psi, the pipeline and its files."""
 
+import json
 from dataclasses import replace
 
 import gymnasium as gym
@@ -77,8 +78,14 @@ def test_collection_resumes_exactly_after_an_interrupt(tmp_path):
     assert written == ["chunk_00000.safetensors", "chunk_00001.safetensors"]
     with pytest.raises(ValueError, match="missing or incomplete"):
         Dataset.load(tmp_path / "cut")
+    # the cut run's clock is in its manifest, written after each chunk
+    first = json.loads((tmp_path / "cut" / "manifest.json").read_text())["info"]
+    assert first["chunks_last_run"] == 2 and first["seconds_total"] == first["seconds_last_run"] > 0
     resumed = small(tmp_path, "cut")
     assert same(whole, resumed)
+    # the resumed run labelled four chunks; the clock counts the cut run's two too
+    assert resumed.info["chunks_last_run"] == 4
+    assert resumed.info["seconds_total"] == pytest.approx(first["seconds_total"] + resumed.info["seconds_last_run"])
     assert same(whole, small(tmp_path, "again"))  # same seed, same data
     assert not torch.equal(whole.x, small(tmp_path, "other", seed=4).x)
     with pytest.raises(ValueError, match="other arguments"):

@@ -393,6 +393,14 @@ def test_a_certificate_refuses_an_env_that_runs_another_policy_or_autoencoder(sm
     with pytest.raises(ValueError, match=r"another black box: its encoder"):
         safe_gym.Certificate.load(tmp_path / "c", env=QuadrupedEnv(policy=small_env.walker.policy,
                                                                     encoder=fresh))
+    assert set(cert.provenance["env_identity"]) == {"policy", "encoder", "body"}
+    identity = dict(cert.provenance["env_identity"])
+    cert.provenance["env_identity"] = dict(identity, body="0" * 16)  # another ant.xml
+    with pytest.raises(ValueError, match=r"another black box: its body"):
+        cert.bind(small_env)
+    cert.provenance["env_identity"] = {k: v for k, v in identity.items() if k != "body"}  # from before bodies
+    with pytest.warns(UserWarning, match="records no body"):
+        cert.bind(small_env)
     cert.provenance["env_identity"] = "6e180e9ca55503e0"  # not a table: a clear error, not an AttributeError
     with pytest.raises(ValueError, match="env_identity is not"):
         cert.bind(small_env)

@@ -22,13 +22,15 @@ command (2). Setting it and stepping is deterministic (MuJoCo is).
 
 from __future__ import annotations
 
+import hashlib
 import math
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
-__all__ = ["ACTION_DIM", "FULL_DIM", "HEADING", "PROPRIO_DIM", "Body", "heading_frame_velocity", "model_path", "yaw_of"]
+__all__ = ["ACTION_DIM", "FULL_DIM", "HEADING", "PROPRIO_DIM", "Body", "heading_frame_velocity", "model_fingerprint",
+           "model_path", "yaw_of"]
 
 ACTION_DIM = 8
 NQ, NV = 15, 14
@@ -49,6 +51,12 @@ def model_path() -> Path:
     if not path.exists():
         raise FileNotFoundError(f"{path} is missing: install gymnasium[mujoco] (safe-gym[mujoco])")
     return path
+
+
+def model_fingerprint() -> str:
+    """16 hex digits of sha256 over ant.xml's bytes: a Gymnasium release that edits the body
+    makes another black box."""
+    return hashlib.sha256(model_path().read_bytes()).hexdigest()[:16]
 
 
 def yaw_of(quat) -> float:

@@ -53,6 +53,7 @@ import torch
 from gymnasium import spaces
 
 from envs._task import safety_info
+from envs.quadruped.body import model_fingerprint
 from envs.quadruped.latent import (
     CONDENSED_NAMES,
     LATENT_FILE,
@@ -181,8 +182,10 @@ class QuadrupedEnv(gym.Env):
 
     def black_box_identity(self) -> dict:
         """What the env's arguments do not say: which policy and autoencoder it runs (a default
-        file can change). A certificate records it and refuses an env that runs others."""
-        return {"policy": self.walker.policy.fingerprint(), "encoder": self.encoder.fingerprint()}
+        file can change) and which body (Gymnasium's ant.xml). A certificate records it and
+        refuses an env that runs others."""
+        return {"policy": self.walker.policy.fingerprint(), "encoder": self.encoder.fingerprint(),
+                "body": model_fingerprint()}
 
     def goal_seeking_action(self) -> np.ndarray:
         return goal_seeking_action(self._x, self.goal)
