@@ -218,6 +218,9 @@ def main() -> None:
     ap.add_argument("--policy", help="the low-level policy file (default: Quadruped-v0's, the shipped travel policy; "
                     "envs/quadruped/data/policy.safetensors for the walker)")
     ap.add_argument("--encoder", help="its autoencoder file (default: the shipped one); give both or neither")
+    ap.add_argument("--control-data", choices=("dataset", "gradients"), default="dataset",
+                    help="where u_psi learns: H_nu's random unit costates at the visited states, or the solved "
+                         "value's gradients there (HamNNSettings.control_data)")
     ap.add_argument("--certify-only", action="store_true",
                     help="certify and verify --methods into --work-dir, then stop: no demo, no report")
     ap.add_argument("--quick", action="store_true")
@@ -238,7 +241,7 @@ def main() -> None:
                            counter_end=args.iterations - pre, lr=1e-4, lr_decay=0.99995,
                            gradient_penalty=tuple(args.gradient_penalty) if any(args.gradient_penalty) else None)
     fit = FitSettings(epochs=5 if args.quick else 60, batch_size=1024, patience=10)
-    hs = HamNNSettings(fit=fit, control_fit=fit)
+    hs = HamNNSettings(fit=fit, control_fit=fit, control_data=args.control_data)
     work = Path(args.work_dir)
     rows, certs = {}, {}
     for method in args.methods:
@@ -273,8 +276,9 @@ def main() -> None:
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
-        f"{tuple(args.gradient_penalty)} on (dV/dx_i)^2; verification "
-        f"{args.samples:,} env rollouts, beta = {args.beta:g}.",
+        f"{tuple(args.gradient_penalty)} on (dV/dx_i)^2; u_psi trained on "
+        f"{'the value gradients at the visited states' if args.control_data == 'gradients' else 'random unit costates'}"
+        f"; verification {args.samples:,} env rollouts, beta = {args.beta:g}.",
         "",
         "mu = % of the box outside the verified safe set. A fall counts as a violation whatever V (the env's "
         "failure); the last two columns verify the same certificate with a rollout that falls judged by l alone "

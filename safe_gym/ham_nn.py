@@ -24,8 +24,8 @@ from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_
 from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.training import FitSettings
 
-__all__ = ["HamNNSettings", "augmentation_data", "control_grid", "gradient_costates", "learn_control",
-           "learn_from_transitions", "learn_hamiltonian"]
+__all__ = ["HamNNSettings", "augmentation_data", "control_from_transitions", "control_grid", "gradient_costates",
+           "learn_control", "learn_from_transitions", "learn_hamiltonian"]
 
 CONTROL_DATA = ("dataset", "gradients")
 
@@ -52,7 +52,9 @@ class HamNNSettings:
     "gradients" (``augment_states`` new states at the final solved value's
     gradients over the horizon, where the safe policy queries it; the paper's
     car trains u_psi on value-gradient samples; with a control_grid these are
-    drawn with one random control each, since the grid relabels them). augment_rounds: Remark 1's rounds (each
+    drawn with one random control each, since the grid relabels them; for an env
+    that gives visited transitions, the visited states at the value's gradients,
+    labelled with their recorded flows: ``control_from_transitions``). augment_rounds: Remark 1's rounds (each
     labels ``augment_states`` new uniform states at the solved value's
     gradient times (1 + augment_noise * N(0, 1)), adds them to the data,
     retrains H_nu and solves again).
@@ -148,6 +150,13 @@ def learn_control(estimator: NeuralHamiltonian, data: Dataset, problem: ReachPro
     return estimator.with_control(u_net, None if grid is None else grid.tolist()), info
 
 
+def _kept(transitions: dict, corners_only: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """(controls [K, m], flows [N, K, n]) of the method: all the recorded controls, or Ham-CA's corners."""
+    keep = list(transitions["corners"]) if corners_only else list(range(len(transitions["controls"])))
+    controls = torch.as_tensor(transitions["controls"], dtype=torch.float64)[keep]
+    return controls, torch.as_tensor(transitions["flows"], dtype=torch.float64)[:, keep]
+
+
 def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: HamNNSettings, *, work_dir,
                            corners_only: bool = False, costates: int = 4, seed: int = 0,
                            progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
@@ -156,22 +165,25 @@ def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: H
     x [N, n], flows [N, K, n], controls [K, m], corners). Each state gets
     ``costates`` unit costates (``reach.dataset.label_transitions``); H_nu is the
     support function of K learned velocity vectors (exact for K controls), u_psi a
-    classifier over the controls."""
+    classifier over the controls on the same samples; with ``control_data="gradients"``
+    no u_psi yet (``control_from_transitions`` trains it once the value is solved)."""
     work_dir = Path(work_dir)
-    keep = list(transitions["corners"]) if corners_only else list(range(len(transitions["controls"])))
-    controls = torch.as_tensor(transitions["controls"], dtype=torch.float64)[keep]
-    flows = torch.as_tensor(transitions["flows"], dtype=torch.float64)[:, keep]
+    controls, flows = _kept(transitions, corners_only)
     data = label_transitions(torch.as_tensor(transitions["x"]), flows, controls, costates, seed)
     tag = "ca" if corners_only else "nn"
     started = time.perf_counter()
     h_net, h_hist = train_hamiltonian(data, problem, settings.hidden, settings.fit, architecture="support",
-                                      vertices=len(keep), checkpoint=work_dir / f"h_net_{tag}.ckpt", progress=progress)
+                                      vertices=len(controls), checkpoint=work_dir / f"h_net_{tag}.ckpt",
+                                      progress=progress)
     info = {"samples": len(data), "controls": controls.tolist(), "h_net": _summary(h_hist),
             "h_seconds": time.perf_counter() - started + h_hist["resumed_seconds"]}
-    started = time.perf_counter()
-    u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=controls,
-                                  checkpoint=work_dir / f"u_net_{tag}.ckpt", progress=progress)
-    info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started + u_hist["resumed_seconds"])
+    u_net = None
+    if settings.control_data == "dataset":
+        started = time.perf_counter()
+        u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit,
+                                      control_set=controls, checkpoint=work_dir / f"u_net_{tag}.ckpt",
+                                      progress=progress)
+        info.update(u_net=_summary(u_hist), u_seconds=time.perf_counter() - started + u_hist["resumed_seconds"])
     estimator = NeuralHamiltonian(h_net, problem.control_box, u_net, dissipation=settings.dissipation,
                                   flow_bound=data.flow_abs_max.amax(0).tolist(), margin=settings.margin,
                                   control_set=controls.tolist())
@@ -180,6 +192,44 @@ def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: H
                                             settings.calibrated_margin)
         info["margin"] = estimator.margin
     return estimator, info
+
+
+def control_from_transitions(estimator: NeuralHamiltonian, transitions: dict, problem: ReachProblem, value,
+                             settings: HamNNSettings, *, work_dir, corners_only: bool = False, times=(0.0,),
+                             ignore: tuple[int, ...] = (), progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+    """``estimator`` with u_psi trained where the safe policy asks it: at every visited
+    state, the solved value's gradient at each of ``times``, labelled with the recorded
+    flows (argmax_k <grad V, f_k>: exact for the K controls; checkpoint
+    ``work_dir/u_net_<tag>_gradients.ckpt``). Random unit costates, which H_nu learns
+    from, rarely point where grad V does (the positions' components dominate it).
+
+    ``ignore``: coordinates whose gradient components the labels leave out (u_psi
+    still sees the whole gradient): those the value was trained flat along (a
+    DeepReach gradient penalty), where what is left of dV/dx_i is noise that their
+    flows, the fastest of the state, would turn into the label (the quadruped's
+    yaw rate, the last command, moves 20/s when the command turns about)."""
+    started = time.perf_counter()
+    Path(work_dir).mkdir(parents=True, exist_ok=True)
+    controls, flows = _kept(transitions, corners_only)
+    x = torch.as_tensor(transitions["x"], dtype=torch.float64)
+    kept = torch.ones(x.shape[1], dtype=torch.float64)
+    kept[list(ignore)] = 0.0
+    parts = {"x": [], "p": [], "p_norm": [], "h": [], "u": [], "flow_abs_max": []}
+    for t in times:
+        g = torch.cat([value.grad(c, t).double() for c in x.split(65536)])
+        norm = torch.linalg.vector_norm(g, dim=1)
+        ok = (norm > 1e-9) & (torch.linalg.vector_norm(g * kept, dim=1) > 1e-9)  # flat: no direction to label
+        p = g[ok] / norm[ok, None]
+        h, idx = torch.einsum("bkn,bn->bk", flows[ok], p * kept).max(1)
+        for key, part in zip(parts, (x[ok], p, norm[ok], h, controls[idx], flows[ok].abs().amax(1))):
+            parts[key].append(part)
+    data = Dataset(**{key: torch.cat(part) for key, part in parts.items()}, settings={"times": list(times)})
+    tag = "ca" if corners_only else "nn"
+    u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=controls,
+                                  checkpoint=Path(work_dir) / f"u_net_{tag}_gradients.ckpt", progress=progress)
+    info = {"u_net": _summary(u_hist), "u_samples": len(data), "u_times": list(times), "u_ignored": list(ignore),
+            "u_seconds": time.perf_counter() - started + u_hist["resumed_seconds"]}
+    return estimator.with_control(u_net, controls.tolist()), info
 
 
 def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings: HamNNSettings, seed: int, *,

@@ -19,7 +19,14 @@ from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, problem_data
 from safe_gym.estimators import make_estimator
-from safe_gym.ham_nn import HamNNSettings, augmentation_data, learn_control, learn_from_transitions, learn_hamiltonian
+from safe_gym.ham_nn import (
+    HamNNSettings,
+    augmentation_data,
+    control_from_transitions,
+    learn_control,
+    learn_from_transitions,
+    learn_hamiltonian,
+)
 from safe_gym.problem import problem_from_env
 
 __all__ = ["compute_certificate"]
@@ -98,6 +105,15 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
             t0 = time.perf_counter()
             value = solve_with(learned, tag=Path(wd) / f"value_{method}")
             learned_info["solve_seconds"] = time.perf_counter() - t0
+            if hs.control_data == "gradients":  # u_psi where the safe policy asks it, as for drawn states
+                quarter = [horizon * k / 4 for k in (1, 2, 3)]
+                # the labels leave out what DeepReach was told to keep V flat along (its gradient penalty)
+                penalty = (deepreach.gradient_penalty if solver == "deepreach" and deepreach else None) or ()
+                flat = tuple(i for i, w in enumerate(penalty) if w > 0)
+                learned, u_info = control_from_transitions(learned, transitions, problem, value, hs, work_dir=wd,
+                                                           corners_only=method == "ham-ca", times=(0.0, *quarter),
+                                                           ignore=flat, progress=progress)
+                learned_info.update(u_info)
     elif method == "ham-nn":
         if checkpoint is not None:
             raise ValueError("checkpoint= resumes one solve; method='ham-nn' solves per round: pass work_dir=")

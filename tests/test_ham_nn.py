@@ -451,3 +451,38 @@ def test_ham_nn_learns_on_the_widened_box_deepreach_trains_on(tmp_path):
     for part in ("data", "control_data"):
         x = Dataset.load(tmp_path / part).x
         assert float(x[:, 0].max()) > high[0] + 0.5 and float(x[:, 2].max()) <= high[2]
+
+
+def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_gradients(tmp_path):
+    """Visited states, three recorded flows each, a value whose gradient is (1, 1) everywhere:
+    <p, f_k> is c_k + x_0 d_k over sqrt 2, so the maximiser changes with x_0 (k = 2 below 0.5,
+    k = 0 above)."""
+    from safe_gym.ham_nn import control_from_transitions
+
+    class Linear:
+        def grad(self, x, t=0.0):
+            return torch.ones_like(x)
+
+    x = 2 * torch.rand(4000, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64) - 1
+    c, d = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64), torch.tensor([1.0, 0.0, -1.0], dtype=torch.float64)
+    flows = torch.zeros(4000, 3, 2, dtype=torch.float64)
+    flows[:, :, 0] = c + x[:, :1] * d
+    controls = torch.tensor([[-1.0], [0.0], [1.0]], dtype=torch.float64)
+    transitions = {"x": x, "flows": flows, "controls": controls, "corners": [0, 2]}
+    h_net, _ = train_hamiltonian(label_transitions(x, flows, controls), PROBLEM, (8,),
+                                 FitSettings(epochs=1, batch_size=256), architecture="support", vertices=3,
+                                 progress=False)
+    base = NeuralHamiltonian(h_net, PROBLEM.control_box, control_set=controls.tolist())
+    hs = HamNNSettings(control_hidden=(32, 32), control_fit=FitSettings(epochs=40, batch_size=256, patience=40))
+    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path,
+                                         times=(0.0, 0.5), progress=False)
+    assert info["u_samples"] == 8000 and info["u_times"] == [0.0, 0.5]
+    probe = torch.tensor([[-0.8, 0.0], [0.0, 0.3], [0.9, -0.5]], dtype=torch.float64)
+    u = est.optimal_control(probe, torch.ones_like(probe))
+    assert u[:, 0].tolist() == [1.0, 1.0, -1.0]  # k = 2 (u = 1) below x_0 = 0.5, k = 0 (u = -1) above
+    # ignoring x_0's component, the labels see <p, f_k> = 0 for every k: no direction, no sample
+    flows[:, :, 1] = torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)  # now coordinate 1 picks k = 2
+    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path / "ignore",
+                                         ignore=(0,), progress=False)
+    assert info["u_ignored"] == [0]
+    assert est.optimal_control(probe, torch.ones_like(probe))[:, 0].tolist() == [1.0, 1.0, 1.0]

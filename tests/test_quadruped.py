@@ -340,8 +340,9 @@ def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
             env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls=bad)
 
 
-@pytest.mark.parametrize("method", ["ham-ca", "ham-nn"])
-def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method):
+@pytest.mark.parametrize("method, control_data", [("ham-ca", "dataset"), ("ham-nn", "dataset"),
+                                                  ("ham-nn", "gradients")])
+def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method, control_data):
     import safe_gym
     from reach.deepreach import DeepReachSettings
     from reach.training import FitSettings
@@ -349,12 +350,16 @@ def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_p
     from safe_gym.verification import verify_certificate
 
     fit = FitSettings(epochs=2, batch_size=64)
-    hs = HamNNSettings(hidden=(16,), fit=fit, control_hidden=(16,), control_fit=fit)
+    hs = HamNNSettings(hidden=(16,), fit=fit, control_hidden=(16,), control_fit=fit, control_data=control_data)
     dr = DeepReachSettings(width=16, numpoints=64, iterations=6, pretrain_iters=2, counter_end=4, checkpoint_every=3)
     cert = safe_gym.compute_certificate(small_env, method=method, solver="deepreach", ham_nn=hs, deepreach=dr,
                                         work_dir=tmp_path / "w", progress=False)
     info = cert.provenance["ham_nn"]
     assert len(info["controls"]) == (4 if method == "ham-ca" else 6) and info["samples"] > 0
+    # u_psi at the solved value's gradients: the visited states once per time (0 and the quarters)
+    assert ("u_times" in info) == (control_data == "gradients") and info["u_net"]["n_train"] > 0
+    if control_data == "gradients":
+        assert info["u_times"] == [0.0, 0.25, 0.5, 0.75] and 0 < info["u_samples"] <= 4 * info["samples"] // 4
     x = np.array([1.0, 1.0, 0.3, 0.5, 0.0, 0.0, 0.0, 0.0])
     assert np.isfinite(cert.value_at(x))
     action = cert.safe_action_at(x).tolist()
