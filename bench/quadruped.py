@@ -259,9 +259,10 @@ def main() -> None:
                   rows["ham-nn"]["by_l_delta_0.001"], "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]}
     thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
     demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
-    # each policy file its own section and files (quadruped_<file's stem>): RESULTS.md keeps the walker's and
-    # the travel policy's side by side
-    section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}"
+    # each policy file its own section and files (quadruped_<file's stem>, _gradients for u_psi trained at the
+    # value's gradients): RESULTS.md keeps the walker's and the travel policy's side by side
+    section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + (
+        "_gradients" if args.control_data == "gradients" else "")
     figure = BENCH / "results" / f"{section}_filter.png"
     if not args.quick:
         plot(demo, figure)
@@ -272,7 +273,8 @@ def main() -> None:
     lines = [
         "## The quadruped (Table I's row) and its filter demo"
         + (": the shipped travel policy (the default)" if args.policy is None
-           else f": policy `{args.policy}`, autoencoder `{args.encoder}`"),
+           else f": policy `{args.policy}`, autoencoder `{args.encoder}`")
+        + (", u_psi at the value's gradients" if args.control_data == "gradients" else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
