@@ -174,8 +174,8 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
-        args.iterations, args.points, args.states, args.controls, args.epochs, args.samples = 200, 500, 5000, 100, 2, \
-            [30_000]
+        args.iterations, args.points, args.states, args.controls, args.epochs = 200, 500, 5000, 100, 2
+        args.samples = sorted({min(n, 30_000) for n in args.samples})
     if min(args.samples) < 1:
         ap.error(f"--samples must be positive, got {args.samples}")
     torch.set_num_threads(args.threads)
@@ -230,8 +230,8 @@ def main() -> None:
         "| Ham-NN, paper (GPU) | 300,000 (the code; the text: 3,000,000) | 3.48 % | 4.33 % | | 5400 | |",
         "| Ham-CA, paper (GPU) | 300,000 (the code; the text: 3,000,000) | 3.91 % | 10.30 % | | 1800 | |",
         "",
-        "Target (issue 6): Ham-NN at or below the paper's mu at both epsilons. Training: the run's own clock "
-        "(data, H_nu, DeepReach, u_psi) on these 2 cores.",
+        "Target (issue 6): Ham-NN at or below the paper's mu at both epsilons. Training: the sum of the parts' own "
+        "clocks (data, H_nu, DeepReach, u_psi), which run on across resumed runs, on these 2 cores.",
     ]
     markdown = "\n".join(lines)
     print(markdown)
