@@ -15,6 +15,7 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from reach import ReachProblem
@@ -212,6 +213,8 @@ def control_from_transitions(estimator: NeuralHamiltonian, transitions: dict, pr
     Path(work_dir).mkdir(parents=True, exist_ok=True)
     controls, flows = _kept(transitions, corners_only)
     x = torch.as_tensor(transitions["x"], dtype=torch.float64)
+    if any(isinstance(i, bool) or not isinstance(i, (int, np.integer)) or not 0 <= i < x.shape[1] for i in ignore):
+        raise ValueError(f"ignore must hold coordinate indices in [0, {x.shape[1]}), got {tuple(ignore)}")
     kept = torch.ones(x.shape[1], dtype=torch.float64)
     kept[list(ignore)] = 0.0
     parts = {"x": [], "p": [], "p_norm": [], "h": [], "u": [], "flow_abs_max": []}
@@ -223,6 +226,9 @@ def control_from_transitions(estimator: NeuralHamiltonian, transitions: dict, pr
         h, idx = torch.einsum("bkn,bn->bk", flows[ok], p * kept).max(1)
         for key, part in zip(parts, (x[ok], p, norm[ok], h, controls[idx], flows[ok].abs().amax(1))):
             parts[key].append(part)
+    if not sum(len(part) for part in parts["x"]):
+        raise ValueError("the value's gradient vanishes on the kept coordinates at every visited state: "
+                         "no direction to label u_psi with")
     data = Dataset(**{key: torch.cat(part) for key, part in parts.items()}, settings={"times": list(times)})
     tag = "ca" if corners_only else "nn"
     u_net, u_hist = train_control(data, problem, settings.control_hidden, settings.control_fit, control_set=controls,

@@ -486,3 +486,8 @@ def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_grad
                                          ignore=(0,), progress=False)
     assert info["u_ignored"] == [0]
     assert est.optimal_control(probe, torch.ones_like(probe))[:, 0].tolist() == [1.0, 1.0, 1.0]
+    for bad in ((2,), (-1,), (0.5,)):
+        with pytest.raises(ValueError, match="ignore must hold"):
+            control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=bad)
+    with pytest.raises(ValueError, match="no direction"):
+        control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=(0, 1))
