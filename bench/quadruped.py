@@ -10,6 +10,8 @@ filter demo: the PD goal seeker through the obstacle field (FIELD) from random
 starts outside the verified BRT, with and without the SafetyFilterWrapper at
 delta(eps = 1e-3) (and at delta(1e-3) with falls judged by l, and at delta(1e-2)):
 failures, goal rate, time to goal, and a trajectory plot. Verified certificates left in --work-dir are reused.
+``--filter-mode lookahead`` filters by a look-ahead through env copies from the full state
+(``--lookahead-depth`` periods, held continuations by default; its own RESULTS section).
 
     python bench/quadruped.py              # the defaults below (hours on 2 cores)
     python bench/quadruped.py --iterations 8000 --samples 40000   # the sizes of the run in RESULTS.md
@@ -26,6 +28,8 @@ import argparse
 import json
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
 from pathlib import Path
 
 import gymnasium as gym
@@ -140,14 +144,17 @@ def field_envs(cert) -> tuple:
     return plain, inner
 
 
-def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 300, outside: str = "clip") -> dict:
+def filter_demo(cert_path: Path, runs: int, seed: int, thresholds: dict, max_steps: int = 300,
+                outside: str = "clip", filter_options: dict | None = None, workers: int = 1) -> dict:
     """PD runs through the field, unfiltered and filtered at each threshold, from the same
     starts: the env's random starts outside the verified BRT (outside the certificate's box,
     or V > the certificate's delta, in the frame of their obstacle). ``outside``: the filter's
     rule for states outside the box; "clip" because the walking overshoots the box's speeds
     next to an obstacle (v_y at 43 of 932 states in an obstacle's position box in 20 PD runs), where "pass"
-    let the robot through."""
-    plain, inner = field_envs(cert)
+    let the robot through. ``filter_options``: more SafetyFilterWrapper arguments (its mode,
+    look-ahead). ``workers``: processes the runs are spread over, each loading the certificate."""
+    cert = safe_gym.Certificate.load(cert_path)
+    plain, _ = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
     for _ in range(100 * runs):  # a certificate whose delta excludes every start gets no demo
         _, info = plain.reset(seed=int(rng.integers(2 ** 31)))
@@ -159,21 +166,40 @@ def filter_demo(cert, runs: int, seed: int, thresholds: dict, max_steps: int = 3
     if not starts:
         raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
     runs = len(starts)
-    envs = {"unfiltered": plain, **{name: safe_gym.SafetyFilterWrapper(inner, cert, threshold=t, outside=outside,
-                                                                      get_state=obstacle_frame_state)
-                                    for name, t in thresholds.items()}}
+    names = ["unfiltered", *thresholds]
+    options = dict(outside=outside, **(filter_options or {}))
+    parts = np.array_split(np.arange(runs), min(runs, 4 * workers))
+    jobs = [(str(cert_path), thresholds.get(name), options, [starts[i] for i in part], max_steps)
+            for name in names for part in parts if len(part)]
+    if workers > 1:
+        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:
+            done = list(pool.map(_demo_runs, jobs))
+    else:
+        done = [_demo_runs(job) for job in jobs]
     out = {}
-    for name, env in envs.items():
-        rows = []
-        for full in starts:
-            env.reset(options={"full_state": full})
-            rows.append(episode(env, name != "unfiltered", max_steps))
+    for k, name in enumerate(names):
+        rows = [r for part in done[k * len(done) // len(names):(k + 1) * len(done) // len(names)] for r in part]
         reached = [r["steps"] * 0.1 for r in rows if r["goal"]]
         out[name] = {"failures": sum(r["failed"] for r in rows), "goal_rate": sum(r["goal"] for r in rows) / runs,
                      "mean_time_to_goal": float(np.mean(reached)) if reached else None,
                      "threshold": thresholds.get(name), "falls": sum(r["fell"] for r in rows),
                      "interventions": int(sum(r["acted"].sum() for r in rows)), "runs": rows}
     return out
+
+
+def _demo_runs(job) -> list[dict]:
+    """The PD runs from ``starts``: unfiltered for threshold None, else filtered at it."""
+    cert_path, threshold, options, starts, max_steps = job
+    torch.set_num_threads(1)
+    cert = safe_gym.Certificate.load(cert_path)
+    plain, inner = field_envs(cert)
+    env = plain if threshold is None else safe_gym.SafetyFilterWrapper(
+        inner, cert, threshold=threshold, get_state=obstacle_frame_state, **options)
+    rows = []
+    for full in starts:
+        env.reset(options={"full_state": full})
+        rows.append(episode(env, threshold is not None, max_steps))
+    return rows
 
 
 def plot(demo: dict, path: Path) -> None:
@@ -210,6 +236,16 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
     ap.add_argument("--outside", choices=("clip", "pass"), default="clip",
                     help="the filter's rule for states outside the certificate's box (default clip)")
+    ap.add_argument("--filter-mode", choices=("value", "lookahead"), default="value",
+                    help="the filter's rule (SafetyFilterWrapper's mode; default value, the paper's)")
+    ap.add_argument("--lookahead-depth", type=int, default=5, help="with --filter-mode lookahead: periods ahead")
+    ap.add_argument("--continuations", choices=("any", "held"), default="held",
+                    help="with --filter-mode lookahead: SafetyFilterWrapper's continuations (default held)")
+    ap.add_argument("--demo-thresholds", nargs="+", choices=("1e-3", "1e-3-by-l", "1e-2"),
+                    default=["1e-3", "1e-3-by-l", "1e-2"],
+                    help="the filter demo's thresholds: delta(1e-3), delta(1e-3) with falls judged by l, "
+                         "delta(1e-2) (default all three)")
+    ap.add_argument("--demo-workers", type=int, default=2, help="processes for the filter demo's runs")
     ap.add_argument("--gradient-penalty", type=float, nargs=8, default=list(FAST_PENALTY),
                     help="DeepReach's weights on (dV/dx_i)^2 per coordinate of x_c (default: 1 on v_y, the yaw "
                          "rate, z_1, z_2; all 0 for none)")
@@ -257,24 +293,32 @@ def main() -> None:
     # the falls set delta; this row shows the filter at the paper's threshold, falls still counted.
     thresholds = {"filtered, delta(1e-3)": nn.threshold, "filtered, delta(1e-3), falls by l":
                   rows["ham-nn"]["by_l_delta_0.001"], "filtered, delta(1e-2)": rows["ham-nn"]["delta_0.01"]}
-    thresholds = {k: t for k, t in thresholds.items() if np.isfinite(t)}
-    demo = filter_demo(nn, args.runs, seed=0, thresholds=thresholds, outside=args.outside)
+    chosen = {"1e-3": "filtered, delta(1e-3)", "1e-3-by-l": "filtered, delta(1e-3), falls by l",
+              "1e-2": "filtered, delta(1e-2)"}
+    thresholds = {k: t for k, t in thresholds.items()
+                  if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
+    look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations}
+    options = look if args.filter_mode == "lookahead" else {}
+    demo = filter_demo(work / "ham-nn.cert", args.runs, seed=0, thresholds=thresholds, outside=args.outside,
+                       filter_options=options, workers=args.demo_workers)
     # each policy file its own section and files (quadruped_<file's stem>, _gradients for u_psi trained at the
     # value's gradients): RESULTS.md keeps the walker's and the travel policy's side by side
     section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + (
-        "_gradients" if args.control_data == "gradients" else "")
+        "_gradients" if args.control_data == "gradients" else "") + (
+        "_lookahead" if args.filter_mode == "lookahead" else "")
     figure = BENCH / "results" / f"{section}_filter.png"
     if not args.quick:
         plot(demo, figure)
     info = machine()
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__, **rows, "paper": PAPER,
-              "filter_outside": args.outside,
+              "filter_outside": args.outside, "filter_options": options,
               "filter": {k: {m: v for m, v in d.items() if m != "runs"} for k, d in demo.items()}}
     lines = [
         "## The quadruped (Table I's row) and its filter demo"
         + (": the shipped travel policy (the default)" if args.policy is None
            else f": policy `{args.policy}`, autoencoder `{args.encoder}`")
-        + (", u_psi at the value's gradients" if args.control_data == "gradients" else ""),
+        + (", u_psi at the value's gradients" if args.control_data == "gradients" else "")
+        + (", the look-ahead filter" if options else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
@@ -296,8 +340,10 @@ def main() -> None:
               "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | | |",
               "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
-              "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate in value mode with "
-              f"`get_state=obstacle_frame_state`, `outside=\"{args.outside}\"`. "
+              "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
+              + ("in value mode" if not options else f"in look-ahead mode through env copies from the full "
+                 f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\")")
+              + f" with `get_state=obstacle_frame_state`, `outside=\"{args.outside}\"`. "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
               "|---|---|---|---|---|---|"]

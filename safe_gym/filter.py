@@ -5,12 +5,13 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from safe_gym.blackbox import EnvBlackBox
+from safe_gym.blackbox import EnvBlackBox, _copy_env
 from safe_gym.certificate import Certificate
 
 __all__ = ["SafetyFilterWrapper"]
 
 MODES = ("value", "lookahead")
+CONTINUATIONS = ("any", "held")
 
 
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -26,7 +27,21 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     action applied on an intervention is the candidate whose worst V along its
     best such continuation is highest. Cost: (1 + k + ... + k^(d-1)) simulated
     periods when passing through and k times that when intervening, for k
-    candidates. In both modes a state outside the certificate's box counts as
+    candidates. ``candidates`` [K, m] sets them (default: the certificate's, else
+    the control set of a Ham-NN classifier u_psi). For an env whose state does not
+    determine it (``partial_state``, the quadruped: x_c leaves out the legs), the
+    look-ahead runs from the live env's ``full_state`` through a copy of it put in
+    with ``reset(options={"full_state": ...})``, so it predicts what the env itself
+    will do, a step the env reports as a ``failure`` scores -inf, and
+    ``outside="clip"`` judges a predicted state at its clipped state.
+    ``continuations="held"`` asks less and looks further for the same cost: each
+    continuation holds one candidate for the d - 1 periods (k (d - 1) simulated
+    periods, not k^(d-1)), the agent passes once one of them keeps V above the
+    threshold (the one that did last time is tried first), and an intervention
+    applies the candidate that, held for d periods, keeps the worst V highest: a
+    committed manoeuvre, where a greedy choice from a value that wavers with the
+    gait (the quadruped's) alternates stop and go.
+    In both modes a state outside the certificate's box counts as
     unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
     around the failure set wide enough that leaving them means being far from it;
     or, in value mode, ``outside="clip"``: the state is judged at the box's nearest
@@ -60,21 +75,27 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
-                 lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe") -> None:
+                 lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe",
+                 candidates=None, continuations: str = "any") -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         if outside not in ("unsafe", "pass", "clip"):
             raise ValueError(f"outside must be 'unsafe', 'pass' or 'clip', got {outside!r}")
-        if outside == "clip" and mode == "lookahead":
-            raise ValueError("outside='clip' is for mode='value': a look-ahead predicts from the state itself")
-        self.outside_rule = outside
+        self._full = mode == "lookahead" and bool(getattr(env.unwrapped, "partial_state", False))
+        if outside == "clip" and mode == "lookahead" and not self._full:
+            raise ValueError("outside='clip' is for mode='value' (or a look-ahead from full states): a "
+                             "look-ahead predicts from the state itself")
+        if continuations not in CONTINUATIONS:
+            raise ValueError(f"continuations must be one of {CONTINUATIONS}, got {continuations!r}")
+        self.outside_rule, self.continuations = outside, continuations
         if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
                 or lookahead_depth < 1:
             raise ValueError(f"lookahead_depth must be an integer >= 1, got {lookahead_depth!r}")
         gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, threshold=threshold, mode=mode,
                                                  intervention_penalty=intervention_penalty,
                                                  clip_actions=clip_actions, lookahead_depth=lookahead_depth,
-                                                 outside=outside)
+                                                 outside=outside, candidates=candidates,
+                                                 continuations=continuations)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -83,7 +104,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.mode, self.penalty, self.clip_actions = mode, float(intervention_penalty), bool(clip_actions)
         self.depth = int(lookahead_depth)
         self._get_state = get_state or (lambda e: e.state)
-        if mode == "lookahead":
+        self._candidates = _lookahead_candidates(certificate, candidates, env.action_space)
+        if self._full:
+            if not hasattr(env.unwrapped, "full_state"):
+                raise ValueError(f"{type(env.unwrapped).__name__} has a partial state but no full_state: "
+                                 "a look-ahead cannot put a copy in its state")
+            self._sim = _copy_env(env)
+            self._sim.reset(seed=0)
+        elif mode == "lookahead":
             self._predict = EnvBlackBox(env, dt=getattr(env.unwrapped, "dt", None), set_state=set_state,
                                         get_state=get_state)
         try:  # Gymnasium 1.x wrappers forward no attributes: a goal env's reward function is passed on.
@@ -91,6 +119,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         except AttributeError:
             pass
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
+        self._last_recovery = 0
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
@@ -109,12 +138,13 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if outside and self.outside_rule == "pass":
             unsafe = False
         elif self.mode == "lookahead":
-            predicted = self._predict.step_one(state, agent)
-            score, safety["predicted_value"] = self._score(state, agent, self.depth, predicted, with_value=True)
+            snapshot = self._snapshot(state)
+            score, safety["predicted_value"] = self._score(snapshot, agent, self.depth, with_value=True)
             unsafe = judged_outside or score < self.threshold
         else:
             unsafe = judged_outside or value < self.threshold
-        applied = self._safe_action(state).astype(agent.dtype) if unsafe else agent
+            snapshot = None
+        applied = self._safe_action(state, snapshot).astype(agent.dtype) if unsafe else agent
         obs, reward, terminated, truncated, info = self.env.step(applied)
         safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)
         info = dict(info, safety=safety)
@@ -129,34 +159,89 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["safety_episode"] = dict(c)
         return obs, reward, terminated, truncated, info
 
-    def _safe_action(self, state: np.ndarray) -> np.ndarray:
-        """The certificate's safe action; in look-ahead mode, of the estimator's candidate
-        controls the one whose state a control period ahead has the highest V (the
-        discrete-time form of argmax <grad V, f>: it knows the action is held)."""
+    def _safe_action(self, state: np.ndarray, snapshot) -> np.ndarray:
+        """The certificate's safe action; in look-ahead mode, of the candidate controls
+        the one whose state a control period ahead has the highest V (the discrete-time
+        form of argmax <grad V, f>: it knows the action is held); with held
+        continuations, the one that held for d periods keeps the worst V highest."""
         cert = self.certificate
-        candidates = cert.candidate_controls
+        candidates = self._candidates
         if self.mode != "lookahead" or candidates is None:
             return cert.safe_action_at(state)
-        scores = [self._score(state, u.astype(self.action_space.dtype), self.depth) for u in candidates]
-        if not np.isfinite(max(scores)):  # every candidate leaves the box: the gradient's choice
+        if self.continuations == "held":
+            scores, best = [], -np.inf
+            for u in candidates:  # branch and bound: a hold stops once it is below the best so far
+                scores.append(self._held(snapshot, u, self.depth, floor=best))
+                best = max(best, scores[-1])
+        else:
+            scores = [self._score(snapshot, u, self.depth) for u in candidates]
+        if not np.isfinite(max(scores)):  # every candidate leaves the box or fails: the gradient's choice
             return cert.safe_action_at(state)
         return candidates[int(np.argmax(scores))].copy()
 
-    def _score(self, state: np.ndarray, action: np.ndarray, depth: int, ahead: np.ndarray | None = None,
-               with_value: bool = False):
+    def _snapshot(self, state: np.ndarray):
+        """What a look-ahead starts from: the live env's full state, else ``state``."""
+        return np.array(self.env.unwrapped.full_state, dtype=np.float64) if self._full else state
+
+    def _advance(self, snapshot, action: np.ndarray):
+        """(snapshot, state, failed) one control period after ``snapshot`` under ``action``."""
+        if not self._full:
+            ahead = self._predict.step_one(snapshot, action)
+            return ahead, ahead, False
+        sim = self._sim
+        sim.reset(options={"full_state": snapshot})
+        _, _, _, _, info = sim.step(action)
+        state = np.asarray(self._get_state(sim), dtype=np.float64)
+        return np.array(sim.full_state, dtype=np.float64), state, bool(info.get("failure", False))
+
+    def _judge(self, state: np.ndarray, failed: bool) -> float:
+        """V at a predicted state; -inf when it failed, or left the box (unless clipped)."""
+        cert = self.certificate
+        if failed:
+            return -np.inf
+        if cert.contains_at(state):
+            return cert.value_at(state)
+        return cert.value_at(cert.clip_to_box(state)) if self.outside_rule == "clip" else -np.inf
+
+    def _score(self, snapshot, action: np.ndarray, depth: int, with_value: bool = False):
         """The worst V over the next ``depth`` periods: ``action`` held for the first,
         then the best sequence of held candidates; -inf once a state leaves the box.
         ``with_value``: also return V one period ahead (the predicted value)."""
-        cert = self.certificate
-        if ahead is None:
-            ahead = self._predict.step_one(state, action)
-        value = cert.value_at(ahead) if cert.contains_at(ahead) else -np.inf
+        ahead, state, failed = self._advance(snapshot, action)
+        value = self._judge(state, failed)
         score = value
-        candidates = cert.candidate_controls
+        candidates = self._candidates
         if depth > 1 and candidates is not None and value >= self.threshold:
-            dtype = self.action_space.dtype
-            score = min(value, max(self._score(ahead, u.astype(dtype), depth - 1) for u in candidates))
+            if self.continuations == "held":
+                score = min(value, self._recoverable(ahead, depth - 1))
+            else:
+                score = min(value, max(self._score(ahead, u, depth - 1) for u in candidates))
         return (score, value) if with_value else score
+
+    def _held(self, snapshot, action: np.ndarray, periods: int, floor: float) -> float:
+        """The worst V over ``periods`` periods with ``action`` held; it stops as soon as
+        that is below ``floor`` (the result then only says so)."""
+        worst = np.inf
+        for _ in range(periods):
+            snapshot, state, failed = self._advance(snapshot, action)
+            worst = min(worst, self._judge(state, failed))
+            if worst < floor:
+                break
+        return worst
+
+    def _recoverable(self, snapshot, periods: int) -> float:
+        """The worst V of the first held candidate that keeps it above the threshold
+        (tried from the last one that did), else a value below the threshold."""
+        candidates = self._candidates
+        order = sorted(range(len(candidates)), key=lambda k: k != self._last_recovery)
+        best = -np.inf
+        for k in order:
+            worst = self._held(snapshot, candidates[k], periods, floor=self.threshold)
+            if worst >= self.threshold:
+                self._last_recovery = k
+                return worst
+            best = max(best, worst)
+        return best
 
     def _checked(self, action) -> np.ndarray:
         space = self.action_space
@@ -172,3 +257,18 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                  f"pass clip_actions=True to clip it instead")
             a = np.clip(a, space.low, space.high).astype(space.dtype)
         return a
+
+
+def _lookahead_candidates(cert: Certificate, candidates, space) -> np.ndarray | None:
+    """[K, m] controls in the action space's dtype, or None: ``candidates``, else the
+    certificate's fixed ones, else the control set of its Ham-NN classifier."""
+    if candidates is None:
+        candidates = cert.candidate_controls
+    if candidates is None and cert.learned is not None:
+        candidates = cert.learned.control_set
+    if candidates is None:
+        return None
+    out = np.asarray(candidates, dtype=space.dtype)
+    if out.ndim != 2 or out.shape[1:] != space.shape or len(out) == 0 or not np.isfinite(out).all():
+        raise ValueError(f"candidates must be [K, {space.shape[0]}] finite controls, got shape {out.shape}")
+    return out

@@ -117,6 +117,42 @@ def test_lookahead_depth_two_also_asks_for_a_recoverable_state(small_certificate
         wrapped(cert, mode="lookahead", lookahead_depth=0)
 
 
+def test_held_continuations_check_held_candidates_and_apply_the_safest_hold(small_certificate):
+    """With held continuations the agent passes when it and then one candidate held for
+    d - 1 periods keep V above the threshold; an intervention applies the candidate that,
+    held for all d periods, keeps the worst V highest (brute force through the equations)."""
+    cert, depth = small_certificate, 3
+
+    def worst_held(x, u, periods):
+        worst = np.inf
+        for _ in range(periods):
+            x = simulate(x, np.asarray(u, np.float64), 0.05)
+            worst = min(worst, cert.value_at(x) if cert.contains_at(x) else -np.inf)
+        return worst
+
+    def step(state, action, threshold, continuations="held"):
+        env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=depth,
+                      continuations=continuations)
+        env.reset(options={"state": state})
+        return env.step(np.asarray(action, np.float32))[4]["safety"]
+
+    state, action = np.array([-3.776, -0.312, 2.636, -0.067, 0.0]), np.array([2.0, 0.0])
+    ahead = simulate(state, action, 0.05)
+    passing = min(cert.value_at(ahead), max(worst_held(ahead, u, depth - 1) for u in cert.candidate_controls))
+    for threshold in (passing - 1e-3, passing + 1e-3):
+        assert step(state, action, threshold)["intervened"] == (threshold > passing)
+    state = np.array([-2.421, 0.639, 3.799, -0.338, 0.0])  # fast, past the obstacle's edge: always intervenes
+    held = [worst_held(state, u, depth) for u in cert.candidate_controls]
+    greedy = [cert.value_at(simulate(state, u, 0.05)) for u in cert.candidate_controls]
+    assert int(np.argmax(held)) != int(np.argmax(greedy))  # the two rules differ here
+    for continuations, scores in (("held", held), ("any", greedy)):
+        info = step(state, action, 1e9, continuations)
+        np.testing.assert_array_equal(info["applied_action"],
+                                      cert.candidate_controls[int(np.argmax(scores))].astype(np.float32))
+    with pytest.raises(ValueError, match="continuations"):
+        wrapped(cert, mode="lookahead", continuations="some")
+
+
 def test_bad_actions(small_certificate):
     env = wrapped(small_certificate)
     env.reset(options={"state": FAR})

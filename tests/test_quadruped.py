@@ -514,3 +514,59 @@ def test_quadruped_v0_makes_from_the_shipped_travel_files():
     heading = env.unwrapped.state[2]
     env.step(np.array([1.0, 0.5]))
     assert env.unwrapped.state[2] == pytest.approx(heading + 0.05, abs=1e-9)
+
+
+def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_copy(small_env, tmp_path):
+    """x_c leaves out the legs: the look-ahead must run what the env itself will run
+    (its full state, brute force through a copy), leave the live env alone, and with
+    held continuations apply the corner that keeps the worst V highest."""
+    import copy
+    import warnings
+
+    import safe_gym
+    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, obstacle_frame_state
+    from reach.deepreach import DeepReachSettings
+
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
+    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
+                         encoder=small_env.encoder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    x, action = np.array([-1.5, 0.2, 0.1, 0.6, 0.0, 0.0, 0.0, 0.0]), np.array([1.5, 0.0], np.float32)
+
+    def judged(env):
+        s = obstacle_frame_state(env)
+        return cert.value_at(cert.clip_to_box(s))
+
+    def held(full, u, periods):
+        sim = copy.deepcopy(field)
+        sim.reset(options={"full_state": full})
+        worst = np.inf
+        for _ in range(periods):
+            failed = sim.step(u)[4]["failure"]
+            worst = min(worst, -np.inf if failed else judged(sim))
+        return worst
+
+    for continuations in ("any", "held"):
+        filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
+                                                mode="lookahead", lookahead_depth=2, outside="clip",
+                                                continuations=continuations)
+        _, info0 = filtered.reset(options={"state": x})
+        full = info0["full_state"]
+        _, _, _, _, info = filtered.step(action)
+        assert info["safety"]["predicted_value"] == pytest.approx(held(full, action, 1))
+        corners = np.asarray(cert.learned.control_set, np.float32)  # the four corner commands
+        assert len(corners) == 4
+        applied = info["safety"]["applied_action"]
+        if continuations == "held":
+            scores = [held(full, u, 2) for u in corners]
+            assert np.array_equal(applied, corners[int(np.argmax(scores))])
+        plain = copy.deepcopy(field)  # the live env stepped the applied action from where it was
+        plain.reset(options={"full_state": full})
+        plain.step(applied)
+        np.testing.assert_array_equal(field.full_state, plain.full_state)
+    with pytest.raises(ValueError, match="continuations"):
+        safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="some")

@@ -155,12 +155,12 @@ class Body:
     def contacts(self) -> np.ndarray:
         """1.0 for each foot (lower leg) touching the floor."""
         out = np.zeros(len(self._feet))
-        for c in self.data.contact[:self.data.ncon]:
-            pair = (c.geom1, c.geom2)
-            if self._floor in pair:
-                other = pair[1] if pair[0] == self._floor else pair[0]
-                if other in self._feet:
-                    out[self._feet.index(other)] = 1.0
+        n = self.data.ncon
+        if n:  # the contact list's geom pairs as one array: a loop over its structs costs ~0.4 ms
+            pairs = self.data.contact.geom[:n]
+            floor = pairs == self._floor
+            other = np.where(floor[:, 0], pairs[:, 1], pairs[:, 0])[floor.any(axis=1)]
+            out[np.isin(self._feet, other)] = 1.0
         return out
 
     def proprioception(self) -> np.ndarray:
