@@ -208,8 +208,15 @@ def plot(demo: dict, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(demo), 1, figsize=(12, 3.5 * len(demo)), sharex=True)
+    # one window for every panel: sharex does not hold under an equal aspect (each panel
+    # would move its own x range and show the shared ticks of another)
+    points = np.concatenate([r["path"] for d in demo.values() for r in d["runs"][:30]]
+                            + [np.array(FIELD), np.array([FIELD_GOAL])])
+    low, high = points.min(axis=0) - 1.0, points.max(axis=0) + 1.0
+    fig, axes = plt.subplots(len(demo), 1, figsize=(12, 3.5 * len(demo)))
     for ax, name in zip(axes, demo):
+        ax.set_xlim(low[0], high[0])
+        ax.set_ylim(low[1], high[1])
         for c in FIELD:
             ax.add_patch(plt.Circle(c, OBSTACLE_RADIUS, color="k", alpha=0.3))
         ax.plot(*FIELD_GOAL, "g*", ms=14)
