@@ -123,6 +123,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
+        self._last_recovery = 0  # an episode's look-ahead does not depend on the one before
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -271,4 +272,6 @@ def _lookahead_candidates(cert: Certificate, candidates, space) -> np.ndarray | 
     out = np.asarray(candidates, dtype=space.dtype)
     if out.ndim != 2 or out.shape[1:] != space.shape or len(out) == 0 or not np.isfinite(out).all():
         raise ValueError(f"candidates must be [K, {space.shape[0]}] finite controls, got shape {out.shape}")
+    if isinstance(space, gym.spaces.Box) and not ((out >= space.low) & (out <= space.high)).all():
+        raise ValueError(f"candidates must lie in the action space [{space.low}, {space.high}]")
     return out

@@ -153,6 +153,21 @@ def test_held_continuations_check_held_candidates_and_apply_the_safest_hold(smal
         wrapped(cert, mode="lookahead", continuations="some")
 
 
+def test_given_candidates_are_the_only_controls_an_intervention_applies(small_certificate):
+    cert = small_certificate
+    state = np.array([-2.421, 0.639, 3.799, -0.338, 0.0])  # fast, past the obstacle's edge
+    mine = np.array([[0.0, 0.0], [-1.0, 0.5]])
+    env = wrapped(cert, mode="lookahead", threshold=1e9, candidates=mine)
+    env.reset(options={"state": state})
+    applied = env.step(np.array([2.0, 0.0], np.float32))[4]["safety"]["applied_action"]
+    assert any(np.array_equal(applied, u.astype(np.float32)) for u in mine)
+    low, high = env.action_space.low, env.action_space.high
+    for bad in (np.zeros((2, 3)), np.zeros((0, 2)), np.array([[np.nan, 0.0]]), np.array([high + 1.0]),
+                np.array([low - 1.0])):
+        with pytest.raises(ValueError, match="candidates"):
+            wrapped(cert, mode="lookahead", candidates=bad)
+
+
 def test_bad_actions(small_certificate):
     env = wrapped(small_certificate)
     env.reset(options={"state": FAR})
