@@ -53,6 +53,9 @@ EPSILONS = (1e-2, 1e-3)
 # DeepReach's value came out as V = l, a spurious solution carried by steep gradients there
 # (reach.deepreach.DeepReachSettings.gradient_penalty; the README's quadruped section).
 FAST_PENALTY = (0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0)
+# --outside positions-pass: x_c's positions pass where they leave the box (more than 1.5 m from the
+# obstacle's surface), the rest (yaw wraps; the speeds and z, which the walking overshoots) clip.
+POSITIONS_PASS = ("pass", "pass", "clip", "clip", "clip", "clip", "clip", "clip")
 
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
@@ -241,13 +244,17 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=100, help="filter demo runs")
     ap.add_argument("--work-dir", default="runs/quadruped_bench")
     ap.add_argument("--threads", type=int, default=2, help="torch threads")
-    ap.add_argument("--outside", choices=("clip", "pass"), default="clip",
-                    help="the filter's rule for states outside the certificate's box (default clip)")
+    ap.add_argument("--outside", choices=("clip", "pass", "positions-pass"), default="clip",
+                    help="the filter's rule for states outside the certificate's box (default clip; "
+                         "positions-pass: pass where the position leaves it, clip where only the rest does)")
     ap.add_argument("--filter-mode", choices=("value", "lookahead"), default="value",
                     help="the filter's rule (SafetyFilterWrapper's mode; default value, the paper's)")
     ap.add_argument("--lookahead-depth", type=int, default=5, help="with --filter-mode lookahead: periods ahead")
     ap.add_argument("--continuations", choices=("any", "held"), default="held",
                     help="with --filter-mode lookahead: SafetyFilterWrapper's continuations (default held)")
+    ap.add_argument("--commit", action="store_true",
+                    help="with --continuations held: SafetyFilterWrapper(commit=True), an intervention's command kept "
+                         "while the agent's is refused and its hold stays safe (its own RESULTS section)")
     ap.add_argument("--demo-thresholds", nargs="+", choices=("1e-3", "1e-3-by-l", "1e-2"),
                     default=["1e-3", "1e-3-by-l", "1e-2"],
                     help="the filter demo's thresholds: delta(1e-3), delta(1e-3) with falls judged by l, "
@@ -270,6 +277,8 @@ def main() -> None:
     args = ap.parse_args()
     if (args.policy is None) != (args.encoder is None):
         ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
+    if args.commit and (args.filter_mode != "lookahead" or args.continuations != "held"):
+        ap.error("--commit is for --filter-mode lookahead with --continuations held")
     if "ham-nn" not in args.methods and not args.certify_only:
         ap.error("--methods must include ham-nn: the filter demo runs on its certificate")
     if args.quick:
@@ -304,16 +313,20 @@ def main() -> None:
               "1e-2": "filtered, delta(1e-2)"}
     thresholds = {k: t for k, t in thresholds.items()
                   if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
-    look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations}
+    look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations,
+            **({"commit": True} if args.commit else {})}
     options = look if args.filter_mode == "lookahead" else {}
-    demo = filter_demo(work / "ham-nn.cert", args.runs, seed=0, thresholds=thresholds, outside=args.outside,
+    outside = POSITIONS_PASS if args.outside == "positions-pass" else args.outside
+    demo = filter_demo(work / "ham-nn.cert", args.runs, seed=0, thresholds=thresholds, outside=outside,
                        filter_options=options, workers=args.demo_workers)
     # each policy file its own section and files (quadruped_<file's stem>, _gradients for u_psi trained at the
     # value's gradients): RESULTS.md keeps the walker's and the travel policy's side by side
     section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + (
         "_gradients" if args.control_data == "gradients" else "") + (
-        "_lookahead" if args.filter_mode == "lookahead" else "")
+        "_lookahead" if args.filter_mode == "lookahead" else "") + ("_commit" if args.commit else "") + (
+        "_positions_pass" if args.outside == "positions-pass" else "")
     figure = BENCH / "results" / f"{section}_filter.png"
+    outside_text = f'"{outside}"' if isinstance(outside, str) else str(outside).replace("'", '"')
     if not args.quick:
         plot(demo, figure)
     info = machine()
@@ -325,7 +338,8 @@ def main() -> None:
         + (": the shipped travel policy (the default)" if args.policy is None
            else f": policy `{args.policy}`, autoencoder `{args.encoder}`")
         + (", u_psi at the value's gradients" if args.control_data == "gradients" else "")
-        + (", the look-ahead filter" if options else ""),
+        + (", the look-ahead filter" if options else "") + (" committed to its interventions" if args.commit else "")
+        + (", positions passing outside the box" if args.outside == "positions-pass" else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
@@ -349,8 +363,9 @@ def main() -> None:
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
               + ("in value mode" if not options else f"in look-ahead mode through env copies from the full "
-                 f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\")")
-              + f" with `get_state=obstacle_frame_state`, `outside=\"{args.outside}\"`. "
+                 f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\""
+                 + (", commit=True" if args.commit else "") + ")")
+              + f" with `get_state=obstacle_frame_state`, `outside={outside_text}`. "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
               "|---|---|---|---|---|---|"]

@@ -12,6 +12,7 @@ __all__ = ["SafetyFilterWrapper"]
 
 MODES = ("value", "lookahead")
 CONTINUATIONS = ("any", "held")
+OUTSIDE_RULES = ("unsafe", "pass", "clip")
 
 
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -40,7 +41,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     threshold (the one that did last time is tried first), and an intervention
     applies the candidate that, held for d periods, keeps the worst V highest: a
     committed manoeuvre, where a greedy choice from a value that wavers with the
-    gait (the quadruped's) alternates stop and go.
+    gait (the quadruped's) alternates stop and go. ``commit=True`` (held only)
+    keeps an intervention's candidate on the steps after it while the agent's
+    action is still refused and that candidate's d-period hold keeps V above the
+    threshold: the safest hold changes from step to step with the gait, and a
+    command switched every period (turn left, turn right) can throw the walker.
     In both modes a state outside the certificate's box counts as
     unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
     around the failure set wide enough that leaving them means being far from it;
@@ -50,6 +55,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     certificate's ranges merely bound (the quadruped's speeds, which its walking
     sometimes overshoots next to an obstacle, where "pass" would let it through),
     and clamping a position towards a failure set judges it nearer that set.
+    ``outside`` may also give one rule per state dimension: a state outside the
+    box passes if one of the dimensions it leaves says "pass", else is unsafe if
+    one says "unsafe", else is clipped (the quadruped's: its positions pass, far
+    from the obstacle whatever the speeds, and the speeds clip). A look-ahead
+    judges a predicted state outside the box by the same rule: V = +inf where the
+    agent would pass.
 
     threshold defaults to the certificate's (the verified delta, else 0).
     ``intervention_penalty`` is subtracted from the reward on intervened steps
@@ -58,8 +69,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     ``clip_actions=True``. Observations are never changed.
 
     ``info["safety"]`` on every step: value, threshold, intervened, outside,
-    agent_action, applied_action (and predicted_value in look-ahead mode, -inf when the
-    predicted state leaves the box). On the
+    agent_action, applied_action (and predicted_value in look-ahead mode: -inf when the
+    predicted state fails, or leaves the box where the outside rule says unsafe). On the
     last step of an episode ``info["safety_episode"]``: steps, interventions,
     outside, failures.
 
@@ -76,18 +87,21 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
                  lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe",
-                 candidates=None, continuations: str = "any") -> None:
+                 candidates=None, continuations: str = "any", commit: bool = False) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if outside not in ("unsafe", "pass", "clip"):
-            raise ValueError(f"outside must be 'unsafe', 'pass' or 'clip', got {outside!r}")
+        rules = _outside_rules(outside, len(certificate.problem_data["state_low"]))
         self._full = mode == "lookahead" and bool(getattr(env.unwrapped, "partial_state", False))
-        if outside == "clip" and mode == "lookahead" and not self._full:
+        if "clip" in rules and mode == "lookahead" and not self._full:
             raise ValueError("outside='clip' is for mode='value' (or a look-ahead from full states): a "
                              "look-ahead predicts from the state itself")
         if continuations not in CONTINUATIONS:
             raise ValueError(f"continuations must be one of {CONTINUATIONS}, got {continuations!r}")
-        self.outside_rule, self.continuations = outside, continuations
+        if commit and (mode != "lookahead" or continuations != "held"):
+            raise ValueError("commit=True commits to a held candidate: it is for mode='lookahead' with "
+                             "continuations='held'")
+        self.outside_rule, self.continuations = (rules[0] if isinstance(outside, str) else rules), continuations
+        self._rules = rules
         if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
                 or lookahead_depth < 1:
             raise ValueError(f"lookahead_depth must be an integer >= 1, got {lookahead_depth!r}")
@@ -95,7 +109,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  intervention_penalty=intervention_penalty,
                                                  clip_actions=clip_actions, lookahead_depth=lookahead_depth,
                                                  outside=outside, candidates=candidates,
-                                                 continuations=continuations)
+                                                 continuations=continuations, commit=commit)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -120,10 +134,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             pass
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
         self._last_recovery = 0
+        self.commit, self._committed = bool(commit), None
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
         self._last_recovery = 0  # an episode's look-ahead does not depend on the one before
+        self._committed = None
         return self.env.reset(**kwargs)
 
     def step(self, action):
@@ -131,12 +147,13 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         state = np.asarray(self._get_state(self.env.unwrapped), dtype=np.float64)
         cert = self.certificate
         outside = not cert.contains_at(state)
-        if outside and self.outside_rule == "clip":
+        rule = self._rule_outside(state) if outside else None
+        if rule == "clip":
             state = cert.clip_to_box(state)
         value = cert.value_at(state)
         safety = {"value": value, "threshold": self.threshold, "outside": outside}
-        judged_outside = outside and self.outside_rule == "unsafe"
-        if outside and self.outside_rule == "pass":
+        judged_outside = rule == "unsafe"
+        if rule == "pass":
             unsafe = False
         elif self.mode == "lookahead":
             snapshot = self._snapshot(state)
@@ -145,6 +162,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         else:
             unsafe = judged_outside or value < self.threshold
             snapshot = None
+        if not unsafe:
+            self._committed = None  # a manoeuvre lasts while the agent's action is refused
         applied = self._safe_action(state, snapshot).astype(agent.dtype) if unsafe else agent
         obs, reward, terminated, truncated, info = self.env.step(applied)
         safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)
@@ -170,14 +189,20 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if self.mode != "lookahead" or candidates is None:
             return cert.safe_action_at(state)
         if self.continuations == "held":
+            k = self._committed
+            if k is not None and self._held(snapshot, candidates[k], self.depth, floor=self.threshold) \
+                    >= self.threshold:
+                return candidates[k].copy()  # the manoeuvre under way is still safe: keep it
             scores, best = [], -np.inf
             for u in candidates:  # branch and bound: a hold stops once it is below the best so far
                 scores.append(self._held(snapshot, u, self.depth, floor=best))
                 best = max(best, scores[-1])
         else:
             scores = [self._score(snapshot, u, self.depth) for u in candidates]
-        if not np.isfinite(max(scores)):  # every candidate leaves the box or fails: the gradient's choice
+        if max(scores) == -np.inf:  # every candidate fails or leaves the box: the gradient's choice
+            self._committed = None
             return cert.safe_action_at(state)
+        self._committed = int(np.argmax(scores)) if self.commit else None
         return candidates[int(np.argmax(scores))].copy()
 
     def _snapshot(self, state: np.ndarray):
@@ -196,17 +221,34 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         return np.array(sim.full_state, dtype=np.float64), state, bool(info.get("failure", False))
 
     def _judge(self, state: np.ndarray, failed: bool) -> float:
-        """V at a predicted state; -inf when it failed, or left the box (unless clipped)."""
+        """V at a predicted state; -inf when it failed; outside the box by the outside
+        rule: +inf where the agent passes, V at the clipped state, else -inf."""
         cert = self.certificate
         if failed:
             return -np.inf
         if cert.contains_at(state):
             return cert.value_at(state)
-        return cert.value_at(cert.clip_to_box(state)) if self.outside_rule == "clip" else -np.inf
+        rule = self._rule_outside(state)
+        if rule == "clip":
+            return cert.value_at(cert.clip_to_box(state))
+        return np.inf if rule == "pass" else -np.inf
+
+    def _rule_outside(self, state: np.ndarray) -> str:
+        """The outside rule for a state outside the box: the one rule, or of the
+        dimensions it leaves, "pass" if one of them says so, else "unsafe" if one
+        does, else "clip"."""
+        rules = self._rules
+        if len(set(rules)) == 1:
+            return rules[0]
+        data = self.certificate.problem_data
+        out = (state < np.array(data["state_low"])) | (state > np.array(data["state_high"]))
+        out[list(data["periodic_dims"])] = False  # an angle wraps: it never leaves the box
+        left = {rules[d] for d in np.flatnonzero(out)}
+        return next((r for r in ("pass", "unsafe") if r in left), "clip")
 
     def _score(self, snapshot, action: np.ndarray, depth: int, with_value: bool = False):
         """The worst V over the next ``depth`` periods: ``action`` held for the first,
-        then the best sequence of held candidates; -inf once a state leaves the box.
+        then the best sequence of held candidates (a state leaving the box judged by the outside rule).
         ``with_value``: also return V one period ahead (the predicted value)."""
         ahead, state, failed = self._advance(snapshot, action)
         value = self._judge(state, failed)
@@ -258,6 +300,15 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                  f"pass clip_actions=True to clip it instead")
             a = np.clip(a, space.low, space.high).astype(space.dtype)
         return a
+
+
+def _outside_rules(outside, n: int) -> tuple:
+    """``outside`` as n per-dimension rules: one rule for every dimension, or n of them."""
+    rules = (outside,) * n if isinstance(outside, str) else tuple(outside)
+    if len(rules) != n or any(r not in OUTSIDE_RULES for r in rules):
+        raise ValueError(f"outside must be one of {OUTSIDE_RULES} or {n} of them (one per state dimension), "
+                         f"got {outside!r}")
+    return rules
 
 
 def _lookahead_candidates(cert: Certificate, candidates, space) -> np.ndarray | None:

@@ -52,6 +52,57 @@ def test_outside_the_box_is_unsafe_and_counted(small_certificate):
         safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="maybe")
 
 
+def test_outside_rules_per_dimension(small_certificate):
+    cert = small_certificate
+    positions_pass = ("pass", "pass", "clip", "clip", "clip")
+    fast = np.array([0.0, 0.0, 1.0, 0.0, 0.0])  # read the speed 1 m/s high: the bicycle's own stays in the box
+    cases = {  # (state, read with fast) -> (passes at any threshold, judged at its clipped state)
+        ((5.5, 0.0, 1.0, 0.0, 0.0), False): (True, False),   # leaves in p_x: passes
+        ((0.0, -2.0, 4.5, 0.0, 0.0), True): (False, True),   # leaves in v alone: clipped, V there
+        ((5.5, 0.0, 4.5, 0.0, 0.0), True): (True, False),    # in p_x and v: the pass wins
+    }
+    for (x, shifted), (passes, clipped) in cases.items():
+        shift = fast if shifted else 0.0
+        env = wrapped(cert, outside=positions_pass, threshold=1e6, get_state=lambda e, s=shift: e.state + s)
+        env.reset(options={"state": list(x)})
+        _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
+        s = info["safety"]
+        assert s["outside"] and s["intervened"] == (not passes)
+        if clipped:
+            assert s["value"] == pytest.approx(cert.value_at(cert.clip_to_box(np.array(x) + shift)))
+    strict = wrapped(cert, outside=("unsafe", "clip", "clip", "clip", "clip"), threshold=-1e6)
+    strict.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})
+    _, _, _, _, info = strict.step(np.zeros(2, dtype=np.float32))
+    assert info["safety"]["intervened"]  # unsafe in p_x, whatever V at the clipped state
+    for bad in (("pass",) * 4, ("pass", "pass", "clip", "clip", "maybe")):
+        with pytest.raises(ValueError, match="one per state dimension"):
+            wrapped(cert, outside=bad)
+    with pytest.raises(ValueError, match="value"):  # a clip in one dimension is still a clip
+        wrapped(cert, outside=positions_pass, mode="lookahead")
+
+
+def test_lookahead_judges_a_predicted_state_by_the_outside_rule(small_certificate):
+    x = [4.9, 0.0, 4.0, 0.0, 0.0]  # at the box's face, leaving it at 4 m/s
+    for outside, passes in (("unsafe", False), (("pass", "pass", "unsafe", "unsafe", "unsafe"), True)):
+        env = wrapped(small_certificate, mode="lookahead", lookahead_depth=1, outside=outside, threshold=1e6)
+        env.reset(options={"state": x})
+        _, _, _, _, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
+        s = info["safety"]
+        assert not s["outside"] and s["intervened"] == (not passes)
+        assert s["predicted_value"] == (np.inf if passes else -np.inf)
+    # braking keeps the bicycle in the box (V < the threshold there); full throttle leaves it, where it passes
+    x, brake = np.array([4.8, 0.0, 4.0, 0.0, 0.0]), np.array([-2.0, 0.0], dtype=np.float32)
+    leaving = [u for u in small_certificate.candidate_controls
+               if not small_certificate.contains_at(simulate(x, u, 0.05))]
+    assert small_certificate.contains_at(simulate(x, brake.astype(np.float64), 0.05)) and leaving
+    env = wrapped(small_certificate, mode="lookahead", lookahead_depth=1, continuations="held", threshold=1e6,
+                  outside=("pass", "pass", "unsafe", "unsafe", "unsafe"))
+    env.reset(options={"state": x})
+    s = env.step(brake)[4]["safety"]
+    assert s["intervened"]
+    np.testing.assert_array_equal(s["applied_action"], leaving[0].astype(np.float32))  # a +inf hold is the safest
+
+
 def test_outside_clip_judges_the_nearest_state_of_the_box(small_certificate):
     cert = small_certificate
     low, high = cert.problem_data["state_low"], cert.problem_data["state_high"]
@@ -151,6 +202,44 @@ def test_held_continuations_check_held_candidates_and_apply_the_safest_hold(smal
                                       cert.candidate_controls[int(np.argmax(scores))].astype(np.float32))
     with pytest.raises(ValueError, match="continuations"):
         wrapped(cert, mode="lookahead", continuations="some")
+
+
+def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_threshold(small_certificate):
+    """commit=True: on an intervened step after an intervened step, the previous candidate
+    again if its d-period hold keeps V above the threshold, else the safest hold (brute force)."""
+    cert, depth, candidates = small_certificate, 3, small_certificate.candidate_controls
+    state = np.array(FAR)
+    threshold = cert.value_at(state) - 0.1  # driving on lowers V: the agent is refused now and then
+
+    def worst_held(x, u):
+        worst = np.inf
+        for _ in range(depth):
+            x = simulate(x, np.asarray(u, np.float64), 0.05)
+            worst = min(worst, cert.value_at(x) if cert.contains_at(x) else -np.inf)
+        return worst
+
+    env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=depth, continuations="held",
+                  commit=True)
+    env.reset(options={"state": state})
+    previous, kept, kept_not_safest = None, 0, 0
+    for _ in range(40):
+        x = env.unwrapped.state.copy()
+        s = env.step(np.array([2.0, 0.0], dtype=np.float32))[4]["safety"]
+        if not s["intervened"]:
+            previous = None
+            continue
+        held = [worst_held(x, u) for u in candidates]
+        if previous is not None and worst_held(x, previous) >= threshold:
+            expected, kept = previous, kept + 1
+            kept_not_safest += int(not np.array_equal(candidates[int(np.argmax(held))], previous))
+        else:
+            expected = candidates[int(np.argmax(held))]
+        np.testing.assert_array_equal(s["applied_action"], expected.astype(np.float32))
+        previous = expected
+    assert kept > 0 and kept_not_safest > 0  # the run keeps manoeuvres the greedy rule would have switched
+    for kw in ({"continuations": "any"}, {"mode": "value", "continuations": "held"}):
+        with pytest.raises(ValueError, match="commit"):
+            wrapped(cert, **{"mode": "lookahead", **kw}, commit=True)
 
 
 def test_given_candidates_are_the_only_controls_an_intervention_applies(small_certificate):
