@@ -231,12 +231,17 @@ def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_
         held = [worst_held(x, u) for u in candidates]
         if previous is not None and worst_held(x, previous) >= threshold:
             expected, kept = previous, kept + 1
-            kept_not_safest += int(not np.array_equal(candidates[int(np.argmax(held))], previous))
+            if not np.array_equal(candidates[int(np.argmax(held))], previous):
+                kept_not_safest += 1
+                fresh = (x, candidates[int(np.argmax(held))])  # where a new episode would not keep it
         else:
             expected = candidates[int(np.argmax(held))]
         np.testing.assert_array_equal(s["applied_action"], expected.astype(np.float32))
         previous = expected
     assert kept > 0 and kept_not_safest > 0  # the run keeps manoeuvres the greedy rule would have switched
+    env.reset(options={"state": fresh[0]})  # a new episode commits to nothing from the last one
+    np.testing.assert_array_equal(env.step(np.array([2.0, 0.0], dtype=np.float32))[4]["safety"]["applied_action"],
+                                  fresh[1].astype(np.float32))
     for kw in ({"continuations": "any"}, {"mode": "value", "continuations": "held"}):
         with pytest.raises(ValueError, match="commit"):
             wrapped(cert, **{"mode": "lookahead", **kw}, commit=True)
