@@ -202,8 +202,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if max(scores) == -np.inf:  # every candidate fails or leaves the box: the gradient's choice
             self._committed = None
             return cert.safe_action_at(state)
-        self._committed = int(np.argmax(scores)) if self.commit else None
-        return candidates[int(np.argmax(scores))].copy()
+        k = int(np.argmax(scores))
+        self._committed = k if self.commit else None
+        return candidates[k].copy()
 
     def _snapshot(self, state: np.ndarray):
         """What a look-ahead starts from: the live env's full state, else ``state``."""
@@ -304,8 +305,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 def _outside_rules(outside, n: int) -> tuple:
     """``outside`` as n per-dimension rules: one rule for every dimension, or n of them."""
-    rules = (outside,) * n if isinstance(outside, str) else tuple(outside)
-    if len(rules) != n or any(r not in OUTSIDE_RULES for r in rules):
+    try:
+        rules = (outside,) * n if isinstance(outside, str) else tuple(outside)
+    except TypeError:  # None, a number: neither a rule nor a sequence of them
+        rules = ()
+    if len(rules) != n or any(not isinstance(r, str) or r not in OUTSIDE_RULES for r in rules):
         raise ValueError(f"outside must be one of {OUTSIDE_RULES} or {n} of them (one per state dimension), "
                          f"got {outside!r}")
     return rules

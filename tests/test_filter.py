@@ -74,7 +74,8 @@ def test_outside_rules_per_dimension(small_certificate):
     strict.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})
     _, _, _, _, info = strict.step(np.zeros(2, dtype=np.float32))
     assert info["safety"]["intervened"]  # unsafe in p_x, whatever V at the clipped state
-    for bad in (("pass",) * 4, ("pass", "pass", "clip", "clip", "maybe")):
+    for bad in (("pass",) * 4, ("pass", "pass", "clip", "clip", "maybe"), None, 5,
+                ("pass", None, "clip", "clip", "clip")):
         with pytest.raises(ValueError, match="one per state dimension"):
             wrapped(cert, outside=bad)
     with pytest.raises(ValueError, match="value"):  # a clip in one dimension is still a clip
