@@ -29,6 +29,11 @@ DeepReach, and Ham-NN's data, on U_y in [-4, 4] and r in [-2.5, 2.5] (half of
 each iteration's states in the paper's box; the default) and verifies on the
 paper's box.
 
+``--policies learned grid`` verifies each certificate twice: with its own policy
+(u_psi; Ham-CA's corners) and with the black-box argmax over the same 15 x 15
+grid u_psi classifies into (``Certificate.with_policy("grid")``), which has no
+classification error and costs 225 black-box queries per decision.
+
 The paper's sizes (SIREN 3x256, 10k points, 100k+ iterations; 1M states x 10k
 controls) are GPU sizes; the defaults here are what two CPU cores afford in
 about an hour, stated in the output. ``--work-dir`` keeps the data, checkpoints
@@ -37,6 +42,7 @@ refuses one trained with other settings).
 
     python bench/car_table.py                      # both methods, the defaults below
     python bench/car_table.py --quick              # a smoke run
+    python bench/car_table.py --methods ham-nn --policies learned grid --work-dir runs/car
 """
 
 from __future__ import annotations
@@ -64,6 +70,9 @@ EPSILONS = (1e-2, 1e-3)
 CONTROL_TEXT = {False: "regressing the maximising control (the paper's)",
                 True: "classifying the maximiser over a {n} x {n} control grid"}
 DATA_TEXT = {"dataset": "H_nu's data", "gradients": "new samples at the solved value's gradients"}
+GRID_TEXT = (" Grid policy: the same value function, the safe action the argmax of <grad V, f^> over the {n} x {n} "
+             "control grid (corners included), every node queried through the black box "
+             "(`Certificate.with_policy('grid', nodes={n})`; u_psi is trained to pick from the same grid).")
 WIDEN_TEXT = (", trained on the box widened by {w} past each face ({f:g} % of each iteration's states in the "
               "paper's box; Ham-NN's data on the widened box), verified on the paper's box")
 HOLD_TEXT = {"control_period": "safe action held 0.05 s from V at t = 0, as the filter deploys it (the paper: "
@@ -94,7 +103,10 @@ def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) ->
 
 
 def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: list[int], work: str,
-        hold: str) -> dict:
+        hold: str, policies: list[str], nodes: int) -> dict[str, dict]:
+    """{row name: row}: the method's certificate, verified with each of ``policies``
+    ("learned": its own estimator's argmax; "grid": the black-box argmax over ``nodes``
+    per control axis, ``Certificate.with_policy``)."""
     cert, wall = certify(env, method, dr, hs, work)
     # Training = the sum of the parts' own clocks, which run on across resumed runs (DeepReach's, the
     # fits', the collections'), so a certificate finished from an earlier run's checkpoints is counted
@@ -112,23 +124,32 @@ def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: list[int
             row["h_seconds"] += info["control"]["u_seconds"]
         earlier_solves = sum(r["solve_seconds"] for r in info["rounds"][:-1])  # augmentation rounds' values
         row["training_seconds"] += row["data_seconds"] + row["h_seconds"] + earlier_solves
+    rows = {}
+    for policy in policies:
+        name = method if policy == "learned" else f"{method}, {nodes} x {nodes} grid policy"
+        deployed = cert if policy == "learned" else cert.with_policy("grid", nodes=nodes)
+        rows[name] = {**row, "policy": policy, **verify(deployed, env, samples, hold)}
+        print(name, rows[name], flush=True)
+    return rows
+
+
+def verify(cert, env, samples: list[int], hold: str) -> dict:
+    """The verification's figures for each N of ``samples`` and both rules."""
     start = time.perf_counter()
     values, costs, hold_steps = rollout_samples(cert, env, max(samples), hold=hold)
-    row["verification_seconds"] = time.perf_counter() - start
-    row["hold"], row["hold_steps"] = hold, hold_steps
+    out = {"verification_seconds": time.perf_counter() - start, "hold": hold, "hold_steps": hold_steps,
+           "verified": {}}
     # Each N is verified on the first N rollouts of one uniform draw: the smaller N's samples are
     # a uniform draw too, so each figure is a verification of its own, and they share their states.
-    row["verified"] = {}
     for n in sorted(samples):
         v, j = values[:n].numpy(), costs[:n].numpy()
-        row["verified"][str(n)] = by_rule = {}
+        out["verified"][str(n)] = by_rule = {}
         for rule in RULES:
             results = [select_delta(v, j, eps, 1e-10, rule) for eps in EPSILONS]
             by_rule[rule] = {f"mu_{eps:g}": r.mu for eps, r in zip(EPSILONS, results)}
             by_rule[rule].update({f"delta_{eps:g}": r.delta for eps, r in zip(EPSILONS, results)},
                                  unsafe_samples=results[0].unsafe_samples)
-    print(method, row, flush=True)
-    return row
+    return out
 
 
 def main() -> None:
@@ -168,6 +189,9 @@ def main() -> None:
     ap.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
                     help="the verification rollouts' safe action: held for the env's control period, "
                          "recomputed every black-box step, or the paper's (see safe_gym.verify_certificate)")
+    ap.add_argument("--policies", nargs="+", default=["learned"], choices=["learned", "grid"],
+                    help="verify each certificate with its own policy (learned: u_psi, Ham-CA's corners) and/or "
+                         "the black-box argmax over the --control-grid grid (Certificate.with_policy('grid'))")
     ap.add_argument("--work-dir", default=None,
                     help="keep the data, checkpoints and certificates here (a rerun resumes or reuses them); "
                          "default: a temporary directory")
@@ -196,7 +220,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         work = args.work_dir or tmp
         for method in args.methods:
-            rows[method] = run(env, method, dr, hs, args.samples, work, args.hold)
+            rows.update(run(env, method, dr, hs, args.samples, work, args.hold, args.policies,
+                            args.control_grid or 15))
     info = machine()
     widened = WIDEN_TEXT.format(w=args.widen, f=100 * args.focus_fraction) if any(args.widen) else ""
     result = {"machine": info, "command": command(), "deepreach": dr.__dict__,
@@ -214,7 +239,8 @@ def main() -> None:
         f"{CONTROL_TEXT[args.control_grid > 0].format(n=args.control_grid)} on "
         f"{DATA_TEXT[args.control_data]}. Verification: N = {' and '.join(f'{n:,}' for n in sorted(args.samples))}"
         f"{' (each N on the first N rollouts of one draw)' if len(args.samples) > 1 else ''}, beta = 1e-10, "
-        f"{HOLD_TEXT[args.hold]}. mu = % of the box outside the verified safe set.",
+        f"{HOLD_TEXT[args.hold]}. mu = % of the box outside the verified safe set."
+        f"{GRID_TEXT.format(n=args.control_grid or 15) if 'grid' in args.policies else ''}",
         "",
         "| method | N | mu, eps = 1e-2 | mu, eps = 1e-3 | conditional rule: 1e-2 / 1e-3 | training (s) "
         "| verification (s) |",

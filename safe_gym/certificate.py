@@ -27,7 +27,7 @@ from reach.grid import GridValue
 from reach.hamiltonian.neural import NeuralHamiltonian
 from reach.policy import ValueGradientPolicy
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
-from safe_gym.estimators import make_estimator
+from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.problem import problem_from_env
 
 __all__ = ["Certificate"]
@@ -35,6 +35,7 @@ __all__ = ["Certificate"]
 FORMAT = "safe-gym/certificate/1"
 VALUE_FILE = "value.safetensors"
 VALUE_KINDS = {"GridValue": GridValue, "NeuralValue": NeuralValue}
+POLICY_OPTIONS = {"seed", "n_controls", "nodes"}  # make_estimator's keywords
 
 
 class Certificate:
@@ -50,6 +51,10 @@ class Certificate:
     learned:    the trained estimator (a ``NeuralHamiltonian``) for learned methods;
                 saved with the certificate. Other methods are rebuilt from the env.
 
+    policy:     None (the safe policy is the argmax of ``method``'s estimator), or
+                {"method": ..., "options": {...}}: another black-box estimator's argmax
+                over the same value (``with_policy``).
+
     ``bind(env)`` (done by ``load(path, env=...)`` and by the filter) attaches the
     env's black box, which the safe policy queries; binding again to another
     env of the same problem moves it there.
@@ -57,8 +62,10 @@ class Certificate:
 
     def __init__(self, value, method: str, problem: dict, threshold: float = 0.0, epsilon: float | None = None,
                  beta: float | None = None, provenance: dict | None = None, method_options: dict | None = None,
-                 learned: NeuralHamiltonian | None = None):
+                 learned: NeuralHamiltonian | None = None, policy: dict | None = None):
         self.value_function = value
+        self.policy_spec = None if policy is None else {"method": policy["method"],
+                                                        "options": dict(policy.get("options", {}))}
         self.method, self.method_options = method, dict(method_options or {})
         self.problem_data = dict(problem)
         self.threshold, self.epsilon, self.beta = float(threshold), epsilon, beta
@@ -67,7 +74,7 @@ class Certificate:
         self.policy = None
         self.problem = None
         self._estimator = self._box = self._candidates = None
-        self._bound_to = None
+        self._bound_to = self._bound_env = None
 
     # -- binding to an env -----------------------------------------------------------
 
@@ -77,7 +84,11 @@ class Certificate:
         problem = problem_from_env(env, **problem_overrides)
         self._check_matches(env, problem)
         box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
-        self._estimator = self.learned or make_estimator(self.method, env, problem, box, **self.method_options)
+        if self.policy_spec is not None:
+            spec = self.policy_spec
+            self._estimator = make_estimator(spec["method"], env, problem, box, **spec["options"])
+        else:
+            self._estimator = self.learned or make_estimator(self.method, env, problem, box, **self.method_options)
         self._box = box
         candidates = self._estimator.candidate_controls()
         self._candidates = None if candidates is None else candidates.double().numpy()
@@ -89,8 +100,32 @@ class Certificate:
         if isinstance(self.value_function, NeuralValue):  # V = l + tau c O needs this problem's l
             self.value_function.failure_margin = problem.margin
         self.policy = ValueGradientPolicy(self.value_function, self._estimator)
-        self._bound_to = env.unwrapped
+        self._bound_to, self._bound_env = env.unwrapped, env
+        self._bind_args = (set_state, get_state, problem_overrides)
         return self
+
+    def with_policy(self, method: str, **options) -> Certificate:
+        """This value function with another safe policy: the argmax of the black-box
+        estimator ``method`` (``safe_gym.estimators.METHODS``; e.g. ``"grid"``,
+        ``nodes=15``: the grid a Ham-NN classifier u_psi picks from, searched by
+        querying the black box at every node) in place of its own estimator's.
+
+        A verification holds for one closed loop, so the copy is unverified
+        (threshold 0, no epsilon): verify it before filtering with it. Bound to the
+        env this one is bound to; saved and loaded with its policy."""
+        if method not in METHODS or method == "ham-nn":
+            usable = ", ".join(m for m in METHODS if m != "ham-nn")
+            raise ValueError(f"a policy comes from a black-box estimator ({usable}), got {method!r}")
+        unknown = sorted(set(options) - POLICY_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown policy options {unknown}; available: {sorted(POLICY_OPTIONS)}")
+        cert = Certificate(self.value_function, self.method, self.problem_data, provenance=self.provenance,
+                           method_options=self.method_options, learned=self.learned,
+                           policy={"method": method, "options": options})
+        if self._bound_to is not None:
+            set_state, get_state, overrides = self._bind_args
+            cert.bind(self._bound_env, set_state, get_state, **overrides)
+        return cert
 
     def _check_matches(self, env, problem) -> None:
         mine = self.problem_data
@@ -234,6 +269,8 @@ class Certificate:
             "epsilon": self.epsilon, "beta": self.beta, "provenance": self.provenance,
             "files": {name: _sha256(tmp / name) for name in files}, "learned": self.learned is not None,
         }
+        if self.policy_spec is not None:  # only when set: older manifests keep their hashes
+            manifest["policy"] = self.policy_spec
         manifest["manifest_sha256"] = _manifest_hash(manifest)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         if path.exists():
@@ -262,11 +299,12 @@ class Certificate:
         learned = NeuralHamiltonian.load(path) if manifest.get("learned") else None
         cert = cls(kind.load(path / VALUE_FILE), manifest["method"], manifest["problem"],
                    manifest["threshold"], manifest["epsilon"], manifest["beta"], manifest["provenance"],
-                   manifest["method_options"], learned)
+                   manifest["method_options"], learned, manifest.get("policy"))
         return cert.bind(env, **bind_options) if env is not None else cert
 
     def __repr__(self) -> str:
-        return (f"Certificate(method={self.method!r}, env={self.provenance.get('env_id')!r}, "
+        policy = "" if self.policy_spec is None else f", policy={self.policy_spec['method']!r}"
+        return (f"Certificate(method={self.method!r}{policy}, env={self.provenance.get('env_id')!r}, "
                 f"threshold={self.threshold}, bound={self.policy is not None})")
 
 

@@ -110,6 +110,10 @@ def cmd_verify(args) -> int:
 
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = safe_gym.Certificate.load(args.certificate, env=env)
+    if args.grid_policy:
+        cert = cert.with_policy("grid", nodes=args.grid_policy)
+        if args.output is None:
+            raise SystemExit("--grid-policy makes another certificate: name it with -o/--output")
     results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
                                  seed=args.seed, hold=args.hold, falls=args.falls)
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
@@ -212,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "black-box step, or re-evaluated every 2.5 ms at the time-to-go (the paper's)")
     p.add_argument("--falls", default="violation", choices=["violation", "margin"],
                    help="a reported fall (the quadruped's) is unsafe whatever V, or judged by l alone")
+    p.add_argument("--grid-policy", type=int, metavar="NODES",
+                   help="verify the value with another safe policy: the black-box argmax over NODES per "
+                        "control axis (Certificate.with_policy('grid')); needs -o")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("-o", "--output", help="certificate directory to write (default: the input, updated)")
     p.set_defaults(run=cmd_verify)

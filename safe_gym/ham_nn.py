@@ -22,7 +22,7 @@ from reach import ReachProblem
 from reach.blackbox import BlackBox
 from reach.dataset import FACE_DEPTH, Dataset, collect, label_transitions, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
-from reach.hamiltonian.sampled import ProjectedFlowMax
+from reach.hamiltonian.sampled import ProjectedFlowMax, control_grid
 from reach.training import FitSettings
 
 __all__ = ["HamNNSettings", "augmentation_data", "control_from_transitions", "control_grid", "gradient_costates",
@@ -121,13 +121,6 @@ def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSetti
                                           progress=progress)
         info.update(u_info)
     return estimator, info
-
-
-def control_grid(problem: ReachProblem, nodes: int) -> torch.Tensor:
-    """[nodes^m, m] float64: the grid over the control box, corners included."""
-    lo, hi = problem.control_box.low, problem.control_box.high
-    axes = [torch.linspace(a, b, nodes, dtype=torch.float64) for a, b in zip(lo, hi)]
-    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
 
 
 def learn_control(estimator: NeuralHamiltonian, data: Dataset, problem: ReachProblem, settings: HamNNSettings, *,

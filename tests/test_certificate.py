@@ -114,3 +114,30 @@ def test_a_black_box_returning_nan_raises_in_the_safe_action(small_certificate, 
     monkeypatch.setattr(cert._box, "step_one", lambda x, u: np.full_like(x, np.nan))
     with pytest.raises(RuntimeError, match="non-finite"):
         cert.safe_action_at([-3.0, 1.0, 2.0, 0.0, 0.0])
+
+
+def test_with_policy_deploys_another_estimators_argmax(small_certificate, bicycle, tmp_path):
+    from reach.hamiltonian import GridHamiltonian
+
+    verified = Certificate.load(small_certificate.save(tmp_path / "a.cert"), env=bicycle)
+    verified.threshold, verified.epsilon = 0.7, 1e-3
+    grid = verified.with_policy("grid", nodes=3)
+    assert grid.threshold == 0.0 and grid.epsilon is None  # a verification holds for one policy
+    assert grid.policy is not None and "policy='grid'" in repr(grid)
+    x = grid.problem.state_box.sample(50, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
+    p = grid.value_function.grad(x).to(x.dtype)
+    brute = GridHamiltonian(safe_gym.EnvBlackBox(bicycle), grid.problem, 3).optimal_control(x, p)
+    assert torch.equal(grid.safe_action(x), brute)
+    assert (grid.safe_action_at(x[0].numpy()) == brute[0].numpy()).all()
+    assert torch.equal(grid.value(x), verified.value(x))
+    path = grid.save(tmp_path / "g.cert")
+    assert json.loads((path / "manifest.json").read_text())["policy"] == {"method": "grid", "options": {"nodes": 3}}
+    back = Certificate.load(path, env=bicycle)
+    assert back.policy_spec == grid.policy_spec and torch.equal(back.safe_action(x), brute)
+    assert "policy" not in json.loads((tmp_path / "a.cert" / "manifest.json").read_text())
+    assert Certificate.load(tmp_path / "a.cert").with_policy("grid").policy is None  # unbound stays unbound
+    for method in ("ham-nn", "nope"):
+        with pytest.raises(ValueError, match="a policy comes from a black-box estimator"):
+            verified.with_policy(method)
+    with pytest.raises(ValueError, match=r"unknown policy options \['node'\]"):
+        verified.with_policy("grid", node=3)

@@ -88,3 +88,16 @@ def test_check_and_help():
     corners = next(line for line in table.splitlines() if line.startswith("| Ham-CA corners"))
     assert float(corners.split("|")[3]) < 1e-8  # max relative error against the white-box H
     assert "certify" in safe_gym_cli("--help")
+
+
+def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_path):
+    out = tmp_path / "grid.cert"
+    printed = safe_gym_cli("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "2000",
+                           "--epsilon", "0.01", "--grid-policy", "3", "-o", str(out))
+    assert "written to" in printed
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["policy"] == {"method": "grid", "options": {"nodes": 3}} and manifest["epsilon"] == 0.01
+    assert "policy" not in json.loads((cert_dir / "manifest.json").read_text())  # the input is left as it was
+    done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "verify", "bicycle", "--certificate", str(cert_dir),
+                           "--grid-policy", "3"], capture_output=True, text=True, timeout=120)
+    assert done.returncode != 0 and "name it with -o" in done.stderr

@@ -6,6 +6,7 @@ from reach import flow
 from reach.hamiltonian import (
     AxisCornerHamiltonian,
     CornerHamiltonian,
+    GridHamiltonian,
     ProjectedFlowMax,
     SampledHamiltonian,
 )
@@ -83,6 +84,23 @@ def test_sampled_is_seeded_and_its_control_is_sampled(box, bicycle_problem, pair
     assert (u[:, None, :] == a.controls[None]).all(-1).any(-1).all()
 
 
+def test_grid_on_a_control_affine_system_is_the_corner_max(box, bicycle_problem, pairs):
+    # <p, f(x, u)> is linear in u here, so no node inside the box beats the best corner,
+    # and the grid holds every corner.
+    x, p = pairs[0][:2000], pairs[1][:2000]
+    grid = GridHamiltonian(box, bicycle_problem, nodes=5)
+    assert grid.controls.shape == (25, 2)
+    assert relative_error(grid(x, p), CornerHamiltonian(box, bicycle_problem)(x, p)) <= 1e-9
+    u = grid.optimal_control(x, p)
+    assert (u[:, None, :] == grid.controls[None]).all(-1).any(-1).all()
+    lo, hi = bicycle_problem.control_box.low, bicycle_problem.control_box.high
+    assert set(map(tuple, GridHamiltonian(box, bicycle_problem, nodes=2).controls.tolist())) == {
+        (a, b) for a in (lo[0], hi[0]) for b in (lo[1], hi[1])}
+    for bad in (1, 0, 2.5):
+        with pytest.raises(ValueError, match="integer >= 2 nodes per axis"):
+            GridHamiltonian(box, bicycle_problem, nodes=bad)
+
+
 def test_zero_costate_gives_zero_hamiltonian(box, bicycle_problem, pairs):
     x = pairs[0][:100]
     assert torch.equal(CornerHamiltonian(box, bicycle_problem)(x, torch.zeros_like(x)), torch.zeros(100, dtype=x.dtype))
@@ -122,6 +140,7 @@ def test_compiled_kernel_matches_eager(box, bicycle_problem, pairs):
     lambda b, pr: CornerHamiltonian(b, pr),
     lambda b, pr: AxisCornerHamiltonian(b, pr),
     lambda b, pr: SampledHamiltonian(b, pr, 8),
+    lambda b, pr: GridHamiltonian(b, pr, 3),
 ])
 def test_bad_inputs_raise_naming_the_argument(make, box, bicycle_problem):
     h = make(box, bicycle_problem)

@@ -18,7 +18,7 @@ from reach.blackbox import BlackBox, flow_columns
 from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian, compact_columns
 from reach.problem import ReachProblem
 
-__all__ = ["ProjectedFlowMax", "SampledHamiltonian", "candidate_flows"]
+__all__ = ["GridHamiltonian", "ProjectedFlowMax", "SampledHamiltonian", "candidate_flows", "control_grid"]
 
 FROZEN_BYTES = 4 * 2 ** 30  # flows cached per state above this fall back to chunked evaluation
 
@@ -194,3 +194,31 @@ class SampledHamiltonian(Hamiltonian):
     def _frozen(self, states, shape, chunk_size):
         k = self.kernel
         return freeze_candidates(self, k.blackbox, k.problem, self.controls, states, shape, chunk_size, k.query_dtype)
+
+
+def control_grid(problem: ReachProblem, nodes: int) -> torch.Tensor:
+    """[nodes^m, m] float64: the grid over the control box, corners included."""
+    if not isinstance(nodes, int) or nodes < 2:
+        raise ValueError(f"a control grid needs an integer >= 2 nodes per axis, got {nodes!r}")
+    lo, hi = problem.control_box.low, problem.control_box.high
+    axes = [torch.linspace(a, b, nodes, dtype=torch.float64) for a, b in zip(lo, hi)]
+    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
+
+
+class GridHamiltonian(SampledHamiltonian):
+    """H over the fixed grid of ``nodes`` per control axis, corners included: the
+    maximiser a Ham-NN classifier u_psi is trained to pick (``HamNNSettings.control_grid``),
+    here found by querying the black box at every node, so no classification error.
+
+    Costs nodes^m black-box queries per state, against u_psi's one forward pass: the
+    choice for a black box as cheap as a closed-form step (the car's 225 queries take
+    about a millisecond for one state)."""
+
+    def __init__(self, blackbox: BlackBox, problem: ReachProblem, nodes: int = 15, *,
+                 chunk_size: int = 2 ** 17, compile: bool = False,
+                 query_dtype: torch.dtype | None = torch.float64) -> None:
+        controls = control_grid(problem, nodes)
+        Hamiltonian.__init__(self, problem.state_dim, problem.control_dim)
+        self.controls, self.nodes = controls, nodes
+        self.kernel = ProjectedFlowMax(blackbox, problem, chunk_size=chunk_size, compile=compile,
+                                       query_dtype=query_dtype)
