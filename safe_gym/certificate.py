@@ -119,7 +119,8 @@ class Certificate:
         unknown = sorted(set(options) - POLICY_OPTIONS)
         if unknown:
             raise ValueError(f"unknown policy options {unknown}; available: {sorted(POLICY_OPTIONS)}")
-        cert = Certificate(self.value_function, self.method, self.problem_data, provenance=self.provenance,
+        provenance = {k: v for k, v in self.provenance.items() if k != "verification"}  # not this policy's
+        cert = Certificate(self.value_function, self.method, self.problem_data, provenance=provenance,
                            method_options=self.method_options, learned=self.learned,
                            policy={"method": method, "options": options})
         if self._bound_to is not None:

@@ -121,8 +121,10 @@ def test_with_policy_deploys_another_estimators_argmax(small_certificate, bicycl
 
     verified = Certificate.load(small_certificate.save(tmp_path / "a.cert"), env=bicycle)
     verified.threshold, verified.epsilon = 0.7, 1e-3
+    verified.provenance["verification"] = {"results": []}
     grid = verified.with_policy("grid", nodes=3)
     assert grid.threshold == 0.0 and grid.epsilon is None  # a verification holds for one policy
+    assert "verification" not in grid.provenance and grid.provenance["env_id"] == "safe_gym/Bicycle-v0"
     assert grid.policy is not None and "policy='grid'" in repr(grid)
     x = grid.problem.state_box.sample(50, generator=torch.Generator().manual_seed(4), dtype=torch.float64)
     p = grid.value_function.grad(x).to(x.dtype)
