@@ -108,12 +108,15 @@ def cmd_verify(args) -> int:
     import safe_gym
     from safe_gym.verification import verify_certificate
 
-    env = _make(args.env, **_env_kwargs(args.env_kwargs))
-    cert = safe_gym.Certificate.load(args.certificate, env=env)
-    if args.grid_policy:
-        cert = cert.with_policy("grid", nodes=args.grid_policy)
+    if args.grid_policy is not None:  # refused before any loading or rollout
         if args.output is None:
             raise SystemExit("--grid-policy makes another certificate: name it with -o/--output")
+        if args.grid_policy < 2:
+            raise SystemExit(f"--grid-policy needs at least 2 nodes per control axis, got {args.grid_policy}")
+    env = _make(args.env, **_env_kwargs(args.env_kwargs))
+    cert = safe_gym.Certificate.load(args.certificate, env=env)
+    if args.grid_policy is not None:
+        cert = cert.with_policy("grid", nodes=args.grid_policy)
     results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
                                  seed=args.seed, hold=args.hold, falls=args.falls)
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")

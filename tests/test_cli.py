@@ -101,3 +101,7 @@ def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_p
     done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "verify", "bicycle", "--certificate", str(cert_dir),
                            "--grid-policy", "3"], capture_output=True, text=True, timeout=120)
     assert done.returncode != 0 and "name it with -o" in done.stderr
+    done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "verify", "bicycle", "--certificate", str(cert_dir),
+                           "--grid-policy", "1", "-o", str(tmp_path / "one.cert")], capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode != 0 and "at least 2 nodes" in done.stderr and not (tmp_path / "one.cert").exists()

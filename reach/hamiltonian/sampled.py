@@ -174,12 +174,14 @@ class SampledHamiltonian(Hamiltonian):
 
     def __init__(self, blackbox: BlackBox, problem: ReachProblem, n_controls: int = 1000, *,
                  seed: int = 0, chunk_size: int = 2 ** 17, compile: bool = False,
-                 query_dtype: torch.dtype | None = torch.float64) -> None:
-        if n_controls < 1:
-            raise ValueError(f"n_controls must be positive, got {n_controls}")
+                 query_dtype: torch.dtype | None = torch.float64, controls: torch.Tensor | None = None) -> None:
         super().__init__(problem.state_dim, problem.control_dim)
-        gen = torch.Generator().manual_seed(seed)
-        self.controls = problem.control_box.sample(n_controls, generator=gen, dtype=torch.float64)
+        if controls is None:  # else a fixed set chosen by a subclass (GridHamiltonian)
+            if n_controls < 1:
+                raise ValueError(f"n_controls must be positive, got {n_controls}")
+            gen = torch.Generator().manual_seed(seed)
+            controls = problem.control_box.sample(n_controls, generator=gen, dtype=torch.float64)
+        self.controls = controls
         self.kernel = ProjectedFlowMax(blackbox, problem, chunk_size=chunk_size, compile=compile,
                                        query_dtype=query_dtype)
 
@@ -211,14 +213,12 @@ class GridHamiltonian(SampledHamiltonian):
     here found by querying the black box at every node, so no classification error.
 
     Costs nodes^m black-box queries per state, against u_psi's one forward pass: the
-    choice for a black box as cheap as a closed-form step (the car's 225 queries take
-    about a millisecond for one state)."""
+    choice for a black box as cheap as a closed-form step (verifying the car from 300k
+    states took about three times u_psi's time here)."""
 
     def __init__(self, blackbox: BlackBox, problem: ReachProblem, nodes: int = 15, *,
                  chunk_size: int = 2 ** 17, compile: bool = False,
                  query_dtype: torch.dtype | None = torch.float64) -> None:
-        controls = control_grid(problem, nodes)
-        Hamiltonian.__init__(self, problem.state_dim, problem.control_dim)
-        self.controls, self.nodes = controls, nodes
-        self.kernel = ProjectedFlowMax(blackbox, problem, chunk_size=chunk_size, compile=compile,
-                                       query_dtype=query_dtype)
+        super().__init__(blackbox, problem, chunk_size=chunk_size, compile=compile, query_dtype=query_dtype,
+                         controls=control_grid(problem, nodes))
+        self.nodes = nodes
