@@ -120,6 +120,7 @@ class Certificate:
         if unknown:
             raise ValueError(f"unknown policy options {unknown}; available: {sorted(POLICY_OPTIONS)}")
         provenance = {k: v for k, v in self.provenance.items() if k != "verification"}  # not this policy's
+        options = {k: v.item() if isinstance(v, np.generic) else v for k, v in options.items()}  # JSON-able
         cert = Certificate(self.value_function, self.method, self.problem_data, provenance=provenance,
                            method_options=self.method_options, learned=self.learned,
                            policy={"method": method, "options": options})

@@ -9,6 +9,7 @@ so a compiled simulator reads and writes contiguous columns and vectorises.
 
 from __future__ import annotations
 
+import numbers
 import warnings
 
 import torch
@@ -200,8 +201,10 @@ class SampledHamiltonian(Hamiltonian):
 
 def control_grid(problem: ReachProblem, nodes: int) -> torch.Tensor:
     """[nodes^m, m] float64: the grid over the control box, corners included."""
-    if not isinstance(nodes, int) or nodes < 2:
+    # any integer type (a numpy one from an array of settings), not a bool or a float
+    if isinstance(nodes, bool) or not isinstance(nodes, numbers.Integral) or nodes < 2:
         raise ValueError(f"a control grid needs an integer >= 2 nodes per axis, got {nodes!r}")
+    nodes = int(nodes)
     lo, hi = problem.control_box.low, problem.control_box.high
     axes = [torch.linspace(a, b, nodes, dtype=torch.float64) for a, b in zip(lo, hi)]
     return torch.cartesian_prod(*axes).reshape(-1, len(axes))
