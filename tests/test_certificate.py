@@ -139,7 +139,7 @@ def test_with_policy_deploys_another_estimators_argmax(small_certificate, bicycl
     assert "policy" not in json.loads((tmp_path / "a.cert" / "manifest.json").read_text())
     assert Certificate.load(tmp_path / "a.cert").with_policy("grid").policy is None  # unbound stays unbound
     numpy_nodes = verified.with_policy("grid", nodes=np.int64(3))  # saved as the plain integer
-    assert numpy_nodes.policy_spec == grid.policy_spec and numpy_nodes.save(tmp_path / "n.cert")
+    assert type(numpy_nodes.policy_spec["options"]["nodes"]) is int and numpy_nodes.save(tmp_path / "n.cert")
     for method in ("ham-nn", "nope"):
         with pytest.raises(ValueError, match="a policy comes from a black-box estimator"):
             verified.with_policy(method)

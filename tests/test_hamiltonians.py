@@ -97,7 +97,8 @@ def test_grid_on_a_control_affine_system_is_the_corner_max(box, bicycle_problem,
     lo, hi = bicycle_problem.control_box.low, bicycle_problem.control_box.high
     assert set(map(tuple, GridHamiltonian(box, bicycle_problem, nodes=2).controls.tolist())) == {
         (a, b) for a in (lo[0], hi[0]) for b in (lo[1], hi[1])}
-    assert torch.equal(GridHamiltonian(box, bicycle_problem, nodes=np.int64(5)).controls, grid.controls)
+    numpy_nodes = GridHamiltonian(box, bicycle_problem, nodes=np.int64(5))
+    assert torch.equal(numpy_nodes.controls, grid.controls) and type(numpy_nodes.nodes) is int
     for bad in (1, 0, 2.5, True, np.int64(1), "5"):
         with pytest.raises(ValueError, match="integer >= 2 nodes per axis"):
             GridHamiltonian(box, bicycle_problem, nodes=bad)

@@ -224,4 +224,4 @@ class GridHamiltonian(SampledHamiltonian):
                  query_dtype: torch.dtype | None = torch.float64) -> None:
         super().__init__(blackbox, problem, chunk_size=chunk_size, compile=compile, query_dtype=query_dtype,
                          controls=control_grid(problem, nodes))
-        self.nodes = nodes
+        self.nodes = int(nodes)
