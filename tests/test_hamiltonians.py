@@ -99,6 +99,9 @@ def test_grid_on_a_control_affine_system_is_the_corner_max(box, bicycle_problem,
         (a, b) for a in (lo[0], hi[0]) for b in (lo[1], hi[1])}
     numpy_nodes = GridHamiltonian(box, bicycle_problem, nodes=np.int64(5))
     assert torch.equal(numpy_nodes.controls, grid.controls) and type(numpy_nodes.nodes) is int
+    for controls in (torch.zeros(3), torch.zeros(0, 2), torch.zeros(4, 3), torch.full((2, 2), float("nan"))):
+        with pytest.raises(ValueError, match="controls must be a finite"):
+            SampledHamiltonian(box, bicycle_problem, controls=controls)
     for bad in (1, 0, 2.5, True, np.int64(1), "5"):
         with pytest.raises(ValueError, match="integer >= 2 nodes per axis"):
             GridHamiltonian(box, bicycle_problem, nodes=bad)

@@ -182,6 +182,11 @@ class SampledHamiltonian(Hamiltonian):
                 raise ValueError(f"n_controls must be positive, got {n_controls}")
             gen = torch.Generator().manual_seed(seed)
             controls = problem.control_box.sample(n_controls, generator=gen, dtype=torch.float64)
+        controls = torch.as_tensor(controls, dtype=torch.float64)
+        if controls.ndim != 2 or controls.shape[0] < 1 or controls.shape[1] != problem.control_dim \
+                or not bool(torch.isfinite(controls).all()):
+            raise ValueError(f"controls must be a finite [K >= 1, {problem.control_dim}] set, "
+                             f"got shape {tuple(controls.shape)}")
         self.controls = controls
         self.kernel = ProjectedFlowMax(blackbox, problem, chunk_size=chunk_size, compile=compile,
                                        query_dtype=query_dtype)
