@@ -102,6 +102,8 @@ def test_grid_on_a_control_affine_system_is_the_corner_max(box, bicycle_problem,
     for controls in (torch.zeros(3), torch.zeros(0, 2), torch.zeros(4, 3), torch.full((2, 2), float("nan"))):
         with pytest.raises(ValueError, match="controls must be a finite"):
             SampledHamiltonian(box, bicycle_problem, controls=controls)
+    beyond = torch.tensor([[hi[0] + 1.0, lo[1] - 1.0]], dtype=torch.float64)  # the documented rule: kept
+    assert torch.equal(SampledHamiltonian(box, bicycle_problem, controls=beyond).controls, beyond)
     for bad in (1, 0, 2.5, True, np.int64(1), "5"):
         with pytest.raises(ValueError, match="integer >= 2 nodes per axis"):
             GridHamiltonian(box, bicycle_problem, nodes=bad)

@@ -170,14 +170,17 @@ class SampledHamiltonian(Hamiltonian):
     sees the same controls), which makes H a deterministic function of (x, p).
     Sets for growing K with the same seed are nested, so H approaches the true
     Hamiltonian from below. ``dissipation`` is the largest |f^_i| over the same
-    set: a lower bound on max over U of |f_i|. Options as for ``ProjectedFlowMax``.
+    set: a lower bound on max over U of |f_i|. ``controls`` [K, m] replaces the
+    drawn set with a fixed one (GridHamiltonian's grid, or a user's): it must be
+    finite with K >= 1, else ValueError; controls outside the box are kept, for a
+    set meant to probe past it. Options as for ``ProjectedFlowMax``.
     """
 
     def __init__(self, blackbox: BlackBox, problem: ReachProblem, n_controls: int = 1000, *,
                  seed: int = 0, chunk_size: int = 2 ** 17, compile: bool = False,
                  query_dtype: torch.dtype | None = torch.float64, controls: torch.Tensor | None = None) -> None:
         super().__init__(problem.state_dim, problem.control_dim)
-        if controls is None:  # else a fixed set chosen by a subclass (GridHamiltonian)
+        if controls is None:  # else the caller's fixed set, checked below like the drawn one
             if n_controls < 1:
                 raise ValueError(f"n_controls must be positive, got {n_controls}")
             gen = torch.Generator().manual_seed(seed)
