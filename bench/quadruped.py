@@ -59,12 +59,14 @@ POSITIONS_PASS = ("pass", "pass", "clip", "clip", "clip", "clip", "clip", "clip"
 
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
-            work: Path) -> tuple:
+            work: Path, guard: int = 0) -> tuple:
     """Certify and verify, or load the verified certificates an earlier run left in ``work``:
     one with falls as violations, a copy with falls judged by l alone (the paper's failure
-    set), both from the same rollouts."""
-    path, by_l_path = work / f"{method}.cert", work / f"{method}-falls-by-l.cert"
-    cert, by_l = (load_verified(p, env, samples, beta, dr, hs) for p in (path, by_l_path))
+    set), both from the same rollouts. ``guard`` > 0: the rollouts' safe policy is guarded
+    (``safe_gym.guard``), and the verified files are named for it; the unverified
+    certificate is the same."""
+    path, by_l_path = cert_paths(work, method, guard)
+    cert, by_l = (load_verified(p, env, samples, beta, dr, hs, guard) for p in (path, by_l_path))
     if cert is None or by_l is None:
         made = work / f"{method}-unverified.cert"
         if made.exists():
@@ -74,12 +76,12 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
                                                 work_dir=work / method)
             cert.save(made)
         started = time.perf_counter()  # one set of rollouts serves both fall rules
-        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS)
+        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS, guard=guard)
         seconds = time.perf_counter() - started
         by_l = safe_gym.Certificate.load(made, env=env)
         for c, rule, where in ((cert, "violation", path), (by_l, "margin", by_l_path)):
             verify_certificate(c, env, samples, EPSILONS, beta, falls=rule, samples=(values, costs[rule], hold),
-                               rollout_seconds=seconds)
+                               rollout_seconds=seconds, guard=guard)
             c.save(where)
     row = row_of(cert)
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
@@ -87,13 +89,21 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     return cert, row
 
 
-def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings, hs: HamNNSettings):
-    """The certificate at ``path`` if it was verified as asked (samples, beta), else None
+def cert_paths(work: Path, method: str, guard: int = 0) -> tuple[Path, Path]:
+    """The verified certificate's file and its falls-by-l copy's."""
+    tag = f"-guard{guard}" if guard else ""
+    return work / f"{method}{tag}.cert", work / f"{method}{tag}-falls-by-l.cert"
+
+
+def load_verified(path: Path, env, samples: int, beta: float, dr: DeepReachSettings, hs: HamNNSettings,
+                  guard: int = 0):
+    """The certificate at ``path`` if it was verified as asked (samples, beta, guard), else None
     (and the run stops if it was made with other settings: ``_made_with``)."""
     if not path.exists():
         return None
     cert = _made_with(safe_gym.Certificate.load(path, env=env), dr, hs, path)
-    done = cert.provenance.get("verification", {}).get("n_samples") == samples and cert.beta == beta
+    check = cert.provenance.get("verification", {})
+    done = check.get("n_samples") == samples and cert.beta == beta and check.get("guard", 0) == guard
     return cert if done else None
 
 
@@ -255,6 +265,16 @@ def main() -> None:
     ap.add_argument("--commit", action="store_true",
                     help="with --continuations held: SafetyFilterWrapper(commit=True), an intervention's command kept "
                          "while the agent's is refused and its hold stays safe (its own RESULTS section)")
+    ap.add_argument("--prefer", choices=("safest", "agent", "reward"), default="safest",
+                    help="with --continuations held: which safe hold an intervention applies (SafetyFilterWrapper's "
+                         "prefer; default safest)")
+    ap.add_argument("--candidates", nargs="+", metavar="V,W",
+                    help="with --filter-mode lookahead: the commands its look-ahead tries, as v,yaw_rate pairs "
+                         "(default: the certificate's six)")
+    ap.add_argument("--guard", type=int, default=0,
+                    help="periods of the fall guard (safe_gym.guard): the verification's safe policy and the filter's "
+                         "certified action overruled where their command, held that long, fails (default 0: none; "
+                         "its own RESULTS section)")
     ap.add_argument("--demo-thresholds", nargs="+", choices=("1e-3", "1e-3-by-l", "1e-2"),
                     default=["1e-3", "1e-3-by-l", "1e-2"],
                     help="the filter demo's thresholds: delta(1e-3), delta(1e-3) with falls judged by l, "
@@ -277,8 +297,16 @@ def main() -> None:
     args = ap.parse_args()
     if (args.policy is None) != (args.encoder is None):
         ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
-    if args.commit and (args.filter_mode != "lookahead" or args.continuations != "held"):
-        ap.error("--commit is for --filter-mode lookahead with --continuations held")
+    if (args.commit or args.prefer != "safest") and (args.filter_mode != "lookahead" or args.continuations != "held"):
+        ap.error("--commit and --prefer are for --filter-mode lookahead with --continuations held")
+    if args.candidates and args.filter_mode != "lookahead":
+        ap.error("--candidates is for --filter-mode lookahead")
+    try:
+        candidates = [[float(v) for v in pair.split(",")] for pair in args.candidates or []]
+    except ValueError:
+        ap.error(f"--candidates takes v,yaw_rate pairs, got {args.candidates}")
+    if any(len(c) != 2 for c in candidates):
+        ap.error(f"--candidates takes v,yaw_rate pairs, got {args.candidates}")
     if "ham-nn" not in args.methods and not args.certify_only:
         ap.error("--methods must include ham-nn: the filter demo runs on its certificate")
     if args.quick:
@@ -297,7 +325,7 @@ def main() -> None:
     work = Path(args.work_dir)
     rows, certs = {}, {}
     for method in args.methods:
-        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work)
+        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work, args.guard)
         print(method, rows[method], flush=True)
     if args.certify_only:
         return
@@ -314,17 +342,19 @@ def main() -> None:
     thresholds = {k: t for k, t in thresholds.items()
                   if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
     look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations,
-            **({"commit": True} if args.commit else {})}
-    options = look if args.filter_mode == "lookahead" else {}
+            **({"commit": True} if args.commit else {}), **({"prefer": args.prefer} if args.prefer != "safest" else {}),
+            **({"candidates": candidates} if candidates else {})}
+    options = {**(look if args.filter_mode == "lookahead" else {}), **({"guard": args.guard} if args.guard else {})}
     outside = POSITIONS_PASS if args.outside == "positions-pass" else args.outside
-    demo = filter_demo(work / "ham-nn.cert", args.runs, seed=0, thresholds=thresholds, outside=outside,
-                       filter_options=options, workers=args.demo_workers)
-    # each policy file its own section and files (quadruped_<file's stem>, _gradients for u_psi trained at the
-    # value's gradients): RESULTS.md keeps the walker's and the travel policy's side by side
-    section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + (
-        "_gradients" if args.control_data == "gradients" else "") + (
-        "_lookahead" if args.filter_mode == "lookahead" else "") + ("_commit" if args.commit else "") + (
-        "_positions_pass" if args.outside == "positions-pass" else "")
+    demo = filter_demo(cert_paths(work, "ham-nn", args.guard)[0], args.runs, seed=0, thresholds=thresholds,
+                       outside=outside, filter_options=options, workers=args.demo_workers)
+    # each policy file its own section and files (quadruped_<file's stem>, a suffix per setting off its default:
+    # _gradients for u_psi trained at the value's gradients, ...): RESULTS.md keeps the runs side by side
+    suffixes = [("_gradients", args.control_data == "gradients"), ("_lookahead", args.filter_mode == "lookahead"),
+                ("_commit", args.commit), ("_positions_pass", args.outside == "positions-pass"),
+                (f"_guard{args.guard}", args.guard), (f"_{args.prefer}", args.prefer != "safest"),
+                (f"_{len(candidates)}candidates", candidates)]
+    section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + "".join(t for t, on in suffixes if on)
     figure = BENCH / "results" / f"{section}_filter.png"
     outside_text = f'"{outside}"' if isinstance(outside, str) else str(outside).replace("'", '"')
     if not args.quick:
@@ -339,13 +369,16 @@ def main() -> None:
            else f": policy `{args.policy}`, autoencoder `{args.encoder}`")
         + (", u_psi at the value's gradients" if args.control_data == "gradients" else "")
         + (", the look-ahead filter" if options else "") + (" committed to its interventions" if args.commit else "")
-        + (", positions passing outside the box" if args.outside == "positions-pass" else ""),
+        + (", positions passing outside the box" if args.outside == "positions-pass" else "")
+        + (f", the safe policy fall-guarded ({args.guard} periods)" if args.guard else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
         f"{tuple(args.gradient_penalty)} on (dV/dx_i)^2; u_psi trained on "
         f"{'the value gradients at the visited states' if args.control_data == 'gradients' else 'random unit costates'}"
-        f"; verification {args.samples:,} env rollouts, beta = {args.beta:g}.",
+        f"; verification {args.samples:,} env rollouts, beta = {args.beta:g}"
+        + (f", the safe policy guarded: u_psi's command overruled by the nearest candidate whose {args.guard}-period "
+           "hold does not fail where its own does (safe_gym.guard)" if args.guard else "") + ".",
         "",
         "mu = % of the box outside the verified safe set. A fall counts as a violation whatever V (the env's "
         "failure); the last two columns verify the same certificate with a rollout that falls judged by l alone "
@@ -364,7 +397,9 @@ def main() -> None:
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
               + ("in value mode" if not options else f"in look-ahead mode through env copies from the full "
                  f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\""
-                 + (", commit=True" if args.commit else "") + ")")
+                 + (", commit=True" if args.commit else "")
+                 + (f", prefer=\"{args.prefer}\"" if args.prefer != "safest" else "")
+                 + (f", candidates {candidates}" if candidates else "") + ")")
               + f" with `get_state=obstacle_frame_state`, `outside={outside_text}`. "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",

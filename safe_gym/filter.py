@@ -7,11 +7,13 @@ import numpy as np
 
 from safe_gym.blackbox import EnvBlackBox, _copy_env
 from safe_gym.certificate import Certificate
+from safe_gym.guard import candidate_controls, check_guard, guarded_action
 
 __all__ = ["SafetyFilterWrapper"]
 
 MODES = ("value", "lookahead")
 CONTINUATIONS = ("any", "held")
+PREFERENCES = ("safest", "agent", "reward")
 OUTSIDE_RULES = ("unsafe", "pass", "clip")
 
 
@@ -46,6 +48,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     action is still refused and that candidate's d-period hold keeps V above the
     threshold: the safest hold changes from step to step with the gait, and a
     command switched every period (turn left, turn right) can throw the walker.
+    ``guard=H`` (envs with a ``full_state``) overrules the certificate's safe action
+    where, held for H periods from the live env's full state through a copy, it
+    fails: the nearest candidate whose hold does not is applied instead
+    (``safe_gym.guard``); verify the certificate with the same ``guard`` (then the
+    threshold is the delta of what the filter applies). It guards value mode's
+    interventions and look-ahead mode's fallback.
     In both modes a state outside the certificate's box counts as
     unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
     around the failure set wide enough that leaving them means being far from it;
@@ -87,7 +95,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def __init__(self, env: gym.Env, certificate: Certificate, threshold: float | None = None,
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
                  lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe",
-                 candidates=None, continuations: str = "any", commit: bool = False) -> None:
+                 candidates=None, continuations: str = "any", commit: bool = False, guard: int = 0,
+                 prefer: str = "safest") -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         rules = _outside_rules(outside, len(certificate.problem_data["state_low"]))
@@ -97,6 +106,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              "look-ahead predicts from the state itself")
         if continuations not in CONTINUATIONS:
             raise ValueError(f"continuations must be one of {CONTINUATIONS}, got {continuations!r}")
+        if prefer not in PREFERENCES:
+            raise ValueError(f"prefer must be one of {PREFERENCES}, got {prefer!r}")
+        if prefer != "safest" and (mode != "lookahead" or continuations != "held"):
+            raise ValueError(f"prefer={prefer!r} chooses among held candidates: it is for mode='lookahead' with "
+                             "continuations='held'")
+        if prefer == "reward" and not self._full:
+            raise ValueError("prefer='reward' sums the env's reward along a look-ahead through a copy of the env: it "
+                             "is for envs with a partial state and a full_state (the quadruped)")
         if commit and (mode != "lookahead" or continuations != "held"):
             raise ValueError("commit=True commits to a held candidate: it is for mode='lookahead' with "
                              "continuations='held'")
@@ -109,7 +126,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  intervention_penalty=intervention_penalty,
                                                  clip_actions=clip_actions, lookahead_depth=lookahead_depth,
                                                  outside=outside, candidates=candidates,
-                                                 continuations=continuations, commit=commit)
+                                                 continuations=continuations, commit=commit, guard=guard,
+                                                 prefer=prefer)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -118,8 +136,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self.mode, self.penalty, self.clip_actions = mode, float(intervention_penalty), bool(clip_actions)
         self.depth = int(lookahead_depth)
         self._get_state = get_state or (lambda e: e.state)
-        self._candidates = _lookahead_candidates(certificate, candidates, env.action_space)
-        if self._full:
+        self._candidates = candidate_controls(certificate, candidates, env.action_space)
+        self.guard = check_guard(guard, env, self._candidates)
+        self._scale = np.asarray(env.action_space.high - env.action_space.low, dtype=np.float64)
+        if self._full or self.guard:
             if not hasattr(env.unwrapped, "full_state"):
                 raise ValueError(f"{type(env.unwrapped).__name__} has a partial state but no full_state: "
                                  "a look-ahead cannot put a copy in its state")
@@ -135,6 +155,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
         self._last_recovery = 0
         self.commit, self._committed = bool(commit), None
+        self.prefer, self._reward = prefer, float("nan")
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
@@ -164,7 +185,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             snapshot = None
         if not unsafe:
             self._committed = None  # a manoeuvre lasts while the agent's action is refused
-        applied = self._safe_action(state, snapshot).astype(agent.dtype) if unsafe else agent
+        applied = self._safe_action(state, snapshot, agent, value).astype(agent.dtype) if unsafe else agent
         obs, reward, terminated, truncated, info = self.env.step(applied)
         safety.update(intervened=bool(unsafe), agent_action=agent, applied_action=applied)
         info = dict(info, safety=safety)
@@ -179,20 +200,23 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             info["safety_episode"] = dict(c)
         return obs, reward, terminated, truncated, info
 
-    def _safe_action(self, state: np.ndarray, snapshot) -> np.ndarray:
+    def _safe_action(self, state: np.ndarray, snapshot, agent: np.ndarray, value: float) -> np.ndarray:
         """The certificate's safe action; in look-ahead mode, of the candidate controls
         the one whose state a control period ahead has the highest V (the discrete-time
         form of argmax <grad V, f>: it knows the action is held); with held
         continuations, the one that held for d periods keeps the worst V highest."""
-        cert = self.certificate
         candidates = self._candidates
         if self.mode != "lookahead" or candidates is None:
-            return cert.safe_action_at(state)
+            return self._certified(state)
         if self.continuations == "held":
             k = self._committed
             if k is not None and self._held(snapshot, candidates[k], self.depth, floor=self.threshold) \
                     >= self.threshold:
                 return candidates[k].copy()  # the manoeuvre under way is still safe: keep it
+            k = self._enabling(snapshot, agent, value) if self.prefer != "safest" else None
+            if k is not None:
+                self._committed = k if self.commit else None
+                return candidates[k].copy()
             scores, best = [], -np.inf
             for u in candidates:  # branch and bound: a hold stops once it is below the best so far
                 scores.append(self._held(snapshot, u, self.depth, floor=best))
@@ -201,10 +225,20 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             scores = [self._score(snapshot, u, self.depth) for u in candidates]
         if max(scores) == -np.inf:  # every candidate fails or leaves the box: the gradient's choice
             self._committed = None
-            return cert.safe_action_at(state)
+            return self._certified(state)
         k = int(np.argmax(scores))
         self._committed = k if self.commit else None
         return candidates[k].copy()
+
+    def _certified(self, state: np.ndarray) -> np.ndarray:
+        """The certificate's safe action at ``state``; with ``guard``, overruled where its hold
+        fails within the guard's periods from the live env's full state (``safe_gym.guard``)."""
+        action = self.certificate.safe_action_at(state)
+        if not self.guard:
+            return action
+        full = np.array(self.env.unwrapped.full_state, dtype=np.float64)
+        return guarded_action(self._sim, full, action.astype(self._candidates.dtype), self._candidates, self.guard,
+                              self._scale)
 
     def _snapshot(self, state: np.ndarray):
         """What a look-ahead starts from: the live env's full state, else ``state``."""
@@ -217,7 +251,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             return ahead, ahead, False
         sim = self._sim
         sim.reset(options={"full_state": snapshot})
-        _, _, _, _, info = sim.step(action)
+        _, self._reward, _, _, info = sim.step(action)  # the task's reward, for prefer="reward"
         state = np.asarray(self._get_state(sim), dtype=np.float64)
         return np.array(sim.full_state, dtype=np.float64), state, bool(info.get("failure", False))
 
@@ -262,16 +296,32 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                 score = min(value, max(self._score(ahead, u, depth - 1) for u in candidates))
         return (score, value) if with_value else score
 
-    def _held(self, snapshot, action: np.ndarray, periods: int, floor: float) -> float:
+    def _held(self, snapshot, action: np.ndarray, periods: int, floor: float, end: bool = False):
         """The worst V over ``periods`` periods with ``action`` held; it stops as soon as
-        that is below ``floor`` (the result then only says so)."""
-        worst = np.inf
+        that is below ``floor`` (the result then only says so). ``end``: (worst V, the
+        snapshot the hold ends in, the env's reward summed over the hold)."""
+        worst, reward = np.inf, 0.0
         for _ in range(periods):
             snapshot, state, failed = self._advance(snapshot, action)
-            worst = min(worst, self._judge(state, failed))
+            worst, reward = min(worst, self._judge(state, failed)), reward + self._reward
             if worst < floor:
                 break
-        return worst
+        return (worst, snapshot, reward) if end else worst
+
+    def _enabling(self, snapshot, agent: np.ndarray, value: float) -> int | None:
+        """prefer="agent": of the candidates whose d-period hold keeps V above the
+        threshold (below it, at V now or above: a hold that does not make things worse),
+        the index of the one after whose hold the agent's action scores best (its
+        look-ahead from where the hold ends; ties to the safer hold), the intervention
+        after which the agent is least restricted, where the safest hold (standing, in
+        front of an obstacle the agent walks at) would refuse it for good. None when no
+        hold qualifies."""
+        floor, keys = min(self.threshold, value), {}
+        for k, u in enumerate(self._candidates):
+            worst, end, reward = self._held(snapshot, u, self.depth, floor=floor, end=True)
+            if worst >= floor:
+                keys[k] = (reward if self.prefer == "reward" else self._score(end, agent, self.depth), worst)
+        return max(keys, key=keys.__getitem__) if keys else None
 
     def _recoverable(self, snapshot, periods: int) -> float:
         """The worst V of the first held candidate that keeps it above the threshold
@@ -313,20 +363,3 @@ def _outside_rules(outside, n: int) -> tuple:
         raise ValueError(f"outside must be one of {OUTSIDE_RULES} or {n} of them (one per state dimension), "
                          f"got {outside!r}")
     return rules
-
-
-def _lookahead_candidates(cert: Certificate, candidates, space) -> np.ndarray | None:
-    """[K, m] controls in the action space's dtype, or None: ``candidates``, else the
-    certificate's fixed ones, else the control set of its Ham-NN classifier."""
-    if candidates is None:
-        candidates = cert.candidate_controls
-    if candidates is None and cert.learned is not None:
-        candidates = cert.learned.control_set
-    if candidates is None:
-        return None
-    out = np.asarray(candidates, dtype=space.dtype)
-    if out.ndim != 2 or out.shape[1:] != space.shape or len(out) == 0 or not np.isfinite(out).all():
-        raise ValueError(f"candidates must be [K, {space.shape[0]}] finite controls, got shape {out.shape}")
-    if isinstance(space, gym.spaces.Box) and not ((out >= space.low) & (out <= space.high)).all():
-        raise ValueError(f"candidates must lie in the action space [{space.low}, {space.high}]")
-    return out

@@ -17,6 +17,7 @@ from tqdm.auto import tqdm
 
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
+from safe_gym.guard import candidate_controls, check_guard, guarded_action
 
 __all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
 
@@ -41,17 +42,23 @@ def _by_rule(cost: np.ndarray, fell: np.ndarray, falls):
 
 
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
-                    progress: bool = True, falls: str = "violation") -> tuple[torch.Tensor, torch.Tensor, int]:
+                    progress: bool = True, falls: str = "violation",
+                    guard: int = 0) -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
     read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
-    set of rollouts (the rules differ only for envs that report falls)."""
+    set of rollouts (the rules differ only for envs that report falls). ``guard``: see
+    ``verify_certificate``."""
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     _check_falls(falls)
     if cert.policy is None or cert._bound_to is not env.unwrapped:
         cert.bind(env)
+    candidates = candidate_controls(cert, None, env.action_space)
+    guard = check_guard(guard, env, candidates)
+    if guard and not getattr(env.unwrapped, "partial_state", False):
+        raise ValueError("guard= is for envs rolled out through env copies (partial_state)")
     problem, box = cert.problem, cert._box
     hold_steps = 1
     if hold == "control_period":
@@ -73,7 +80,7 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
             starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
-                                         falls=falls)
+                                         falls=falls, guard=guard, candidates=candidates)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
@@ -85,7 +92,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
 
 def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
                  workers: int = 2, batch: int = 64, progress=None,
-                 falls: str = "violation") -> tuple[torch.Tensor, torch.Tensor]:
+                 falls: str = "violation", guard: int = 0,
+                 candidates: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-loop rollouts through copies of the env itself, for envs whose
     ``state`` does not determine them (``partial_state``: the quadruped's x_c
     leaves its legs out, so a black box set from x_c every step would redraw them).
@@ -100,11 +108,15 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     ``falls="margin"`` such a rollout keeps the min of l up to its fall, the
     paper's failure set; a tuple of rules: {rule: J} from the same rollouts).
     ``batch`` copies per worker run in lockstep, so the policy sees batches.
+    ``guard`` > 0: each copy's control is overruled where, held that many periods
+    from the copy's full state, it fails (``safe_gym.guard.guarded_action``, with
+    ``candidates`` [K, m] to fall back on).
     """
     _check_falls(falls)
+    guard = check_guard(guard, env, candidates)
     states = states.double()
     parts = [(i, min(i + batch, len(states))) for i in range(0, len(states), batch)]
-    payload = pickle.dumps((env.unwrapped, policy, margin))
+    payload = pickle.dumps((env.unwrapped, policy, margin, guard, candidates))
     jobs = [(states[a:b].numpy(), seed + a, steps) for a, b in parts]
     starts, costs, fell = [], [], []
     if workers <= 1 or len(jobs) == 1:
@@ -138,7 +150,7 @@ def _rollout_init(payload: bytes) -> None:
 
 
 def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    env, policy, margin = _ROLLOUT
+    env, policy, margin, guard, candidates = _ROLLOUT
     if margin is None:
         def margin(x):
             return torch.as_tensor(np.asarray(env.failure_margin(x.numpy()), dtype=np.float64))
@@ -151,12 +163,17 @@ def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cost = margin(torch.from_numpy(x)).double().numpy()
     done = np.zeros(len(x), dtype=bool)
     fell = np.zeros(len(x), dtype=bool)
+    space = env.action_space
+    sim, scale = copy.deepcopy(env) if guard else None, np.asarray(space.high - space.low, dtype=np.float64)
     for _ in range(steps):
         u = policy(torch.from_numpy(x)).detach().double().numpy()
         for j, e in enumerate(copies):
             if done[j]:  # a finished rollout keeps its last state: l there is already counted
                 continue
-            _, _, terminated, _, info = e.step(u[j].astype(e.action_space.dtype))
+            action = u[j].astype(space.dtype)
+            if guard:
+                action = guarded_action(sim, e.full_state, action, candidates, guard, scale)
+            _, _, terminated, _, info = e.step(action)
             x[j] = e.state
             fell[j] |= bool(info.get("fell"))
             done[j] = terminated
@@ -168,7 +185,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
                        epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
                        seed: int = 0, hold: str = "control_period", progress: bool = True,
                        falls: str = "violation", samples: tuple | None = None,
-                       rollout_seconds: float | None = None) -> list[Verification]:
+                       rollout_seconds: float | None = None, guard: int = 0) -> list[Verification]:
     """Verify ``cert`` on ``env`` at each epsilon; the certificate keeps the strictest.
 
     n_samples states are drawn uniformly in the certificate's box; from each,
@@ -187,6 +204,10 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     verify from rollouts already run (both fall rules from one set of rollouts:
     ``rollout_samples(..., falls=FALLS)``, then each rule's J here); ``rollout_seconds``:
     what they took, recorded as the verification's time.
+    ``guard`` (envs rolled out through env copies): the safe policy is the certificate's,
+    overruled where its command, held ``guard`` periods from the copy's full state, fails
+    (``safe_gym.guard``); the filter applies the same policy with ``SafetyFilterWrapper(...,
+    guard=)``. Recorded in the provenance.
     """
     if n_samples < 1 or not epsilons:
         raise ValueError("n_samples must be positive and epsilons non-empty")
@@ -201,7 +222,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
         raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
     if samples is None:
         values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
-                                                    falls=falls)
+                                                    falls=falls, guard=guard)
     else:
         values, costs, hold_steps = samples
         if len(values) != n_samples or len(costs) != n_samples:
@@ -211,7 +232,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     strictest = min(results, key=lambda r: r.epsilon)
     cert.threshold, cert.epsilon, cert.beta = float(strictest.delta), strictest.epsilon, beta
     cert.provenance["verification"] = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps,
-                                       "falls": falls,
+                                       "falls": falls, "guard": int(guard),
                                        "seconds": time.perf_counter() - started,
                                        "results": [r.to_json() for r in results]}
     return results

@@ -205,6 +205,37 @@ def test_held_continuations_check_held_candidates_and_apply_the_safest_hold(smal
         wrapped(cert, mode="lookahead", continuations="some")
 
 
+def test_prefer_agent_applies_the_safe_hold_after_which_the_agent_is_least_restricted(small_certificate):
+    """prefer="agent": of the candidates whose hold keeps V above the threshold, the one
+    after whose hold the agent's action scores best (depth 1: V one period after it, ties to
+    the safer hold), where the default applies the safest hold (brute force)."""
+    cert, candidates = small_certificate, small_certificate.candidate_controls
+    agent = np.array([2.0, 0.0])
+
+    def value(x):
+        return cert.value_at(x) if cert.contains_at(x) else -np.inf
+
+    state = np.array([-3.407, -0.182, 1.413, 0.058, 0.444])
+    threshold = value(state) - 0.05
+    assert value(simulate(state, agent, 0.05)) < threshold  # the agent is refused here
+    held = [value(simulate(state, u, 0.05)) for u in candidates]
+    after = {k: value(simulate(simulate(state, u, 0.05), agent, 0.05)) for k, u in enumerate(candidates)
+             if held[k] >= threshold}
+    preferred = max(after, key=lambda k: (after[k], held[k]))
+    assert preferred != int(np.argmax(held))  # the two rules differ here
+    for prefer, k in (("safest", int(np.argmax(held))), ("agent", preferred)):
+        env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=1, continuations="held",
+                      prefer=prefer)
+        env.reset(options={"state": state})
+        info = env.step(agent.astype(np.float32))[4]["safety"]
+        assert info["intervened"]
+        np.testing.assert_array_equal(info["applied_action"], candidates[k].astype(np.float32))
+    with pytest.raises(ValueError, match="prefer"):
+        wrapped(cert, mode="lookahead", continuations="held", prefer="nearest")
+    with pytest.raises(ValueError, match="prefer"):
+        wrapped(cert, mode="value", prefer="agent")
+
+
 def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_threshold(small_certificate):
     """commit=True: on an intervened step after an intervened step, the previous candidate
     again if its d-period hold keeps V above the threshold, else the safest hold (brute force)."""

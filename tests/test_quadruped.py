@@ -340,6 +340,36 @@ def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
             env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls=bad)
 
 
+def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monkeypatch):
+    """Where the safe policy's command, held for the guard's periods, falls, the rollout
+    applies the nearest candidate that does not: here every hold of (1.5, 0) falls, so a
+    guarded rollout is the rollout of (1.5, -1), the nearest of the others."""
+    import torch
+
+    from envs.quadruped.walker import Walker
+    from safe_gym.verification import FELL, env_rollouts
+
+    starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0]],
+                          dtype=torch.float64)
+    real_walk = Walker.walk
+    monkeypatch.setattr(Walker, "walk", lambda self, c, n: real_walk(self, c, n) or bool(np.allclose(c, [1.5, 0.0])))
+    margin = small_env.failure_margin
+    candidates = np.array([[0.0, 0.0], [1.5, 0.0], [1.5, -1.0]], np.float32)
+    _, plain = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1)
+    _, guarded = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1, guard=2,
+                              candidates=candidates)
+    assert (plain == FELL).all() and (guarded > FELL).all()
+    for i, start in enumerate(starts):  # the same rollout by hand, under (1.5, -1)
+        small_env.reset(seed=4 + i, options={"state": start.numpy()})
+        lowest = float(margin(small_env.state))
+        for _ in range(3):
+            small_env.step(np.array([1.5, -1.0], np.float32))
+            lowest = min(lowest, float(margin(small_env.state)))
+        assert guarded[i].item() == pytest.approx(lowest)
+    with pytest.raises(ValueError, match="candidate"):
+        env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, guard=2)
+
+
 @pytest.mark.parametrize("method, control_data", [("ham-ca", "dataset"), ("ham-nn", "dataset"),
                                                   ("ham-nn", "gradients")])
 def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method, control_data):
@@ -570,3 +600,99 @@ def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_cop
         np.testing.assert_array_equal(field.full_state, plain.full_state)
     with pytest.raises(ValueError, match="continuations"):
         safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="some")
+
+
+def test_a_guarded_filter_applies_the_nearest_candidate_whose_hold_does_not_fall(small_env, tmp_path, monkeypatch):
+    """SafetyFilterWrapper(guard=H): the certificate's action, unless held H periods from the
+    live env's full state it falls; then the guard's choice (what the verification rolled out)."""
+    import copy
+    import warnings
+
+    import safe_gym
+    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, obstacle_frame_state
+    from envs.quadruped.walker import Walker
+    from reach.deepreach import DeepReachSettings
+    from safe_gym.guard import guarded_action
+
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
+    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
+                         encoder=small_env.encoder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    x = np.array([-1.5, 0.2, 0.1, 0.6, 0.0, 0.0, 0.0, 0.0])
+    field.reset(options={"state": x})
+    full = field.full_state
+    certified = cert.safe_action_at(cert.clip_to_box(obstacle_frame_state(field))).astype(np.float32)
+    real_walk = Walker.walk
+    monkeypatch.setattr(Walker, "walk", lambda self, c, n: real_walk(self, c, n) or bool(np.allclose(c, certified)))
+    corners = np.asarray(cert.learned.control_set, np.float32)
+    space = field.action_space
+    expected = guarded_action(copy.deepcopy(field), full, certified, corners, 2, space.high - space.low)
+    assert not np.allclose(expected, certified)
+    for guard, applies in ((0, certified), (2, expected)):
+        filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
+                                                outside="clip", guard=guard)
+        filtered.reset(options={"full_state": full})
+        _, _, _, _, info = filtered.step(np.array([1.5, 0.0], np.float32))
+        assert info["safety"]["intervened"]
+        np.testing.assert_array_equal(info["safety"]["applied_action"], applies)
+        assert info["fell"] == (guard == 0)
+    with pytest.raises(ValueError, match="guard"):
+        safe_gym.SafetyFilterWrapper(field, cert, guard=-1)
+
+
+def test_prefer_reward_applies_the_safe_hold_that_earns_the_most_reward(small_env, tmp_path):
+    """prefer="reward" (look-ahead through env copies): of the holds whose worst V stays at
+    the threshold or, below it, at V now, the one whose d periods earn the env the most reward
+    (ties to the safer hold); "safest" takes the hold with the highest worst V (brute force)."""
+    import copy
+    import warnings
+
+    import gymnasium as gym
+
+    import safe_gym
+    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, obstacle_frame_state
+    from reach.deepreach import DeepReachSettings
+
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
+    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
+                                        work_dir=tmp_path / "w", progress=False)
+    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
+                         encoder=small_env.encoder)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    candidates = np.array([[0.0, 0.0], [0.5, 0.0], [1.5, 0.0], [1.5, 1.0], [0.0, -1.0]], np.float32)
+
+    def judged(env):
+        return cert.value_at(cert.clip_to_box(obstacle_frame_state(env)))
+
+    def held(full, u, periods=2):
+        sim = copy.deepcopy(field)
+        sim.reset(options={"full_state": full})
+        worst, reward = np.inf, 0.0
+        for _ in range(periods):
+            _, r, _, _, info = sim.step(u)
+            worst, reward = min(worst, -np.inf if info["failure"] else judged(sim)), reward + r
+        return worst, reward
+
+    field.reset(seed=0, options={"state": np.array([-1.5, 0.3, 0.0, 0.3, 0.0, 0.0, 0.0, 0.0])})
+    full, now = field.full_state, judged(field)
+    holds = [held(full, u) for u in candidates]
+    kept = {k: (reward, worst) for k, (worst, reward) in enumerate(holds) if worst >= now}
+    assert len(kept) >= 2
+    safest, rewarded = int(np.argmax([w for w, _ in holds])), max(kept, key=kept.__getitem__)
+    assert safest != rewarded  # the two rules differ here
+    for prefer, k in (("safest", safest), ("reward", rewarded)):
+        filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
+                                                mode="lookahead", lookahead_depth=2, outside="clip",
+                                                continuations="held", candidates=candidates, prefer=prefer)
+        filtered.reset(options={"full_state": full})
+        info = filtered.step(np.array([1.5, 0.0], np.float32))[4]["safety"]
+        np.testing.assert_array_equal(info["applied_action"], candidates[k])
+    with pytest.raises(ValueError, match="reward"):
+        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, mode="lookahead",
+                                     continuations="held", prefer="reward")
