@@ -117,8 +117,11 @@ def cmd_verify(args) -> int:
     cert = safe_gym.Certificate.load(args.certificate, env=env)
     if args.grid_policy is not None:
         cert = cert.with_policy("grid", nodes=args.grid_policy)
-    results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
-                                 seed=args.seed, hold=args.hold, falls=args.falls)
+    try:
+        results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
+                                     seed=args.seed, hold=args.hold, falls=args.falls, guard=args.guard)
+    except ValueError as e:  # settings this env or certificate cannot take: said before any rollout
+        raise SystemExit(f"safe-gym verify: {e}") from None
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
     print("|---|---|---|---|---|---|")
     for r in results:
@@ -219,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "black-box step, or re-evaluated every 2.5 ms at the time-to-go (the paper's)")
     p.add_argument("--falls", default="violation", choices=["violation", "margin"],
                    help="a reported fall (the quadruped's) is unsafe whatever V, or judged by l alone")
+    p.add_argument("--guard", type=int, default=0, metavar="PERIODS",
+                   help="verify the guarded safe policy (safe_gym.guard; envs rolled out through env copies): its "
+                        "command overruled where, held PERIODS control periods, it fails (default 0: none)")
     p.add_argument("--grid-policy", type=int, metavar="NODES",
                    help="verify the value with another safe policy: the black-box argmax over NODES per "
                         "control axis (Certificate.with_policy('grid')); needs -o")
