@@ -546,11 +546,9 @@ def test_quadruped_v0_makes_from_the_shipped_travel_files():
     assert env.unwrapped.state[2] == pytest.approx(heading + 0.05, abs=1e-9)
 
 
-def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_copy(small_env, tmp_path):
-    """x_c leaves out the legs: the look-ahead must run what the env itself will run
-    (its full state, brute force through a copy), leave the live env alone, and with
-    held continuations apply the corner that keeps the worst V highest."""
-    import copy
+def field_certificate(small_env, tmp_path):
+    """A tiny Ham-CA DeepReach certificate of small_env's obstacle, bound to the field (the
+    frame of the obstacle whose box holds the robot), and that field env."""
     import warnings
 
     import safe_gym
@@ -565,6 +563,19 @@ def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_cop
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    return cert, field
+
+
+def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_copy(small_env, tmp_path):
+    """x_c leaves out the legs: the look-ahead must run what the env itself will run
+    (its full state, brute force through a copy), leave the live env alone, and with
+    held continuations apply the corner that keeps the worst V highest."""
+    import copy
+
+    import safe_gym
+    from envs.quadruped.env import obstacle_frame_state
+
+    cert, field = field_certificate(small_env, tmp_path)
     x, action = np.array([-1.5, 0.2, 0.1, 0.6, 0.0, 0.0, 0.0, 0.0]), np.array([1.5, 0.0], np.float32)
 
     def judged(env):
@@ -606,22 +617,13 @@ def test_a_guarded_filter_applies_the_nearest_candidate_whose_hold_does_not_fall
     """SafetyFilterWrapper(guard=H): the certificate's action, unless held H periods from the
     live env's full state it falls; then the guard's choice (what the verification rolled out)."""
     import copy
-    import warnings
 
     import safe_gym
-    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, obstacle_frame_state
+    from envs.quadruped.env import obstacle_frame_state
     from envs.quadruped.walker import Walker
-    from reach.deepreach import DeepReachSettings
     from safe_gym.guard import guarded_action
 
-    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
-    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
-                                        work_dir=tmp_path / "w", progress=False)
-    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
-                         encoder=small_env.encoder)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    cert, field = field_certificate(small_env, tmp_path)
     x = np.array([-1.5, 0.2, 0.1, 0.6, 0.0, 0.0, 0.0, 0.0])
     field.reset(options={"state": x})
     full = field.full_state
@@ -649,22 +651,13 @@ def test_prefer_reward_applies_the_safe_hold_that_earns_the_most_reward(small_en
     the threshold or, below it, at V now, the one whose d periods earn the env the most reward
     (ties to the safer hold); "safest" takes the hold with the highest worst V (brute force)."""
     import copy
-    import warnings
 
     import gymnasium as gym
 
     import safe_gym
-    from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, obstacle_frame_state
-    from reach.deepreach import DeepReachSettings
+    from envs.quadruped.env import obstacle_frame_state
 
-    dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
-    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
-                                        work_dir=tmp_path / "w", progress=False)
-    field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
-                         encoder=small_env.encoder)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
+    cert, field = field_certificate(small_env, tmp_path)
     candidates = np.array([[0.0, 0.0], [0.5, 0.0], [1.5, 0.0], [1.5, 1.0], [0.0, -1.0]], np.float32)
 
     def judged(env):
