@@ -48,6 +48,13 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     action is still refused and that candidate's d-period hold keeps V above the
     threshold: the safest hold changes from step to step with the gait, and a
     command switched every period (turn left, turn right) can throw the walker.
+    ``prefer`` (held only) picks the safe hold an intervention applies: "safest"
+    (the default: the highest worst V), "agent" (the one after which the agent's
+    action scores best) or "reward" (the one whose d periods earn the env the most
+    reward, summed through the copy: full-state look-aheads only), among the holds
+    that keep V above the threshold or, where V is below it already, at V now or
+    above; the safest when none does. Standing is the safest hold in front of an
+    obstacle the agent walks straight at, and it refuses the agent for good.
     ``guard=H`` (envs with a ``full_state``) overrules the certificate's safe action
     where, held for H periods from the live env's full state through a copy, it
     fails: the nearest candidate whose hold does not is applied instead
