@@ -59,8 +59,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     where, held for H periods from the live env's full state through a copy, it
     fails: the nearest candidate whose hold does not is applied instead
     (``safe_gym.guard``); verify the certificate with the same ``guard`` (then the
-    threshold is the delta of what the filter applies). It guards value mode's
-    interventions and look-ahead mode's fallback.
+    threshold is the delta of what value mode applies). It guards value mode's
+    interventions and look-ahead mode's fallback (a look-ahead's own interventions
+    are checked through the copy already).
     In both modes a state outside the certificate's box counts as
     unsafe, unless ``outside="pass"``: then the agent acts there, for boxes drawn
     around the failure set wide enough that leaving them means being far from it;
