@@ -7,8 +7,9 @@ guard holds the safe policy's command for a few control periods through a copy
 of the env; if the env reports a failure (a fall, or a collision) within them,
 it applies instead the candidate command nearest to it whose hold does not fail.
 The verification rolls out the guarded policy (``verify_certificate(..., guard=)``)
-and the filter applies the same one (``SafetyFilterWrapper(..., guard=)``), so
-the delta it filters with is the delta of what it does.
+and the filter applies the same one where it applies the certificate's action
+(``SafetyFilterWrapper(..., guard=)``: value mode's interventions, a look-ahead's
+fallback), so in value mode the delta it filters with is the delta of what it does.
 """
 
 from __future__ import annotations

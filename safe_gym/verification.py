@@ -55,7 +55,8 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
     _check_falls(falls)
     if cert.policy is None or cert._bound_to is not env.unwrapped:
         cert.bind(env)
-    candidates = candidate_controls(cert, None, env.action_space)
+    check_guard(guard, env, ())  # the number first; the candidates only where a guard runs
+    candidates = candidate_controls(cert, None, env.action_space) if guard else None
     guard = check_guard(guard, env, candidates)
     if guard and not getattr(env.unwrapped, "partial_state", False):
         raise ValueError("guard= is for envs rolled out through env copies (partial_state)")
@@ -218,6 +219,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     started = time.perf_counter()
+    check_guard(guard, env, ())  # a bad number fails here, also for samples run already
     if falls not in FALLS:
         raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
     if samples is None:
