@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor
 from multiprocessing import get_context
@@ -43,6 +42,7 @@ from envs.quadruped.policy import TRAVEL_POLICY_FILE
 from reach.deepreach import DeepReachSettings
 from reach.training import FitSettings
 from safe_gym.ham_nn import HamNNSettings
+from safe_gym.rollout_log import seconds_in
 from safe_gym.verification import FALLS, rollout_samples, verify_certificate
 
 PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
@@ -62,7 +62,8 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
             work: Path, guard: int = 0) -> tuple:
     """Certify and verify, or load the verified certificates an earlier run left in ``work``:
     one with falls as violations, a copy with falls judged by l alone (the paper's failure
-    set), both from the same rollouts. ``guard`` > 0: the rollouts' safe policy is guarded
+    set), both from the same rollouts, kept as they finish in ``<cert>-rollouts.safetensors``
+    (a stopped run resumes there). ``guard`` > 0: the rollouts' safe policy is guarded
     (``safe_gym.guard``), and the verified files are named for it; the unverified
     certificate is the same."""
     path, by_l_path = cert_paths(work, method, guard)
@@ -74,10 +75,11 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
         else:
             cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
                                                 work_dir=work / method)
-            cert.save(made)
-        started = time.perf_counter()  # one set of rollouts serves both fall rules
-        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS, guard=guard)
-        seconds = time.perf_counter() - started
+            cert = safe_gym.Certificate.load(cert.save(made), env=env)  # as a resumed run will see it
+        # One set of rollouts serves both fall rules; kept as they finish, so a stopped run resumes.
+        kept = path.with_name(path.name.removesuffix(".cert") + "-rollouts.safetensors")
+        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS, guard=guard, checkpoint=kept)
+        seconds = seconds_in(kept)  # every run's time on them
         by_l = safe_gym.Certificate.load(made, env=env)
         for c, rule, where in ((cert, "violation", path), (by_l, "margin", by_l_path)):
             verify_certificate(c, env, samples, EPSILONS, beta, falls=rule, samples=(values, costs[rule], hold),
@@ -87,6 +89,17 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
     row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]
     return cert, row
+
+
+def _periods(text: str) -> int:
+    """--guard's number: a whole number of control periods, 0 for none."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"a number of control periods (0 for none), got {text!r}")
+    return value
 
 
 def cert_paths(work: Path, method: str, guard: int = 0) -> tuple[Path, Path]:
@@ -271,7 +284,7 @@ def main() -> None:
     ap.add_argument("--candidates", nargs="+", metavar="V,W",
                     help="with --filter-mode lookahead: the commands its look-ahead tries, as v,yaw_rate pairs "
                          "(default: the certificate's six)")
-    ap.add_argument("--guard", type=int, default=0,
+    ap.add_argument("--guard", type=_periods, default=0,
                     help="periods of the fall guard (safe_gym.guard): the verification's safe policy and the filter's "
                          "certified action overruled where their command, held that long, fails (default 0: none; "
                          "its own RESULTS section)")

@@ -14,12 +14,14 @@ import json
 import math
 import os
 import shutil
+import tempfile
 import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
+from safetensors import safe_open
 
 from reach.blackbox import flow_one
 from reach.deepreach import NeuralValue
@@ -255,6 +257,18 @@ class Certificate:
             raise ValueError(f"a state must be {n} finite numbers, got {np.asarray(state).tolist()!r}")
         return s
 
+    def policy_digest(self) -> str:
+        """SHA-256 of what the safe policy is made of: the value function's and the learned
+        estimator's files, the method, its options and the problem; not the threshold nor
+        the provenance (a verification changes those, not the policy)."""
+        with tempfile.TemporaryDirectory() as tmp:
+            tmp = Path(tmp)
+            self.value_function.save(tmp / VALUE_FILE)
+            files = [VALUE_FILE] + (self.learned.save(tmp) if self.learned is not None else [])
+            body = {"files": {name: _content_sha256(tmp / name) for name in files}, "method": self.method,
+                    "method_options": self.method_options, "policy": self.policy_spec, "problem": self.problem_data}
+        return hashlib.sha256(json.dumps(body, sort_keys=True, default=repr).encode()).hexdigest()
+
     # -- files -------------------------------------------------------------------------
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -332,6 +346,19 @@ def _sha256(path: Path) -> str:
     with open(path, "rb") as f:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
+    return h.hexdigest()
+
+
+def _content_sha256(path: Path) -> str:
+    """SHA-256 of a safetensors file's tensors and metadata, not of its bytes: the header's
+    metadata is written in no fixed order, so two saves of one value differ byte for byte."""
+    h = hashlib.sha256()
+    with safe_open(str(path), framework="pt") as f:
+        h.update(json.dumps(f.metadata() or {}, sort_keys=True).encode())
+        for name in sorted(f.keys()):
+            t = f.get_tensor(name).contiguous()
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
 
 

@@ -119,7 +119,8 @@ def cmd_verify(args) -> int:
         cert = cert.with_policy("grid", nodes=args.grid_policy)
     try:
         results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
-                                     seed=args.seed, hold=args.hold, falls=args.falls, guard=args.guard)
+                                     seed=args.seed, hold=args.hold, falls=args.falls, guard=args.guard,
+                                     checkpoint=args.checkpoint)
     except ValueError as e:  # settings this env or certificate cannot take: said before any rollout
         raise SystemExit(f"safe-gym verify: {e}") from None
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
@@ -225,6 +226,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--guard", type=int, default=0, metavar="PERIODS",
                    help="verify the guarded safe policy (safe_gym.guard; envs rolled out through env copies): its "
                         "command overruled where, held PERIODS control periods, it fails (default 0: none)")
+    p.add_argument("--checkpoint", metavar="FILE",
+                   help="keep the rollouts in FILE as they finish (safetensors): a stopped verification resumes from "
+                        "it, a finished one reads them back; a file from other settings is refused")
     p.add_argument("--grid-policy", type=int, metavar="NODES",
                    help="verify the value with another safe policy: the black-box argmax over NODES per "
                         "control axis (Certificate.with_policy('grid')); needs -o")

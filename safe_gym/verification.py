@@ -18,6 +18,7 @@ from tqdm.auto import tqdm
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
+from safe_gym.rollout_log import RolloutLog, fingerprint, seconds_in
 
 __all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
 
@@ -42,14 +43,14 @@ def _by_rule(cost: np.ndarray, fell: np.ndarray, falls):
 
 
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
-                    progress: bool = True, falls: str = "violation",
-                    guard: int = 0) -> tuple[torch.Tensor, torch.Tensor, int]:
+                    progress: bool = True, falls: str = "violation", guard: int = 0,
+                    checkpoint=None) -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
     read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
-    set of rollouts (the rules differ only for envs that report falls). ``guard``: see
-    ``verify_certificate``."""
+    set of rollouts (the rules differ only for envs that report falls). ``guard``,
+    ``checkpoint``: see ``verify_certificate``."""
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     _check_falls(falls)
@@ -81,20 +82,46 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
             starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
-                                         falls=falls, guard=guard, candidates=candidates)
+                                         falls=falls, guard=guard, candidates=candidates, checkpoint=checkpoint,
+                                         key=cert.policy_digest() if checkpoint is not None else None)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
     with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-        costs = rollout_costs(box, problem, cert.policy, states, hold_steps=hold_steps, batch_size=16384,
-                              time_varying=hold == "paper", progress=bar.update).double()
+        costs = _closed_form_costs(cert, env, states, hold_steps, hold == "paper", seed, checkpoint, bar.update)
     return values, costs if isinstance(falls, str) else {rule: costs for rule in falls}, hold_steps
+
+
+CHUNK = 65536  # states per checkpointed part of closed-form rollouts (4 of rollout_costs' batches)
+
+
+def _closed_form_costs(cert, env, states, hold_steps, time_varying, seed, checkpoint, progress) -> torch.Tensor:
+    """rollout_costs through the certificate's black box, chunk by chunk into ``checkpoint``."""
+    def run(x):
+        return rollout_costs(cert._box, cert.problem, cert.policy, x, hold_steps=hold_steps, batch_size=16384,
+                             time_varying=time_varying, progress=progress).double()
+    if checkpoint is None:
+        return run(states)
+    spec = env.spec
+    settings = {"kind": "closed-form", "key": cert.policy_digest(), "env": None if spec is None else
+                [spec.id, spec.kwargs], "seed": seed, "hold_steps": hold_steps, "time_varying": time_varying,
+                "chunk": CHUNK}
+    chunks = list(range(0, len(states), CHUNK))
+    log = RolloutLog(checkpoint, fingerprint(settings, states.numpy()), len(chunks))
+    try:
+        progress(sum(len(p["cost"]) for p in log.parts.values()))
+        for k, a in enumerate(chunks):
+            if k not in log.parts:
+                log.add(k, cost=run(states[a:a + CHUNK]).numpy())
+    finally:
+        log.flush()
+    return torch.from_numpy(np.concatenate([log.parts[k]["cost"] for k in range(len(chunks))]))
 
 
 def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
                  workers: int = 2, batch: int = 64, progress=None,
-                 falls: str = "violation", guard: int = 0,
-                 candidates: np.ndarray | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                 falls: str = "violation", guard: int = 0, candidates: np.ndarray | None = None,
+                 checkpoint=None, key: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-loop rollouts through copies of the env itself, for envs whose
     ``state`` does not determine them (``partial_state``: the quadruped's x_c
     leaves its legs out, so a black box set from x_c every step would redraw them).
@@ -112,33 +139,63 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     ``guard`` > 0: each copy's control is overruled where, held that many periods
     from the copy's full state, it fails (``safe_gym.guard.guarded_action``, with
     ``candidates`` [K, m] to fall back on).
+    ``checkpoint``: a file that keeps the finished batches (``safe_gym.rollout_log``), so a
+    stopped run resumes where it stopped; ``key`` names the policy in its fingerprint
+    (``Certificate.policy_digest()``), needed with it, as is margin=None.
     """
     _check_falls(falls)
     guard = check_guard(guard, env, candidates)
     states = states.double()
     parts = [(i, min(i + batch, len(states))) for i in range(0, len(states), batch)]
-    payload = pickle.dumps((env.unwrapped, policy, margin, guard, candidates))
     jobs = [(states[a:b].numpy(), seed + a, steps) for a, b in parts]
-    starts, costs, fell = [], [], []
-    if workers <= 1 or len(jobs) == 1:
-        _rollout_init(payload)
-        results = map(_rollout_batch, jobs)
-        pool = None
+    log = _env_log(checkpoint, key, env, states, seed, steps, batch, guard, candidates, margin, len(jobs))
+    done = log.parts if log is not None else {}
+    todo = [k for k in range(len(jobs)) if k not in done]
+    if progress is not None and done:
+        progress(sum(len(p["cost"]) for p in done.values()))
+    pool = None
+    if not todo:
+        results = iter(())
+    elif workers <= 1 or len(todo) == 1:
+        _rollout_init(pickle.dumps((env.unwrapped, policy, margin, guard, candidates)))
+        results = map(_rollout_batch, (jobs[k] for k in todo))
     else:
+        payload = pickle.dumps((env.unwrapped, policy, margin, guard, candidates))
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_rollout_init,
                                    initargs=(payload,))
-        results = pool.map(_rollout_batch, jobs)
+        results = pool.map(_rollout_batch, [jobs[k] for k in todo])
     try:
-        for x0, cost, down in results:
-            starts.append(x0)
-            costs.append(cost)
-            fell.append(down)
+        for k, (x0, cost, down) in zip(todo, results):
+            done[k] = {"start": x0, "cost": cost, "fell": down}
+            if log is not None:
+                log.add(k, **done[k])
             if progress is not None:
                 progress(len(cost))
     finally:
+        if log is not None:
+            log.flush()  # also when stopped: what finished is kept
         if pool is not None:
-            pool.shutdown()
-    return torch.from_numpy(np.concatenate(starts)), _by_rule(np.concatenate(costs), np.concatenate(fell), falls)
+            pool.shutdown(cancel_futures=True)
+    ordered = [done[k] for k in range(len(jobs))]
+    return (torch.from_numpy(np.concatenate([p["start"] for p in ordered])),
+            _by_rule(np.concatenate([p["cost"] for p in ordered]), np.concatenate([p["fell"] for p in ordered]),
+                     falls))
+
+
+def _env_log(checkpoint, key, env, states, seed, steps, batch, guard, candidates, margin, n_parts):
+    """The RolloutLog of env_rollouts' batches, or None without a checkpoint."""
+    if checkpoint is None:
+        return None
+    if not isinstance(key, str) or not key:
+        raise ValueError("checkpoint= needs key=, a string naming the policy (Certificate.policy_digest())")
+    if margin is not None:
+        raise ValueError("checkpoint= needs the env's own failure margin (margin=None): a margin function "
+                         "cannot be fingerprinted")
+    spec = env.spec
+    settings = {"kind": "env", "key": key, "env": None if spec is None else [spec.id, spec.kwargs],
+                "env_class": type(env.unwrapped).__qualname__, "seed": seed, "steps": steps, "batch": batch,
+                "guard": guard, "candidates": None if candidates is None else np.asarray(candidates).tolist()}
+    return RolloutLog(checkpoint, fingerprint(settings, states.numpy()), n_parts)
 
 
 _ROLLOUT: tuple | None = None
@@ -186,7 +243,8 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
                        epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
                        seed: int = 0, hold: str = "control_period", progress: bool = True,
                        falls: str = "violation", samples: tuple | None = None,
-                       rollout_seconds: float | None = None, guard: int = 0) -> list[Verification]:
+                       rollout_seconds: float | None = None, guard: int = 0,
+                       checkpoint=None) -> list[Verification]:
     """Verify ``cert`` on ``env`` at each epsilon; the certificate keeps the strictest.
 
     n_samples states are drawn uniformly in the certificate's box; from each,
@@ -209,6 +267,9 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     overruled where its command, held ``guard`` periods from the copy's full state, fails
     (``safe_gym.guard``); the filter applies the same policy with ``SafetyFilterWrapper(...,
     guard=)``. Recorded in the provenance.
+    ``checkpoint``: a file keeping the rollouts as they finish (``safe_gym.rollout_log``): a
+    stopped verification resumes from it, a finished one reads its rollouts back; a file
+    from other states, settings or another policy is refused.
     """
     if n_samples < 1 or not epsilons:
         raise ValueError("n_samples must be positive and epsilons non-empty")
@@ -222,9 +283,13 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     check_guard(guard, env, ())  # a bad number fails here, also for samples run already
     if falls not in FALLS:
         raise ValueError(f"falls must be one of {FALLS}, got {falls!r}")
+    if samples is not None and checkpoint is not None:
+        raise ValueError("samples= are rollouts run already; checkpoint= is for rollouts this call runs: pass one")
     if samples is None:
         values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
-                                                    falls=falls, guard=guard)
+                                                    falls=falls, guard=guard, checkpoint=checkpoint)
+        if checkpoint is not None:  # the time of every run that worked on these rollouts
+            started = time.perf_counter() - (seconds_in(checkpoint) or 0.0)
     else:
         values, costs, hold_steps = samples
         if len(values) != n_samples or len(costs) != n_samples:

@@ -109,3 +109,15 @@ def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_p
                            "--guard", "2", "-o", str(tmp_path / "guarded.cert")], capture_output=True, text=True,
                           timeout=120)  # the guard looks ahead from a full state: the bicycle has none
     assert done.returncode != 0 and "full_state" in done.stderr and not (tmp_path / "guarded.cert").exists()
+
+
+def test_verify_keeps_its_rollouts_in_a_checkpoint(cert_dir, tmp_path):
+    kept = tmp_path / "rollouts.safetensors"
+    args = ("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "1500", "--epsilon", "0.01",
+            "--checkpoint", str(kept), "-o")
+    first = safe_gym_cli(*args, str(tmp_path / "a.cert"))
+    assert kept.exists()
+    again = safe_gym_cli(*args, str(tmp_path / "b.cert"))  # read back: the same table
+    assert first.splitlines()[2] == again.splitlines()[2]
+    a, b = (json.loads((tmp_path / n / "manifest.json").read_text())["threshold"] for n in ("a.cert", "b.cert"))
+    assert a == b

@@ -313,6 +313,35 @@ def test_verification_rollouts_run_through_env_copies(small_env):
         assert cost[i].item() == pytest.approx(lowest)
 
 
+def test_env_rollouts_resume_from_their_checkpoint(small_env, tmp_path):
+    """Through env copies (safe_gym.rollout_log), batch by batch: kept, read back, refused."""
+    import torch
+
+    from safe_gym import verification
+
+    env = small_env
+    starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0],
+                           [-1.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
+    args = dict(steps=3, seed=4, workers=1, batch=2)
+    x0, cost = verification.env_rollouts(env, ConstantCommand(), None, starts, **args)
+    path = tmp_path / "r.safetensors"
+    kept = verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, key="k", **args)
+    assert torch.equal(kept[0], x0) and torch.equal(kept[1], cost)
+
+    class Refusing(ConstantCommand):
+        def __call__(self, x, t=0.0):
+            raise AssertionError("no rollout should run: they are all kept")
+
+    back = verification.env_rollouts(env, Refusing(), None, starts, checkpoint=path, key="k", **args)
+    assert torch.equal(back[0], x0) and torch.equal(back[1], cost)
+    with pytest.raises(ValueError, match="another verification"):
+        verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, key="other", **args)
+    with pytest.raises(ValueError, match="key="):
+        verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, **args)
+    with pytest.raises(ValueError, match="margin"):
+        verification.env_rollouts(env, ConstantCommand(), env.failure_margin, starts, checkpoint=path, key="k", **args)
+
+
 def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
     import torch
 
