@@ -324,11 +324,12 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         after which the agent is least restricted, where the safest hold (standing, in
         front of an obstacle the agent walks at) would refuse it for good. None when no
         hold qualifies."""
-        floor, keys = min(self.threshold, value), {}
+        floor, keys, hint = min(self.threshold, value), {}, self._last_recovery
         for k, u in enumerate(self._candidates):
             worst, end, reward = self._held(snapshot, u, self.depth, floor=floor, end=True)
             if worst >= floor:
                 keys[k] = (reward if self.prefer == "reward" else self._score(end, agent, self.depth), worst)
+            self._last_recovery = hint  # every candidate scored from the same hint: the ranking is fair
         return max(keys, key=keys.__getitem__) if keys else None
 
     def _recoverable(self, snapshot, periods: int) -> float:

@@ -230,6 +230,15 @@ def test_prefer_agent_applies_the_safe_hold_after_which_the_agent_is_least_restr
         info = env.step(agent.astype(np.float32))[4]["safety"]
         assert info["intervened"]
         np.testing.assert_array_equal(info["applied_action"], candidates[k].astype(np.float32))
+    # Deeper, the candidates' scores run recoveries (here some from the hint fail and another
+    # succeeds, which moved the hint before): each from the same hint, left as it was.
+    env = wrapped(cert, mode="lookahead", threshold=value(state) - 0.3, lookahead_depth=3, continuations="held",
+                  prefer="agent")
+    env.reset(options={"state": state})
+    for hint in range(len(candidates)):
+        env._last_recovery = hint
+        env._enabling(env._snapshot(state), agent, value(state))
+        assert env._last_recovery == hint
     with pytest.raises(ValueError, match="prefer"):
         wrapped(cert, mode="lookahead", continuations="held", prefer="nearest")
     with pytest.raises(ValueError, match="prefer"):
