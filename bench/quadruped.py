@@ -209,8 +209,14 @@ def filter_demo(cert_path: Path, runs: int, seed: int, thresholds: dict, max_ste
         out[name] = {"failures": sum(r["failed"] for r in rows), "goal_rate": sum(r["goal"] for r in rows) / runs,
                      "mean_time_to_goal": float(np.mean(reached)) if reached else None,
                      "threshold": thresholds.get(name), "falls": sum(r["fell"] for r in rows),
-                     "interventions": int(sum(r["acted"].sum() for r in rows)), "runs": rows}
+                     "interventions": int(sum(r["acted"].sum() for r in rows)),
+                     "closest": min(clearance(r["path"]) for r in rows), "runs": rows}
     return out
+
+
+def clearance(path: np.ndarray) -> float:
+    """The closest a path of positions [T, 2] comes to an obstacle's surface (m; < 0 inside one): min l."""
+    return float(failure_margin(path, FIELD).min())
 
 
 def _demo_runs(job) -> list[dict]:
@@ -281,6 +287,10 @@ def main() -> None:
     ap.add_argument("--prefer", choices=("safest", "agent", "reward"), default="safest",
                     help="with --continuations held: which safe hold an intervention applies (SafetyFilterWrapper's "
                          "prefer; default safest)")
+    ap.add_argument("--reentry", type=_periods, default=0,
+                    help="with --prefer reward: SafetyFilterWrapper's reentry, periods within which a hold that dips "
+                         "below the threshold must get back above it to count where the safe holds stand still "
+                         "(default 0: off; its own RESULTS section)")
     ap.add_argument("--candidates", nargs="+", metavar="V,W",
                     help="with --filter-mode lookahead: the commands its look-ahead tries, as v,yaw_rate pairs "
                          "(default: the certificate's six)")
@@ -312,6 +322,8 @@ def main() -> None:
         ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
     if (args.commit or args.prefer != "safest") and (args.filter_mode != "lookahead" or args.continuations != "held"):
         ap.error("--commit and --prefer are for --filter-mode lookahead with --continuations held")
+    if args.reentry and args.prefer != "reward":
+        ap.error("--reentry is for --prefer reward")
     if args.candidates and args.filter_mode != "lookahead":
         ap.error("--candidates is for --filter-mode lookahead")
     try:
@@ -356,7 +368,7 @@ def main() -> None:
                   if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
     look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations,
             **({"commit": True} if args.commit else {}), **({"prefer": args.prefer} if args.prefer != "safest" else {}),
-            **({"candidates": candidates} if candidates else {})}
+            **({"candidates": candidates} if candidates else {}), **({"reentry": args.reentry} if args.reentry else {})}
     options = {**(look if args.filter_mode == "lookahead" else {}), **({"guard": args.guard} if args.guard else {})}
     outside = POSITIONS_PASS if args.outside == "positions-pass" else args.outside
     demo = filter_demo(cert_paths(work, "ham-nn", args.guard)[0], args.runs, seed=0, thresholds=thresholds,
@@ -366,7 +378,7 @@ def main() -> None:
     suffixes = [("_gradients", args.control_data == "gradients"), ("_lookahead", args.filter_mode == "lookahead"),
                 ("_commit", args.commit), ("_positions_pass", args.outside == "positions-pass"),
                 (f"_guard{args.guard}", args.guard), (f"_{args.prefer}", args.prefer != "safest"),
-                (f"_{len(candidates)}candidates", candidates)]
+                (f"_{len(candidates)}candidates", candidates), (f"_reentry{args.reentry}", args.reentry)]
     section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + "".join(t for t, on in suffixes if on)
     figure = BENCH / "results" / f"{section}_filter.png"
     outside_text = f'"{outside}"' if isinstance(outside, str) else str(outside).replace("'", '"')
@@ -383,7 +395,8 @@ def main() -> None:
         + (", u_psi at the value's gradients" if args.control_data == "gradients" else "")
         + (", the look-ahead filter" if options else "") + (" committed to its interventions" if args.commit else "")
         + (", positions passing outside the box" if args.outside == "positions-pass" else "")
-        + (f", the safe policy fall-guarded ({args.guard} periods)" if args.guard else ""),
+        + (f", the safe policy fall-guarded ({args.guard} periods)" if args.guard else "")
+        + (f", re-entry plans ({args.reentry} periods)" if args.reentry else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
@@ -412,16 +425,18 @@ def main() -> None:
                  f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\""
                  + (", commit=True" if args.commit else "")
                  + (f", prefer=\"{args.prefer}\"" if args.prefer != "safest" else "")
-                 + (f", candidates {candidates}" if candidates else "") + ")")
+                 + (f", candidates {candidates}" if candidates else "")
+                 + (f", reentry={args.reentry}" if args.reentry else "") + ")")
               + f" with `get_state=obstacle_frame_state`, `outside={outside_text}`. "
               f"Plot: `bench/results/{figure.name}`.", "",
-              "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps |",
-              "|---|---|---|---|---|---|"]
+              "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps | closest to an "
+              "obstacle's surface (m) |",
+              "|---|---|---|---|---|---|---|"]
     for name, d in demo.items():
         t = d["mean_time_to_goal"]
         th = "" if d["threshold"] is None else f"{d['threshold']:.3g}"
         lines.append(f"| {name} | {th} | {d['failures']} ({d['falls']}) | {d['goal_rate']:.2f} | "
-                     f"{'' if t is None else f'{t:.1f}'} | {d['interventions']} |")
+                     f"{'' if t is None else f'{t:.1f}'} | {d['interventions']} | {d['closest']:.3f} |")
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:

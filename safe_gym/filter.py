@@ -55,6 +55,19 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     that keep V above the threshold or, where V is below it already, at V now or
     above; the safest when none does. Standing is the safest hold in front of an
     obstacle the agent walks straight at, and it refuses the agent for good.
+    ``reentry=N`` (prefer "reward") frees the filter where those holds earn no reward
+    (standing): V near an obstacle wavers with the gait, every walking hold dips it
+    before it rises past the obstacle, and the robot stood for good, just above the
+    threshold or below it (the quadruped's time-outs). There a hold also counts as
+    safe if, through the copy, it gets back to V >= threshold, the verified set,
+    within N periods, never failing nor leaving the value's own safe set V >= 0 on
+    the way: held for its d periods, then (where that is not enough, head-on in
+    front of an obstacle: turn, then walk past) one held candidate for the rest.
+    Only the hold's first period is applied and the plan is made again on the next
+    step (where none is found: the safest hold, as without reentry). It trusts the
+    copy between the two sets (exact for a deterministic env, the quadruped's
+    MuJoCo); its plans pass closer to the failure set than holds that never dip.
+    Cost there: up to d + k (N - d) periods per candidate.
     ``guard=H`` (envs with a ``full_state``) overrules the certificate's safe action
     where, held for H periods from the live env's full state through a copy, it
     fails: the nearest candidate whose hold does not is applied instead
@@ -104,7 +117,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
                  lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe",
                  candidates=None, continuations: str = "any", commit: bool = False, guard: int = 0,
-                 prefer: str = "safest") -> None:
+                 prefer: str = "safest", reentry: int = 0) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         rules = _outside_rules(outside, len(certificate.problem_data["state_low"]))
@@ -125,6 +138,11 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if commit and (mode != "lookahead" or continuations != "held"):
             raise ValueError("commit=True commits to a held candidate: it is for mode='lookahead' with "
                              "continuations='held'")
+        if isinstance(reentry, bool) or not isinstance(reentry, (int, np.integer)) or reentry < 0:
+            raise ValueError(f"reentry must be a whole number of periods (0: off), got {reentry!r}")
+        if reentry and prefer != "reward":
+            raise ValueError("reentry admits holds that dip below the threshold where the copy shows them getting "
+                             "back, when the safe holds earn no reward: it is for prefer='reward'")
         self.outside_rule, self.continuations = (rules[0] if isinstance(outside, str) else rules), continuations
         self._rules = rules
         if isinstance(lookahead_depth, bool) or not isinstance(lookahead_depth, (int, np.integer)) \
@@ -135,7 +153,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  clip_actions=clip_actions, lookahead_depth=lookahead_depth,
                                                  outside=outside, candidates=candidates,
                                                  continuations=continuations, commit=commit, guard=guard,
-                                                 prefer=prefer)
+                                                 prefer=prefer, reentry=reentry)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -164,6 +182,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_recovery = 0
         self.commit, self._committed = bool(commit), None
         self.prefer, self._reward = prefer, float("nan")
+        self.reentry = int(reentry)
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
@@ -322,15 +341,51 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         the index of the one after whose hold the agent's action scores best (its
         look-ahead from where the hold ends; ties to the safer hold), the intervention
         after which the agent is least restricted, where the safest hold (standing, in
-        front of an obstacle the agent walks at) would refuse it for good. None when no
-        hold qualifies."""
+        front of an obstacle the agent walks at) would refuse it for good. With reentry,
+        where none of them earns reward, a hold that dips under the floor but gets back
+        above the threshold qualifies too. None when no hold qualifies."""
         floor, keys, hint = min(self.threshold, value), {}, self._last_recovery
         for k, u in enumerate(self._candidates):
             worst, end, reward = self._held(snapshot, u, self.depth, floor=floor, end=True)
             if worst >= floor:
                 keys[k] = (reward if self.prefer == "reward" else self._score(end, agent, self.depth), worst)
             self._last_recovery = hint  # every candidate scored from the same hint: the ranking is fair
+        if self.reentry and all(key[0] <= 0 for key in keys.values()):  # the safe holds stand still
+            for k, u in enumerate(self._candidates):
+                worst, _, reward = (-np.inf, None, None) if k in keys else self._reentering(snapshot, u)
+                if worst > -np.inf:
+                    keys[k] = (reward, worst)
         return max(keys, key=keys.__getitem__) if keys else None
+
+    def _reentering(self, snapshot, action: np.ndarray):
+        """reentry: (worst V, snapshot, reward) over ``action`` held d periods (what the
+        ranking reads, as from _held) if it reaches V >= threshold within N periods with V
+        >= 0 on the way: in those d periods, or after them under one held candidate. Else
+        (-inf, None, -inf)."""
+        worst, reward, reached = np.inf, 0.0, False
+        for period in range(self.depth):
+            snapshot, state, failed = self._advance(snapshot, action)
+            value = self._judge(state, failed)
+            if value < 0:  # failed, or left the value's own safe set
+                return -np.inf, None, -np.inf
+            worst, reward = min(worst, value), reward + self._reward
+            reached = reached or (value >= self.threshold and period < self.reentry)
+        periods = self.reentry - self.depth
+        if not reached and periods > 0:
+            reached = any(self._reaches(snapshot, u, periods) for u in self._candidates)
+        return (worst, snapshot, reward) if reached else (-np.inf, None, -np.inf)
+
+    def _reaches(self, snapshot, action: np.ndarray, periods: int) -> bool:
+        """Whether ``action`` held from ``snapshot`` reaches V >= threshold within
+        ``periods`` periods, V >= 0 (no failure) until then."""
+        for _ in range(periods):
+            snapshot, state, failed = self._advance(snapshot, action)
+            value = self._judge(state, failed)
+            if value < 0:
+                return False
+            if value >= self.threshold:
+                return True
+        return False
 
     def _recoverable(self, snapshot, periods: int) -> float:
         """The worst V of the first held candidate that keeps it above the threshold

@@ -718,3 +718,85 @@ def test_prefer_reward_applies_the_safe_hold_that_earns_the_most_reward(small_en
     with pytest.raises(ValueError, match="reward"):
         safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, mode="lookahead",
                                      continuations="held", prefer="reward")
+
+
+def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp_path):
+    """reentry=N (prefer="reward"), where the holds at V now or above earn no reward: a hold
+    that dips under V now but through the copy gets back to the threshold within N periods
+    without failing (in its d periods, or after them under one held candidate) counts as safe
+    too, ranked by its d periods' reward (brute force); reentry=0 leaves it out, and so does
+    a dip below V = 0."""
+    import copy
+
+    import gymnasium as gym
+
+    import safe_gym
+    from envs.quadruped.env import obstacle_frame_state
+
+    cert, field = field_certificate(small_env, tmp_path)
+    candidates = np.array([[0.0, 0.0], [0.5, 0.0], [1.5, 0.0], [1.5, 1.0], [0.0, -1.0], [1.5, -1.0]], np.float32)
+    depth, periods = 2, 4
+
+    def hold(full, u, n):  # [(V, reward)] of u held n periods (V = -inf once failed), the full state after
+        sim, out = copy.deepcopy(field), []
+        sim.reset(options={"full_state": full})
+        for _ in range(n):
+            _, r, _, _, info = sim.step(u)
+            failed = info["failure"] or (out and out[-1][0] == -np.inf)
+            out.append((-np.inf if failed else cert.value_at(cert.clip_to_box(obstacle_frame_state(sim))), r))
+        return out, sim.full_state
+
+    def reaches(path, threshold):  # V >= threshold before any failure
+        values = [v for v, _ in path]
+        return any(v >= threshold for v in values[:values.index(-np.inf) if -np.inf in values else None])
+
+    field.reset(seed=0, options={"state": np.array([-1.185, 0.484, -0.617, 0.082, 0.0, 0.0, 0.0, 0.0])})
+    full = field.full_state
+    now = cert.value_at(cert.clip_to_box(obstacle_frame_state(field)))
+    first = [hold(full, u, depth) for u in candidates]
+    worst = [min(v for v, _ in p) for p, _ in first]
+    reward = [sum(r for _, r in p) for p, _ in first]
+    dipping = [k for k in range(len(candidates)) if -np.inf < worst[k] < now]
+    threshold = now + 0.5 * (max(max(v for v, _ in hold(full, candidates[k], periods)[0]) for k in dipping) - now)
+    kept = {k: (reward[k], worst[k]) for k in range(len(candidates)) if worst[k] >= now}
+    assert all(r <= 0 for r, _ in kept.values())  # the safe holds earn nothing: reentry looks further
+    back = {k: (reward[k], worst[k]) for k, (p, after) in enumerate(first) if k in dipping
+            and (reaches(p, threshold) or any(reaches(hold(after, v, periods - depth)[0], threshold)
+                                              for v in candidates))}
+    agent = candidates[int(np.argmin([p[0][0] for p, _ in first]))]
+    for reentry, admitted in ((0, kept), (periods, {**kept, **back})):
+        filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=threshold, get_state=obstacle_frame_state,
+                                                mode="lookahead", lookahead_depth=depth, outside="clip",
+                                                continuations="held", candidates=candidates, prefer="reward",
+                                                reentry=reentry)
+        filtered.reset(options={"full_state": full})
+        info = filtered.step(agent)[4]["safety"]
+        assert info["intervened"]
+        k = max(admitted, key=admitted.__getitem__)
+        np.testing.assert_array_equal(info["applied_action"], candidates[k])
+    assert k in back  # the hold reentry admits is the one applied
+    # V lowered by a constant changes no comparison but the floor: with the applied hold's dip
+    # below V = 0 (the value's own unsafe set) it is refused
+    value_at, shift = cert.value_at, worst[k] + 1e-9
+    cert.value_at = lambda x: value_at(x) - shift
+    try:
+        filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=threshold - shift,
+                                                get_state=obstacle_frame_state, mode="lookahead",
+                                                lookahead_depth=depth, outside="clip", continuations="held",
+                                                candidates=candidates, prefer="reward", reentry=periods)
+        filtered.reset(options={"full_state": full})
+        info = filtered.step(agent)[4]["safety"]
+    finally:
+        del cert.value_at
+    assert info["intervened"] and not np.array_equal(info["applied_action"], candidates[k])
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ValueError, match="reentry"):
+            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
+                                         reentry=bad)
+    for prefer in ("safest", "agent"):
+        with pytest.raises(ValueError, match="reentry"):
+            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer=prefer,
+                                         reentry=4)
+    with pytest.raises(ValueError, match="reward"):
+        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, mode="lookahead",
+                                     continuations="held", prefer="reward", reentry=4)
