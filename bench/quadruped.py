@@ -291,6 +291,8 @@ def main() -> None:
                     help="with --prefer reward: SafetyFilterWrapper's reentry, periods within which a hold that dips "
                          "below the threshold must get back above it to count where the safe holds stand still "
                          "(default 0: off; its own RESULTS section)")
+    ap.add_argument("--reentry-floor", type=float, default=0.0,
+                    help="with --reentry: the V its plans keep above on the way (default 0)")
     ap.add_argument("--candidates", nargs="+", metavar="V,W",
                     help="with --filter-mode lookahead: the commands its look-ahead tries, as v,yaw_rate pairs "
                          "(default: the certificate's six)")
@@ -324,6 +326,8 @@ def main() -> None:
         ap.error("--commit and --prefer are for --filter-mode lookahead with --continuations held")
     if args.reentry and args.prefer != "reward":
         ap.error("--reentry is for --prefer reward")
+    if args.reentry_floor and not args.reentry:
+        ap.error("--reentry-floor is for --reentry")
     if args.candidates and args.filter_mode != "lookahead":
         ap.error("--candidates is for --filter-mode lookahead")
     try:
@@ -368,7 +372,8 @@ def main() -> None:
                   if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
     look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations,
             **({"commit": True} if args.commit else {}), **({"prefer": args.prefer} if args.prefer != "safest" else {}),
-            **({"candidates": candidates} if candidates else {}), **({"reentry": args.reentry} if args.reentry else {})}
+            **({"candidates": candidates} if candidates else {}), **({"reentry": args.reentry} if args.reentry else {}),
+            **({"reentry_floor": args.reentry_floor} if args.reentry_floor else {})}
     options = {**(look if args.filter_mode == "lookahead" else {}), **({"guard": args.guard} if args.guard else {})}
     outside = POSITIONS_PASS if args.outside == "positions-pass" else args.outside
     demo = filter_demo(cert_paths(work, "ham-nn", args.guard)[0], args.runs, seed=0, thresholds=thresholds,
@@ -378,7 +383,8 @@ def main() -> None:
     suffixes = [("_gradients", args.control_data == "gradients"), ("_lookahead", args.filter_mode == "lookahead"),
                 ("_commit", args.commit), ("_positions_pass", args.outside == "positions-pass"),
                 (f"_guard{args.guard}", args.guard), (f"_{args.prefer}", args.prefer != "safest"),
-                (f"_{len(candidates)}candidates", candidates), (f"_reentry{args.reentry}", args.reentry)]
+                (f"_{len(candidates)}candidates", candidates), (f"_reentry{args.reentry}", args.reentry),
+                (f"_floor{args.reentry_floor:g}", args.reentry_floor)]
     section = f"quadruped_{Path(args.policy or TRAVEL_POLICY_FILE).stem}" + "".join(t for t, on in suffixes if on)
     figure = BENCH / "results" / f"{section}_filter.png"
     outside_text = f'"{outside}"' if isinstance(outside, str) else str(outside).replace("'", '"')
@@ -396,7 +402,8 @@ def main() -> None:
         + (", the look-ahead filter" if options else "") + (" committed to its interventions" if args.commit else "")
         + (", positions passing outside the box" if args.outside == "positions-pass" else "")
         + (f", the safe policy fall-guarded ({args.guard} periods)" if args.guard else "")
-        + (f", re-entry plans ({args.reentry} periods)" if args.reentry else ""),
+        + (f", re-entry plans ({args.reentry} periods)" if args.reentry else "")
+        + (f" above V = {args.reentry_floor:g}" if args.reentry_floor else ""),
         "",
         f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
         f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations, gradient penalty "
@@ -426,7 +433,8 @@ def main() -> None:
                  + (", commit=True" if args.commit else "")
                  + (f", prefer=\"{args.prefer}\"" if args.prefer != "safest" else "")
                  + (f", candidates {candidates}" if candidates else "")
-                 + (f", reentry={args.reentry}" if args.reentry else "") + ")")
+                 + (f", reentry={args.reentry}" if args.reentry else "")
+                 + (f", reentry_floor={args.reentry_floor:g}" if args.reentry_floor else "") + ")")
               + f" with `get_state=obstacle_frame_state`, `outside={outside_text}`. "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps | closest to an "

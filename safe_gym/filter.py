@@ -60,8 +60,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     before it rises past the obstacle, and the robot stood for good, just above the
     threshold or below it (the quadruped's time-outs). There a hold also counts as
     safe if, through the copy, it gets back to V >= threshold, the verified set,
-    within N periods, never failing nor leaving the value's own safe set V >= 0 on
-    the way: held for its d periods, then (where that is not enough, head-on in
+    within N periods, never failing nor dipping below ``reentry_floor`` on the way
+    (default 0: the value's own safe set): held for its d periods, then (where that is not enough, head-on in
     front of an obstacle: turn, then walk past) one held candidate for the rest.
     Only the hold's first period is applied and the plan is made again on the next
     step (where none is found: the safest hold, as without reentry). It trusts the
@@ -117,7 +117,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                  mode: str = "value", intervention_penalty: float = 0.0, clip_actions: bool = False,
                  lookahead_depth: int = 2, set_state=None, get_state=None, outside: str = "unsafe",
                  candidates=None, continuations: str = "any", commit: bool = False, guard: int = 0,
-                 prefer: str = "safest", reentry: int = 0) -> None:
+                 prefer: str = "safest", reentry: int = 0, reentry_floor: float = 0.0) -> None:
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
         rules = _outside_rules(outside, len(certificate.problem_data["state_low"]))
@@ -140,6 +140,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              "continuations='held'")
         if isinstance(reentry, bool) or not isinstance(reentry, (int, np.integer)) or reentry < 0:
             raise ValueError(f"reentry must be a whole number of periods (0: off), got {reentry!r}")
+        if not np.isfinite(reentry_floor):
+            raise ValueError(f"reentry_floor must be a finite value of V, got {reentry_floor!r}")
         if reentry and prefer != "reward":
             raise ValueError("reentry admits holds that dip below the threshold where the copy shows them getting "
                              "back, when the safe holds earn no reward: it is for prefer='reward'")
@@ -153,7 +155,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                                                  clip_actions=clip_actions, lookahead_depth=lookahead_depth,
                                                  outside=outside, candidates=candidates,
                                                  continuations=continuations, commit=commit, guard=guard,
-                                                 prefer=prefer, reentry=reentry)
+                                                 prefer=prefer, reentry=reentry, reentry_floor=reentry_floor)
         gym.Wrapper.__init__(self, env)
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
@@ -182,7 +184,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         self._last_recovery = 0
         self.commit, self._committed = bool(commit), None
         self.prefer, self._reward = prefer, float("nan")
-        self.reentry = int(reentry)
+        self.reentry, self.reentry_floor = int(reentry), float(reentry_floor)
 
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
@@ -366,7 +368,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         for period in range(self.depth):
             snapshot, state, failed = self._advance(snapshot, action)
             value = self._judge(state, failed)
-            if value < 0:  # failed, or left the value's own safe set
+            if value < self.reentry_floor:  # failed, or below the floor (0: the value's own safe set)
                 return -np.inf, None, -np.inf
             worst, reward = min(worst, value), reward + self._reward
             reached = reached or (value >= self.threshold and period < self.reentry)
@@ -381,7 +383,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         for _ in range(periods):
             snapshot, state, failed = self._advance(snapshot, action)
             value = self._judge(state, failed)
-            if value < 0:
+            if value < self.reentry_floor:
                 return False
             if value >= self.threshold:
                 return True
