@@ -61,8 +61,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     threshold or below it (the quadruped's time-outs). There a hold also counts as
     safe if, through the copy, it gets back to V >= threshold, the verified set,
     within N periods, never failing nor dipping below ``reentry_floor`` on the way
-    (default 0: the value's own safe set): held for its d periods, then (where that is not enough, head-on in
-    front of an obstacle: turn, then walk past) one held candidate for the rest.
+    (default 0: the value's own safe set): held for its d periods, then (where that
+    is not enough, head-on: turn, then walk past) one held candidate for the rest.
     Only the hold's first period is applied and the plan is made again on the next
     step (where none is found: the safest hold, as without reentry). It trusts the
     copy between the two sets (exact for a deterministic env, the quadruped's
@@ -140,8 +140,14 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
                              "continuations='held'")
         if isinstance(reentry, bool) or not isinstance(reentry, (int, np.integer)) or reentry < 0:
             raise ValueError(f"reentry must be a whole number of periods (0: off), got {reentry!r}")
-        if not np.isfinite(reentry_floor):
+        try:
+            floor_ok = bool(np.isfinite(float(reentry_floor)))
+        except (TypeError, ValueError):
+            floor_ok = False
+        if not floor_ok:
             raise ValueError(f"reentry_floor must be a finite value of V, got {reentry_floor!r}")
+        if reentry_floor and not reentry:
+            raise ValueError("reentry_floor is the floor of reentry's plans: give reentry=N too")
         if reentry and prefer != "reward":
             raise ValueError("reentry admits holds that dip below the threshold where the copy shows them getting "
                              "back, when the safe holds earn no reward: it is for prefer='reward'")
@@ -362,8 +368,9 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def _reentering(self, snapshot, action: np.ndarray):
         """reentry: (worst V, snapshot, reward) over ``action`` held d periods (what the
         ranking reads, as from _held) if it reaches V >= threshold within N periods with V
-        >= 0 on the way: in those d periods, or after them under one held candidate. Else
-        (-inf, None, -inf)."""
+        >= reentry_floor on the way: in those d periods, or after them under one held
+        candidate. Else (-inf, None, -inf). The first d periods are run again here (_held
+        stopped at the floor); only where the safe holds stand still."""
         worst, reward, reached = np.inf, 0.0, False
         for period in range(self.depth):
             snapshot, state, failed = self._advance(snapshot, action)
@@ -379,7 +386,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def _reaches(self, snapshot, action: np.ndarray, periods: int) -> bool:
         """Whether ``action`` held from ``snapshot`` reaches V >= threshold within
-        ``periods`` periods, V >= 0 (no failure) until then."""
+        ``periods`` periods, V >= reentry_floor (no failure) until then."""
         for _ in range(periods):
             snapshot, state, failed = self._advance(snapshot, action)
             value = self._judge(state, failed)

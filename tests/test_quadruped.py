@@ -793,9 +793,10 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
         with pytest.raises(ValueError, match="reentry"):
             safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
                                          reentry=bad)
-    with pytest.raises(ValueError, match="reentry_floor"):
-        safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
-                                     reentry=4, reentry_floor=float("nan"))
+    for floor, reentry in ((float("nan"), 4), ("low", 4), (0.1, 0)):
+        with pytest.raises(ValueError, match="reentry_floor"):
+            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
+                                         reentry=reentry, reentry_floor=floor)
     for prefer in ("safest", "agent"):
         with pytest.raises(ValueError, match="reentry"):
             safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer=prefer,
