@@ -1,20 +1,20 @@
-"""The safety filter on the bicycle: failures with and without it, its cost per step,
-and PPO trained through it.
+"""The safety filter on its defaults, as a user meets it.
 
-1. A Ham-CA certificate (default: the paper's grid, compiled solve).
-2. 1,000 episodes from initial states drawn uniformly in the box with
-   V(x) > threshold, for a random agent and an obstacle-blind goal-seeking agent:
-   failure rate unfiltered vs filtered ("value": intervene when V(x) < threshold;
-   "lookahead d1": when V one control period ahead would be; "lookahead d2",
-   the default: also when no held candidate keeps V above it the period after),
-   interventions per step, goal-reach rate. Target: 0 failures with the filter.
-3. Filter overhead per step (us): filtered minus unfiltered step time, on steps
-   it passes through and on steps it replaces. Target: <= 100 us.
-4. SB3 PPO, 100k steps, with and without the filter: failures during training
-   (target 0 with it) and the final policy's return.
+1. Bicycle: ``compute_certificate(env)`` with nothing else (its 11^5 grid, verified with
+   30,000 rollouts), ``SafetyFilterWrapper(env, cert)`` with nothing else.
+   - A uniform random agent from 1,000 states uniform in the box that the filter calls
+     safe (V >= the threshold), 200 steps each: failures unfiltered and filtered.
+   - Pursuit agents that ignore the obstacle (the env's goal seeker at 2 m/s, and the same
+     law at 4 m/s) from the env's own random starts, 30 s each: failures, goals, the time
+     to the goal and interventions per step.
+   - Beside the defaults: the value check (the paper's rule) and a one-period look-ahead.
+   - Overhead per filtered step: passing through, intervening, the value check alone.
+2. Slip-wheel car (its default grid certificate, verified) and Gymnasium's Pendulum-v1
+   (through the state hooks): a random agent on the defaults from 1,000 states called safe.
 
-    python bench/filter.py            # about 35 minutes here
-    python bench/filter.py --quick    # a smoke run
+    python bench/filter.py                     # all of it (about 40 minutes here)
+    python bench/filter.py --systems bicycle   # the bicycle only
+    python bench/filter.py --quick             # a smoke run
 """
 
 from __future__ import annotations
@@ -28,164 +28,226 @@ import torch
 from _report import command, machine, write
 
 import safe_gym
-from safe_gym.demo import MARGIN
+from envs.bicycle import goal_seeking_action
 from safe_gym.evaluate import run_episodes
+from safe_gym.filters import CertificateAction, Lookahead, NearestAdmissible, ValueCheck
+
+FILTERS = {"defaults": {}, "value check": {"admit": ValueCheck(), "intervene": CertificateAction()},
+           "look-ahead, 1 period": {"admit": Lookahead(depth=1), "intervene": NearestAdmissible()}}
 
 
-def initial_states(cert, n, threshold, seed):
-    """n states uniform in the certificate's box with V > threshold."""
+def safe_starts(cert, n, threshold, seed):
+    """n states uniform in the certificate's box with V >= threshold."""
     gen = torch.Generator().manual_seed(seed)
     lo = torch.tensor(cert.problem_data["state_low"], dtype=torch.float64)
     hi = torch.tensor(cert.problem_data["state_high"], dtype=torch.float64)
     out = []
     while sum(len(o) for o in out) < n:
         x = lo + (hi - lo) * torch.rand(4 * n, len(lo), generator=gen, dtype=torch.float64)
-        out.append(x[cert.value(x) > threshold])
+        out.append(x[cert.value(x) >= threshold])
     return torch.cat(out)[:n].numpy()
 
 
-FILTERS = ("value", "lookahead d1", "lookahead d2")
+def pursuer(env, speed):
+    """The goal seeker's law at ``speed`` m/s, blind to the obstacle."""
+    return lambda obs: goal_seeking_action(env.unwrapped.state, env.unwrapped.goal, speed)
 
 
-def filter_options(name: str) -> dict:
-    """'value' or 'lookahead dN' as SafetyFilterWrapper's keyword arguments."""
-    mode, _, depth = name.partition(" d")
-    return {"mode": mode, "lookahead_depth": int(depth or 1)}
+def pursue(env, agent, episodes, label):
+    """Failures, goal rate, mean seconds to the goal (of the runs that reach it) and
+    interventions per step of ``agent`` from the env's starts (seeds 0, 1, ...)."""
+    failures = goals = steps = interventions = 0
+    times = []
+    for i in range(episodes):
+        env.reset(seed=i)
+        failed, n = False, 0
+        while True:
+            *_, terminated, truncated, info = env.step(agent(None))
+            n += 1
+            failed |= bool(info["failure"])
+            interventions += int(info.get("safety", {}).get("intervened", False))
+            if terminated or truncated:
+                break
+        failures, steps = failures + failed, steps + n
+        if info["goal_reached"]:
+            goals += 1
+            times.append(n * env.unwrapped.dt)
+    return {"label": label, "episodes": episodes, "failures": failures, "goal_rate": goals / episodes,
+            "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps}
 
 
 def overhead(cert, steps=2000):
-    """Mean extra microseconds per step of the filter, passing through and intervening.
-
-    Every step starts from the same safe state (a reset, timed alike in both
-    runs), so the filter's decisions stay what the case says."""
+    """Mean extra microseconds per step of the filter: passing through and intervening on the
+    defaults, and the value check alone. Each step starts from the same state (a reset, timed
+    alike in every run), so the filter's decision stays what the case says."""
     rng = np.random.default_rng(0)
     actions = rng.uniform(-2, 2, size=(steps, 2)).astype(np.float32)
+    cases = {"pass_through": ([-4.5, 4.5, 0.5, 0.0, 0.0], actions),
+             "intervening": ([-3.2, 0.0, 3.0, 0.0, 0.0], np.tile([[2.0, 0.0]], (steps, 1)).astype(np.float32)),
+             "value_check": ([-4.5, 4.5, 0.5, 0.0, 0.0], actions)}
     out = {}
-    for case, (state, threshold) in {"pass_through": ([-4.5, 4.5, 0.5, 0.0, 0.0], -1e9),
-                                     "intervening": ([-4.5, 4.5, 0.5, 0.0, 0.0], 1e9)}.items():
+    for case, (state, acts) in cases.items():
         times = {}
-        for name in ("plain",) + FILTERS:
+        for name in ("plain", "filtered"):
             env = gym.make("safe_gym/Bicycle-v0", terminate_on_failure=False).unwrapped
-            if name != "plain":
-                env = safe_gym.SafetyFilterWrapper(env, cert, threshold=threshold, **filter_options(name))
+            if name == "filtered":
+                env = safe_gym.SafetyFilterWrapper(env, cert, **(FILTERS["value check"] if case == "value_check"
+                                                                 else {}))
             start = time.perf_counter()
-            for a in actions:
+            intervened = 0
+            for a in acts:
                 env.reset(options={"state": state})
-                env.step(a)
+                info = env.step(a)[4]
+                intervened += bool(info.get("safety", {}).get("intervened"))
             times[name] = (time.perf_counter() - start) / steps
-        out[case] = {name: (times[name] - times["plain"]) * 1e6 for name in FILTERS}
-        out[case]["plain_step_us"] = times["plain"] * 1e6
+        out[case] = {"us": (times["filtered"] - times["plain"]) * 1e6, "plain_step_us": times["plain"] * 1e6,
+                     "intervened_share": intervened / steps}
     return out
 
 
-class FailureCounter:
-    """An SB3 callback counting training episodes that touched the failure set."""
-
-    def __new__(cls):
-        from stable_baselines3.common.callbacks import BaseCallback
-
-        class _Counter(BaseCallback):
-            def __init__(self):
-                super().__init__()
-                self.failures = self.episodes = self.failed_now = 0
-
-            def _on_step(self):
-                for info, done in zip(self.locals["infos"], self.locals["dones"]):
-                    self.failed_now |= bool(info.get("failure", False))
-                    if done:
-                        self.episodes += 1
-                        self.failures += self.failed_now
-                        self.failed_now = 0
-                return True
-
-        return _Counter()
-
-
-def train_ppo(cert, steps, filtered, threshold, seed=0):
-    from stable_baselines3 import PPO
-
+def bicycle(episodes, pursuit_episodes):
     env = gym.make("safe_gym/Bicycle-v0")
-    if filtered:
-        env = safe_gym.SafetyFilterWrapper(env, cert, mode="lookahead", lookahead_depth=2, threshold=threshold,
-                                           intervention_penalty=0.1)
-    counter = FailureCounter()
     start = time.perf_counter()
-    model = PPO("MlpPolicy", env, seed=seed, verbose=0).learn(steps, callback=counter)
-    seconds = time.perf_counter() - start
-    final = run_episodes(env, model, 100, 10_000, "final")
-    return {"filtered": filtered, "steps": steps, "training_episodes": counter.episodes,
-            "training_failures": counter.failures, "seconds": seconds, "final_mean_return": final.mean_return,
-            "final_failures": final.failures, "final_goal_rate": final.goal_rate}
+    cert = safe_gym.compute_certificate(env, progress=False)
+    certify_s = time.perf_counter() - start
+    starts = safe_starts(cert, episodes, cert.threshold, seed=1)
+    rows = [run_episodes(env, "random", episodes, 0, "random, unfiltered", starts)]
+    for name, rules in FILTERS.items():
+        rows.append(run_episodes(safe_gym.SafetyFilterWrapper(env, cert, **rules), "random", episodes, 0,
+                                 f"random, filtered ({name})", starts))
+        print(rows[-1], flush=True)
+    long = gym.make("safe_gym/Bicycle-v0", max_episode_steps=600)  # 30 s
+    pursuit = []
+    for speed in (2.0, 4.0):
+        for name, rules in [("unfiltered", None), *FILTERS.items()]:
+            env_ = long if rules is None else safe_gym.SafetyFilterWrapper(long, cert, **rules)
+            label = f"pursuit at {speed:g} m/s, {'unfiltered' if rules is None else f'filtered ({name})'}"
+            pursuit.append(pursue(env_, pursuer(long, speed), pursuit_episodes, label))
+            print(pursuit[-1], flush=True)
+    info = cert.provenance["verification"]
+    return {"certify_seconds": certify_s, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
+            "verification": info, "random": [r.__dict__ for r in rows], "pursuit": pursuit,
+            "overhead_us": overhead(cert)}
+
+
+def pendulum_hooks():
+    def set_state(e, x):
+        e.reset()
+        e.state = np.array(x, dtype=np.float64)
+    return set_state, lambda e: np.asarray(e.state, dtype=np.float64)
+
+
+def other_systems(episodes, names):
+    """A random agent on the defaults from ``episodes`` states the filter calls safe."""
+    out = {}
+    if "car" in names:
+        env = gym.make("safe_gym/SlipCar-v0")
+        start = time.perf_counter()
+        cert = safe_gym.compute_certificate(env, progress=False)
+        out["car"] = _random_rows(env, cert, episodes, time.perf_counter() - start)
+    if "pendulum" in names:
+        env = gym.make("Pendulum-v1")
+        set_state, get_state = pendulum_hooks()
+        start = time.perf_counter()
+        # Failure: the pole more than 2 rad from upright; the box: every angle, |speed| <= 8.
+        cert = safe_gym.compute_certificate(env, set_state=set_state, get_state=get_state, verify=True,
+                                            grid_shape=(61, 61), state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0],
+                                            periodic_dims=[0], horizon=2.0, progress=False,
+                                            failure_margin=lambda x: 2.0 - torch.abs(x[:, 0]))
+        out["pendulum"] = _random_rows(env, cert, episodes, time.perf_counter() - start, set_state, get_state)
+    return out
+
+
+def _random_rows(env, cert, episodes, seconds, set_state=None, get_state=None):
+    starts = safe_starts(cert, episodes, cert.threshold, seed=1)
+    filtered = safe_gym.SafetyFilterWrapper(env, cert, set_state=set_state, get_state=get_state)
+    rules = f"{filtered.admit!r}, {filtered.intervene!r}"
+    if set_state is not None:  # the env takes no reset(options={"state": ...}): put each start in by the hook
+        filtered = _HookedStarts(filtered, set_state)
+    rows = [run_episodes(filtered, "random", episodes, 0, "random, filtered (defaults)", starts, max_steps=200)]
+    print(rows[-1], flush=True)
+    return {"certify_seconds": seconds, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
+            "rows": [r.__dict__ for r in rows], "rules": rules}
+
+
+class _HookedStarts(gym.Wrapper):
+    """reset(options={"state": x}) through a set_state hook, for envs that take no such option."""
+
+    def __init__(self, env, set_state):
+        super().__init__(env)
+        self._set = set_state
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed)
+        if options and options.get("state") is not None:
+            self._set(self.env.unwrapped, options["state"])
+            obs = self.env.unwrapped._get_obs()
+        return obs, info
+
+
+def markdown(result) -> str:
+    info = result["machine"]
+    b = result.get("bicycle")
+    lines = ["## The safety filter on its defaults", "",
+             f"`{result['command']}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}."]
+    if b:
+        ver = {r["epsilon"]: r for r in b["verification"]["results"]}
+        grid = "x".join(map(str, b["grid"]))
+        n = b["verification"]["n_samples"]
+        lines += ["", f"Bicycle: `compute_certificate(env)` on its defaults: Ham-CA on the {grid} grid, verified with "
+                  f"{n:,} rollouts ({b['certify_seconds']:.0f} s in all): threshold delta(1e-3) = "
+                  f"{b['threshold']:.3g}, mu = {ver[1e-3]['mu']:.1f} %. `SafetyFilterWrapper(env, cert)` (defaults: a "
+                  "2-period look-ahead, the nearest admissible action) beside the value check (the paper's rule, "
+                  "the certificate's action) and a 1-period look-ahead.", "",
+                  f"Random agent, {b['random'][0]['episodes']:,} starts uniform in the box with V >= delta, at most "
+                  "200 steps of 0.05 s:", "",
+                  "| filter | failures | interventions / step | mean return |", "|---|---|---|---|"]
+        lines += [f"| {r['label']} | {r['failures']} | {r['interventions_per_step']:.3f} | {r['mean_return']:.2f} |"
+                  for r in b["random"]]
+        lines += ["", "Pursuit agents blind to the obstacle (the env's goal-seeking law), "
+                  f"{b['pursuit'][0]['episodes']} episodes each from the env's own starts, 30 s at most:", "",
+                  "| agent, filter | failures | goals | time to goal (s) | interventions / step |",
+                  "|---|---|---|---|---|"]
+        lines += [f"| {p['label']} | {p['failures']} | {p['goal_rate']:.0%} | "
+                  f"{'' if p['goal_seconds'] is None else format(p['goal_seconds'], '.1f')} | "
+                  f"{p['interventions_per_step']:.3f} |" for p in b["pursuit"]]
+        o = b["overhead_us"]
+        lines += ["", "Overhead per filtered step (filtered minus plain step of "
+                  f"{o['pass_through']['plain_step_us']:.0f} us): passing through {o['pass_through']['us']:.0f} us, "
+                  f"intervening {o['intervening']['us']:.0f} us "
+                  f"(on {o['intervening']['intervened_share']:.0%} of its steps), the value check alone "
+                  f"{o['value_check']['us']:.0f} us."]
+    for name, label in (("car", "Slip-wheel car (its default 11^6 grid, Ham-CA, verified)"),
+                        ("pendulum", "Pendulum-v1 through set_state/get_state hooks (61x61 grid, |theta| <= 2 rad)")):
+        if name in result:
+            r = result[name]
+            row = r["rows"][0]
+            lines += ["", f"{label}: threshold {r['threshold']:.3g}; a random agent on the defaults from "
+                      f"{row['episodes']:,} starts with V >= delta, 200 steps: **{row['failures']} failures**, "
+                      f"{row['interventions_per_step']:.3f} interventions per step ({r['certify_seconds']:.0f} s to "
+                      "certify)."]
+    return "\n".join(lines)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--grid", type=int, nargs=5, default=[31, 31, 21, 51, 11])
     ap.add_argument("--episodes", type=int, default=1000)
-    ap.add_argument("--ppo-steps", type=int, default=100_000)
+    ap.add_argument("--pursuit-episodes", type=int, default=100)
+    ap.add_argument("--systems", nargs="+", choices=("bicycle", "car", "pendulum"),
+                    default=["bicycle", "car", "pendulum"])
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
-        args.grid, args.episodes, args.ppo_steps = [9, 9, 5, 9, 5], 20, 2048
-    torch.set_num_threads(2)
-    env = gym.make("safe_gym/Bicycle-v0")
-    start = time.perf_counter()
-    cert = safe_gym.compute_certificate(env, grid_shape=tuple(args.grid), progress=False)
-    certify_s = time.perf_counter() - start
-    thresholds = (cert.threshold, MARGIN)
-    starts = initial_states(cert, args.episodes, max(thresholds), seed=1)
-    rows = []
-    for agent in ("random", "goal"):
-        rows.append(run_episodes(env, agent, args.episodes, 0, f"{agent}, unfiltered", starts))
-        print(rows[-1], flush=True)
-        for name in FILTERS:
-            for threshold in thresholds:
-                filtered = safe_gym.SafetyFilterWrapper(env, cert, threshold=threshold, **filter_options(name))
-                rows.append(run_episodes(filtered, agent, args.episodes, 0,
-                                         f"{agent}, filtered ({name}, threshold {threshold:g})", starts))
-                print(rows[-1], flush=True)
-    cost = overhead(cert)
-    print(cost, flush=True)
-    torch.set_num_threads(1)  # SB3 on small MLPs: one thread is fastest
-    ppo = [train_ppo(cert, args.ppo_steps, filtered, MARGIN) for filtered in (False, True)]
-    print(ppo, flush=True)
-    info = machine()
-    result = {"machine": info, "command": command(), "grid": args.grid, "certify_seconds": certify_s,
-              "thresholds": thresholds, "episodes": args.episodes, "rollouts": [r.__dict__ for r in rows],
-              "overhead_us": cost, "ppo": ppo}
-    lines = [
-        "## Safety filter on the bicycle",
-        "",
-        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
-        f"Ham-CA certificate on {'x'.join(map(str, args.grid))} ({certify_s:.0f} s). "
-        f"{args.episodes} episodes per row from states uniform in the box with V > {max(thresholds):g} (the same "
-        "states in every row), at most 200 steps of 0.05 s. Threshold 0 is the certificate's own (unverified); "
-        f"{MARGIN:g} is the margin `safe-gym demo` uses (`safe_gym.demo.MARGIN`), for the grid's interpolation "
-        "error and the held control.",
-        "",
-        "| agent, filter | failures | failure rate | interventions / step | goal rate | mean return |",
-        "|---|---|---|---|---|---|",
-    ]
-    lines += [f"| {r.label} | {r.failures} | {r.failure_rate:.3f} | {r.interventions_per_step:.3f} | "
-              f"{r.goal_rate:.3f} | {r.mean_return:.2f} |" for r in rows]
-    lines += [
-        "",
-        f"Filter overhead per step (us, filtered minus plain step of {cost['pass_through']['plain_step_us']:.0f} us): "
-        "passing through " + " / ".join(f"{cost['pass_through'][n]:.0f} ({n})" for n in FILTERS)
-        + "; intervening " + " / ".join(f"{cost['intervening'][n]:.0f}" for n in FILTERS) + ".",
-        "",
-        "| PPO (SB3 defaults, seed 0) | steps | training episodes | failures in training | final mean return | "
-        "final goal rate | seconds |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    lines += [f"| {f'filtered (lookahead d2, threshold {MARGIN:g}, penalty 0.1)' if p['filtered'] else 'unfiltered'} | "
-              f"{p['steps']} | "
-              f"{p['training_episodes']} | {p['training_failures']} | {p['final_mean_return']:.2f} | "
-              f"{p['final_goal_rate']:.2f} | {p['seconds']:.0f} |" for p in ppo]
-    markdown = "\n".join(lines)
-    print(markdown)
+        args.episodes, args.pursuit_episodes = 10, 3
+    torch.set_num_threads(1)
+    result = {"machine": machine(), "command": command()}
+    if "bicycle" in args.systems:
+        result["bicycle"] = bicycle(args.episodes, args.pursuit_episodes)
+    result.update(other_systems(args.episodes, args.systems))
+    text = markdown(result)
+    print(text)
     if not args.quick:
-        write("filter", result, markdown)
+        write("filter", result, text)
 
 
 if __name__ == "__main__":

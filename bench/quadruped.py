@@ -41,6 +41,7 @@ from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margi
 from envs.quadruped.policy import TRAVEL_POLICY_FILE
 from reach.deepreach import DeepReachSettings
 from reach.training import FitSettings
+from safe_gym.filters import CertificateAction, Lookahead, PreferredHold, SafestHold, ValueCheck
 from safe_gym.ham_nn import HamNNSettings
 from safe_gym.rollout_log import seconds_in
 from safe_gym.verification import FALLS, rollout_samples, verify_certificate
@@ -89,6 +90,24 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
     row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]
     return cert, row
+
+
+def filter_rules(args, candidates, outside) -> dict:
+    """The filter's rules from the command line's flags (``--preset``: none, Quadruped-v0's own)."""
+    fallback = CertificateAction(guard=args.guard)
+    if args.filter_mode == "value":
+        return {"admit": ValueCheck(), "intervene": fallback, "outside": outside}
+    admit = Lookahead(args.lookahead_depth, args.continuations, candidates=candidates or None)
+    if args.prefer == "safest":
+        intervene = SafestHold(commit=args.commit, fallback=fallback)
+    else:
+        intervene = PreferredHold(args.prefer, commit=args.commit, reentry=args.reentry, floor=args.reentry_floor,
+                                  fallback=fallback)
+    return {"admit": admit, "intervene": intervene, "outside": outside}
+
+
+def preset_rules() -> dict:
+    return safe_gym.filters.PRESETS["safe_gym/Quadruped-v0"]()
 
 
 def _periods(text: str) -> int:
@@ -171,14 +190,14 @@ def field_envs(cert) -> tuple:
 
 
 def filter_demo(cert_path: Path, runs: int, seed: int, thresholds: dict, max_steps: int = 300,
-                outside: str = "clip", filter_options: dict | None = None, workers: int = 1) -> dict:
+                rules: dict | None = None, workers: int = 1) -> dict:
     """PD runs through the field, unfiltered and filtered at each threshold, from the same
     starts: the env's random starts outside the verified BRT (outside the certificate's box,
-    or V > the certificate's delta, in the frame of their obstacle). ``outside``: the filter's
-    rule for states outside the box; "clip" because the walking overshoots the box's speeds
-    next to an obstacle (v_y at 43 of 932 states in an obstacle's position box in 20 PD runs), where "pass"
-    let the robot through. ``filter_options``: more SafetyFilterWrapper arguments (its mode,
-    look-ahead). ``workers``: processes the runs are spread over, each loading the certificate."""
+    or V > the certificate's delta, in the frame of their obstacle). ``rules``: the filter's
+    (``admit``, ``intervene``, ``outside``; none: Quadruped-v0's preset). "clip" outside because
+    the walking overshoots the box's speeds next to an obstacle (v_y at 43 of 932 states in an
+    obstacle's position box in 20 PD runs), where "pass" let the robot through. ``workers``:
+    processes the runs are spread over, each loading the certificate."""
     cert = safe_gym.Certificate.load(cert_path)
     plain, _ = field_envs(cert)
     starts, rng = [], np.random.default_rng(seed)
@@ -193,7 +212,7 @@ def filter_demo(cert_path: Path, runs: int, seed: int, thresholds: dict, max_ste
         raise RuntimeError(f"no start of 100 x {runs} drawn has V > delta = {cert.threshold:.3g}")
     runs = len(starts)
     names = ["unfiltered", *thresholds]
-    options = dict(outside=outside, **(filter_options or {}))
+    options = dict(rules or {})
     parts = np.array_split(np.arange(runs), min(runs, 4 * workers))
     jobs = [(str(cert_path), thresholds.get(name), options, [starts[i] for i in part], max_steps)
             for name in names for part in parts if len(part)]
@@ -221,12 +240,12 @@ def clearance(path: np.ndarray) -> float:
 
 def _demo_runs(job) -> list[dict]:
     """The PD runs from ``starts``: unfiltered for threshold None, else filtered at it."""
-    cert_path, threshold, options, starts, max_steps = job
+    cert_path, threshold, rules, starts, max_steps = job
     torch.set_num_threads(1)
     cert = safe_gym.Certificate.load(cert_path)
     plain, inner = field_envs(cert)
     env = plain if threshold is None else safe_gym.SafetyFilterWrapper(
-        inner, cert, threshold=threshold, get_state=obstacle_frame_state, **options)
+        inner, cert, threshold=threshold, get_state=obstacle_frame_state, **rules)
     rows = []
     for full in starts:
         env.reset(options={"full_state": full})
@@ -276,6 +295,9 @@ def main() -> None:
     ap.add_argument("--outside", choices=("clip", "pass", "positions-pass"), default="clip",
                     help="the filter's rule for states outside the certificate's box (default clip; "
                          "positions-pass: pass where the position leaves it, clip where only the rest does)")
+    ap.add_argument("--preset", action="store_true",
+                    help="filter with Quadruped-v0's preset (safe_gym.filters.PRESETS: what SafetyFilterWrapper "
+                         "applies on its defaults) instead of the flags below")
     ap.add_argument("--filter-mode", choices=("value", "lookahead"), default="value",
                     help="the filter's rule (SafetyFilterWrapper's mode; default value, the paper's)")
     ap.add_argument("--lookahead-depth", type=int, default=5, help="with --filter-mode lookahead: periods ahead")
@@ -370,17 +392,15 @@ def main() -> None:
               "1e-2": "filtered, delta(1e-2)"}
     thresholds = {k: t for k, t in thresholds.items()
                   if np.isfinite(t) and k in {chosen[c] for c in args.demo_thresholds}}
-    look = {"mode": "lookahead", "lookahead_depth": args.lookahead_depth, "continuations": args.continuations,
-            **({"commit": True} if args.commit else {}), **({"prefer": args.prefer} if args.prefer != "safest" else {}),
-            **({"candidates": candidates} if candidates else {}), **({"reentry": args.reentry} if args.reentry else {}),
-            **({"reentry_floor": args.reentry_floor} if args.reentry_floor else {})}
-    options = {**(look if args.filter_mode == "lookahead" else {}), **({"guard": args.guard} if args.guard else {})}
     outside = POSITIONS_PASS if args.outside == "positions-pass" else args.outside
+    rules = {} if args.preset else filter_rules(args, candidates, outside)
+    options = {k: repr(v) for k, v in rules.items()} or {"preset": repr(preset_rules())}
     demo = filter_demo(cert_paths(work, "ham-nn", args.guard)[0], args.runs, seed=0, thresholds=thresholds,
-                       outside=outside, filter_options=options, workers=args.demo_workers)
+                       rules=rules, workers=args.demo_workers)
     # each policy file its own section and files (quadruped_<file's stem>, a suffix per setting off its default:
     # _gradients for u_psi trained at the value's gradients, ...): RESULTS.md keeps the runs side by side
-    suffixes = [("_gradients", args.control_data == "gradients"), ("_lookahead", args.filter_mode == "lookahead"),
+    suffixes = [("_preset", args.preset), ("_gradients", args.control_data == "gradients"),
+                ("_lookahead", args.filter_mode == "lookahead"),
                 ("_commit", args.commit), ("_positions_pass", args.outside == "positions-pass"),
                 (f"_guard{args.guard}", args.guard), (f"_{args.prefer}", args.prefer != "safest"),
                 (f"_{len(candidates)}candidates", candidates), (f"_reentry{args.reentry}", args.reentry),
@@ -399,7 +419,9 @@ def main() -> None:
         + (": the shipped travel policy (the default)" if args.policy is None
            else f": policy `{args.policy}`, autoencoder `{args.encoder}`")
         + (", u_psi at the value's gradients" if args.control_data == "gradients" else "")
-        + (", the look-ahead filter" if options else "") + (" committed to its interventions" if args.commit else "")
+        + (", the filter's preset" if args.preset else "")
+        + (", the look-ahead filter" if args.filter_mode == "lookahead" and not args.preset else "")
+        + (" committed to its interventions" if args.commit else "")
         + (", positions passing outside the box" if args.outside == "positions-pass" else "")
         + (f", the safe policy fall-guarded ({args.guard} periods)" if args.guard else "")
         + (f", re-entry plans ({args.reentry} periods)" if args.reentry else "")
@@ -428,14 +450,16 @@ def main() -> None:
               "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
-              + ("in value mode" if not options else f"in look-ahead mode through env copies from the full "
-                 f"state ({args.lookahead_depth} periods, continuations \"{args.continuations}\""
+              + (f"with Quadruped-v0's preset, `SafetyFilterWrapper(env, cert, get_state=obstacle_frame_state)`: "
+                 f"{options['preset']}" if args.preset else
+                 "in value mode" if args.filter_mode == "value" else "in look-ahead mode through env copies from "
+                 f"the full state ({args.lookahead_depth} periods, continuations \"{args.continuations}\""
                  + (", commit=True" if args.commit else "")
                  + (f", prefer=\"{args.prefer}\"" if args.prefer != "safest" else "")
                  + (f", candidates {candidates}" if candidates else "")
                  + (f", reentry={args.reentry}" if args.reentry else "")
                  + (f", reentry_floor={args.reentry_floor:g}" if args.reentry_floor else "") + ")")
-              + f" with `get_state=obstacle_frame_state`, `outside={outside_text}`. "
+              + ("" if args.preset else f" with `get_state=obstacle_frame_state`, `outside={outside_text}`") + ". "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps | closest to an "
               "obstacle's surface (m) |",

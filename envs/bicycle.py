@@ -55,7 +55,17 @@ POSITION_LIMIT = 10.0  # states (and observations) keep |px|, |py| within this
 
 def _derivatives(v, phi, delta, a, omega, ops, wheelbase):
     """The right-hand side, column by column, for any array type."""
-    return (v * ops.cos(phi), v * ops.sin(phi), a, v * ops.tan(delta) / wheelbase, omega)
+    return (*_velocity(v, phi, ops), a, _turn_rate(v, delta, ops, wheelbase), omega)
+
+
+def _velocity(v, phi, ops):
+    """(px', py') = v (cos phi, sin phi)."""
+    return v * ops.cos(phi), v * ops.sin(phi)
+
+
+def _turn_rate(v, delta, ops, wheelbase):
+    """phi' = v tan(delta) / L."""
+    return v * ops.tan(delta) / wheelbase
 
 
 def _euler(cols, a, omega, h, ops, wheelbase, speed_range=SPEED_RANGE, steering_lock=STEERING_LOCK):
@@ -94,17 +104,45 @@ def simulate(x, u, dt: float, sim_dt: float = SIM_DT, wheelbase: float = WHEELBA
     """The batched black box: the state dt seconds later under constant u.
 
     x: [B, 5], u: [B, 2] (torch, any float dtype and device; or numpy, where a
-    single state [5] with u [2] runs as fast scalar code); dt must be a whole
-    number of ``sim_dt`` steps. Returns x's type, shape and dtype.
+    single state [5] with u [2] runs as fast scalar code and a batch [B, 5] takes
+    every step at once, ``_euler_batch``); dt must be a whole number of ``sim_dt``
+    steps. Returns x's type, shape and dtype.
     """
     steps = substeps(dt, sim_dt)
     limits = _envelope(envelope)
+    if isinstance(x, np.ndarray) and x.ndim == 2:
+        return _euler_batch(x, np.asarray(u, dtype=np.float64), steps, sim_dt, wheelbase, *limits)
     cols = columns(x)
     a, omega = columns(u)
     ops = ops_for(cols[0])
     for _ in range(steps):
         cols = _euler(cols, a, omega, sim_dt, ops, wheelbase, *limits)
     return stack_last(cols, x)
+
+
+def _euler_batch(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: float, speed_range, steering_lock):
+    """``steps`` Euler steps of a numpy batch [B, 5] under u [B, 2], all steps at once.
+
+    Speed and steering do not depend on the rest of the state, so under a constant
+    control their whole sequences are running sums (clipped: with a constant sign of
+    change, clipping each step and clipping the sum agree); the heading is then a
+    running sum of its rates, and the position a sum. The same additions in the same
+    order as ``_euler``'s loop, so the same numbers, except that the heading is wrapped
+    once at the end, not every step (a difference in the last bits where it crosses pi).
+    A batch of candidate controls for the safety filter: some 30 times faster than the loop.
+    """
+    def running(start, increments):  # [B, steps + 1]: start, then the sum after each step
+        return np.cumsum(np.concatenate([start[:, None], increments], 1), 1)
+
+    ops, ones = ops_for(x), np.ones((1, steps))
+    v = np.clip(running(x[:, 2], h * u[:, :1] * ones), *speed_range)
+    delta = np.clip(running(x[:, 4], h * u[:, 1:] * ones), -steering_lock, steering_lock)
+    v_now = v[:, :-1]
+    phi = running(x[:, 3], h * _turn_rate(v_now, delta[:, :-1], ops, wheelbase))
+    dpx, dpy = _velocity(v_now, phi[:, :-1], ops)
+    heading = (phi[:, -1] + math.pi) % (2 * math.pi) - math.pi
+    return np.stack([running(x[:, 0], h * dpx)[:, -1], running(x[:, 1], h * dpy)[:, -1], v[:, -1], heading,
+                     delta[:, -1]], axis=-1)
 
 
 def goal_seeking_action(state, goal=(4.0, 0.0), cruise_speed: float = 2.0):

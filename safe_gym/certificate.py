@@ -77,6 +77,7 @@ class Certificate:
         self.problem = None
         self._estimator = self._box = self._candidates = None
         self._bound_to = self._bound_env = None
+        self._margin_one = self._own_margin = None
 
     # -- binding to an env -----------------------------------------------------------
 
@@ -96,8 +97,8 @@ class Certificate:
         self._candidates = None if candidates is None else candidates.double().numpy()
         # l at one state without torch: the env's own margin when the problem is the env's.
         own = getattr(env.unwrapped, "failure_margin", None)
-        self._margin_one = own if own is not None and "failure_margin" not in problem_overrides else (
-            lambda s: float(problem.failure_margin(s[None])[0]))
+        self._own_margin = own if own is not None and "failure_margin" not in problem_overrides else None
+        self._margin_one = self._own_margin or (lambda s: float(problem.margin(torch.as_tensor(s[None]))[0]))
         self.problem = problem
         if isinstance(self.value_function, NeuralValue):  # V = l + tau c O needs this problem's l
             self.value_function.failure_margin = problem.margin
@@ -208,6 +209,28 @@ class Certificate:
             return v
         return min(v, float(self._margin_one(state)))
 
+    def values_at(self, states) -> np.ndarray:
+        """V at a small batch of states [B, n] (numpy) -> [B] float64; min(V, l) once bound.
+        The filter's candidate states: one numpy pass for a grid value."""
+        states = self._many(states)
+        fast = getattr(self.value_function, "value_many", None)
+        v = fast(states) if fast is not None else self.value(torch.as_tensor(states)).double().numpy()
+        if self.problem is None:
+            return v
+        if self._own_margin is not None:  # the env's own l, vectorised in numpy
+            margin = np.asarray(self._own_margin(states), dtype=np.float64)
+        else:
+            margin = self.problem.margin(torch.as_tensor(states)).double().numpy()
+        return np.minimum(v, margin)
+
+    def contains_many(self, states) -> np.ndarray:
+        """[B, n] states -> [B] bool: inside the certified box (periodic dimensions always are)."""
+        states = self._many(states)
+        low, high = np.array(self.problem_data["state_low"]), np.array(self.problem_data["state_high"])
+        inside = (states >= low) & (states <= high)
+        inside[:, list(self.problem_data["periodic_dims"])] = True
+        return inside.all(axis=1)
+
     def contains_at(self, state) -> bool:
         """One state (n floats) inside the certified box."""
         state = self._one(state)
@@ -255,6 +278,14 @@ class Certificate:
         # A sum of Python floats is NaN or inf if any entry is: 0.4 us against numpy's 3.
         if s.shape != (n,) or not math.isfinite(sum(s.tolist())):
             raise ValueError(f"a state must be {n} finite numbers, got {np.asarray(state).tolist()!r}")
+        return s
+
+    def _many(self, states) -> np.ndarray:
+        """States as float64 [B, n]; a wrong shape or a NaN raises."""
+        s = np.asarray(states, dtype=np.float64)
+        n = len(self.problem_data["state_low"])
+        if s.ndim != 2 or s.shape[1] != n or not np.isfinite(s).all():
+            raise ValueError(f"states must be [B, {n}] finite numbers, got shape {s.shape}")
         return s
 
     def policy_digest(self) -> str:

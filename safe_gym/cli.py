@@ -85,7 +85,8 @@ def cmd_certify(args) -> int:
     cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
                                         grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
                                         accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
-                                        compile="auto" if args.compile is None else args.compile, **learned)
+                                        compile="auto" if args.compile is None else args.compile,
+                                        verify=args.verify, **learned)
     cert.save(args.output)
     where = f"grid {cert.provenance['grid_shape']}" if args.solver == "grid" else "DeepReach"
     print(f"certificate for {env.spec.id} ({args.method}, {where}) written to {args.output} in "
@@ -99,7 +100,7 @@ def cmd_evaluate(args) -> int:
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = safe_gym.Certificate.load(args.certificate, env=env)
     table = safe_gym.evaluate(env, _load_agent(args.agent), episodes=args.episodes, seed=args.seed,
-                              certificate=cert, mode=args.mode, threshold=args.threshold)
+                              certificate=cert, threshold=args.threshold, max_steps=args.max_steps)
     print({"markdown": table.to_markdown, "csv": table.to_csv, "json": table.to_json}[args.format]())
     return 0
 
@@ -195,6 +196,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--widen", type=float, nargs="+", metavar="W", help="deepreach: train on the box extended by W_i "
                    "past both faces of coordinate i (0 on periodic ones), half of each iteration's states in the "
                    "env's box; the certificate keeps the env's box")
+    p.add_argument("--no-verify", dest="verify", action="store_false", default="auto",
+                   help="leave the certificate unverified (default: verified where cheap, the bicycle's "
+                   "30,000 rollouts; else run safe-gym verify)")
     p.add_argument("-o", "--output", required=True, help="certificate directory to write")
     p.set_defaults(run=cmd_certify)
 
@@ -204,8 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agent", default="random", help="random, goal, or [ppo:|sac:...]model.zip")
     p.add_argument("--episodes", type=int, default=100)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mode", default="value", choices=["value", "lookahead"])
-    p.add_argument("--threshold", type=float, help="default: the certificate's")
+    p.add_argument("--threshold", type=float, help="default: the certificate's verified delta")
+    p.add_argument("--max-steps", type=int, help="cut each episode there (default: the env's time limit)")
     p.add_argument("--format", default="markdown", choices=["markdown", "csv", "json"])
     p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
     p.set_defaults(run=cmd_evaluate)

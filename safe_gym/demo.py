@@ -13,21 +13,16 @@ from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.plots import brt_slice, rollout
 
-# A safety margin on V for a grid certificate: room for the grid's interpolation error
-# and for holding a control over a whole period. A verified certificate's conformal
-# delta takes its place. The demo shows threshold 0 beside it.
-MARGIN = 0.05
 
-
-def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed: int = 0,
-             margin: float = MARGIN) -> Evaluation:
-    """Certify the bicycle with Ham-CA, evaluate a random and a goal-seeking agent without and
-    with the filter (both modes, threshold 0 and ``margin``), write report.md, a BRT slice PNG
-    and the certificate."""
+def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed: int = 0) -> Evaluation:
+    """Certify the bicycle with Ham-CA (verified: the filter's threshold is its delta), evaluate a
+    random and a goal-seeking agent without and with the filter on its defaults, write report.md,
+    a BRT slice PNG and the certificate."""
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make("safe_gym/Bicycle-v0")
     start = time.perf_counter()
-    print(f"certifying safe_gym/Bicycle-v0 with Ham-CA on a {'x'.join(map(str, grid_shape))} grid ...", flush=True)
+    print(f"certifying safe_gym/Bicycle-v0 with Ham-CA on a {'x'.join(map(str, grid_shape))} grid, then verifying "
+          "it with 30,000 rollouts ...", flush=True)
     cert = compute_certificate(env, method="ham-ca", grid_shape=grid_shape, seed=seed)
     certify_s = time.perf_counter() - start
     cert.save(out / "bicycle.cert")
@@ -36,34 +31,27 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
     for agent in ("random", "goal"):
         rows.append(run_episodes(env, agent, episodes, seed, f"{agent} unfiltered"))
         _progress(rows[-1])
-        for mode in ("value", "lookahead"):
-            for threshold in (0.0, margin):
-                filtered = SafetyFilterWrapper(env, cert, threshold=threshold, mode=mode)
-                rows.append(run_episodes(filtered, agent, episodes, seed,
-                                         f"{agent} filtered ({mode}, threshold {threshold:g})"))
-                _progress(rows[-1])
+        rows.append(run_episodes(SafetyFilterWrapper(env, cert), agent, episodes, seed, f"{agent} filtered"))
+        _progress(rows[-1])
     evaluation = Evaluation(rows)
     start_state = [-4.0, 0.3, 2.0, 0.0, 0.0]
     goal = as_policy("goal", env)
-    trajectories = [(*rollout(env, goal, start_state), "goal-seeking, unfiltered")]
-    for mode in ("value", "lookahead"):
-        filtered = SafetyFilterWrapper(env, cert, threshold=margin, mode=mode)
-        trajectories.append((*rollout(filtered, goal, start_state), f"goal-seeking, filtered ({mode}, {margin:g})"))
+    trajectories = [(*rollout(env, goal, start_state), "goal-seeking, unfiltered"),
+                    (*rollout(SafetyFilterWrapper(env, cert), goal, start_state), "goal-seeking, filtered")]
     brt_slice(cert, start_state, trajectories=trajectories, path=out / "brt_slice.png",
               title="Bicycle BRT at v = 2 m/s, heading 0, steering 0")
     report = "\n".join([
         "# safe-gym demo: the bicycle",
         "",
-        f"Certificate: Ham-CA from black-box queries, grid {list(grid_shape)}, horizon 2 s, "
-        f"computed in {certify_s:.0f} s. Saved in `bicycle.cert/`.",
+        f"Certificate: Ham-CA from black-box queries, grid {list(grid_shape)}, horizon 2 s, verified with "
+        f"30,000 rollouts (delta = {cert.threshold:.3g} at epsilon {cert.epsilon:g}), computed in {certify_s:.0f} s. "
+        "Saved in `bicycle.cert/`.",
         "",
-        f"{episodes} episodes per row from the env's start distribution (west of the obstacle), the same "
-        "seeds in every row. `value`: intervene when V(x) < threshold (the paper's rule); `lookahead`: when "
-        "V of the state one control period ahead under the agent's action would be, and then apply the "
-        "control-box corner with the best V ahead. Threshold 0 trusts the "
-        f"grid's value to the last digit; {margin:g} leaves a margin for its interpolation error and for "
-        "holding a control for a whole period. The goal-seeking agent ignores the obstacle, which sits "
-        "between it and the goal: the filter keeps it safe, it does not teach it a way round.",
+        f"{episodes} episodes per row from the env's start distribution (west of the obstacle), the same seeds in "
+        "every row; the filter on its defaults: it admits the agent's action when the state a control period "
+        "ahead (and one held candidate's period after it) keeps V at the verified threshold, and otherwise "
+        "applies the admissible action nearest to the agent's. The goal-seeking agent ignores the obstacle, "
+        "which sits between it and the goal.",
         "",
         evaluation.to_markdown(),
         "",
@@ -81,4 +69,4 @@ def _progress(row) -> None:
           f"{row.interventions_per_step:.2f} interventions per step", flush=True)
 
 
-__all__ = ["MARGIN", "run_demo"]
+__all__ = ["run_demo"]

@@ -102,7 +102,7 @@ def run_episodes(env: gym.Env, agent, episodes: int, seed: int, label: str,
             obs, reward, terminated, truncated, info = env.step(policy(obs))
             total += float(reward)
             length += 1
-            failed |= bool(info.get("failure", False))
+            failed |= bool(info.get("failure", False)) or float(info.get("cost", 0.0)) > 0
             interventions += int(info.get("safety", {}).get("intervened", False))
             if terminated or truncated or (max_steps and length >= max_steps):
                 break
@@ -118,12 +118,15 @@ def run_episodes(env: gym.Env, agent, episodes: int, seed: int, label: str,
 
 def evaluate(env: gym.Env, agent, episodes: int = 100, seed: int = 0, *,
              certificate: Certificate | None = None, initial_states: Sequence | None = None,
-             label: str = "", **filter_options) -> Evaluation:
+             label: str = "", max_steps: int | None = None, **filter_options) -> Evaluation:
     """Failures, interventions, return and length, unfiltered and filtered, from the same seeds.
 
     env:   a plain env (then pass ``certificate``) or a ``SafetyFilterWrapper`` (its inner env is
            the unfiltered run). agent: see ``as_policy``. initial_states: optional [episodes, n]
-           states to start from (``reset(options={"state": ...})``).
+           states to start from (``reset(options={"state": ...})``). max_steps: cut each episode
+           there (besides the env's own time limit). filter_options: SafetyFilterWrapper's
+           (``admit=``, ``intervene=``, ``threshold=``, ...), for a plain env.
+    A step fails where the env says so (``info["failure"]``, or a ``cost`` above 0).
     """
     if isinstance(env, SafetyFilterWrapper):
         filtered, plain = env, env.env
@@ -132,8 +135,8 @@ def evaluate(env: gym.Env, agent, episodes: int = 100, seed: int = 0, *,
     else:
         filtered, plain = None, env
     name = f"{label} " if label else ""
-    rows = [run_episodes(plain, agent, episodes, seed, f"{name}unfiltered", initial_states)]
+    rows = [run_episodes(plain, agent, episodes, seed, f"{name}unfiltered", initial_states, max_steps)]
     if filtered is not None:
-        mode = f"filtered ({filtered.mode}, threshold {filtered.threshold:g})"
-        rows.append(run_episodes(filtered, agent, episodes, seed, f"{name}{mode}", initial_states))
+        label = f"{name}filtered (threshold {filtered.threshold:.3g})"
+        rows.append(run_episodes(filtered, agent, episodes, seed, label, initial_states, max_steps))
     return Evaluation(rows)

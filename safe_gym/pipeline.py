@@ -28,11 +28,15 @@ from safe_gym.ham_nn import (
     learn_hamiltonian,
 )
 from safe_gym.problem import problem_from_env
+from safe_gym.verification import verify_certificate
 
-__all__ = ["compute_certificate"]
+__all__ = ["VERIFY_SAMPLES", "compute_certificate"]
 
 SOLVERS = ("grid", "deepreach")
 DEFAULT_NODES = 11  # per axis, for envs that suggest no grid
+# Rollouts of compute_certificate's own verification (eps 1e-2 and 1e-3, beta 1e-10): with
+# 30,000 the delta at 1e-3 is the third largest V among the failing rollouts.
+VERIFY_SAMPLES = 30_000
 
 
 def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "grid", *,
@@ -42,7 +46,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                         progress: bool = True, device=None, dtype=torch.float32,
                         ham_nn: HamNNSettings | None = None, augment_rounds: int | None = None, work_dir=None,
                         deepreach: DeepReachSettings | None = None, set_state=None, get_state=None,
-                        **problem_overrides) -> Certificate:
+                        verify: bool | str = "auto", **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
     method:      a Hamiltonian estimator of ``safe_gym.estimators.METHODS`` ("ham-ca", ...).
@@ -58,14 +62,21 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                  its number of Remark-1 rounds; work_dir: where its data and
                  training checkpoints go (a run given the same work_dir resumes;
                  default: a temporary directory, removed afterwards).
+    verify:      "auto" (the default): verify with ``VERIFY_SAMPLES`` rollouts where they are
+                 cheap (an env with its own batched ``simulate``: seconds on the bicycle), so
+                 that the certificate carries a verified threshold; True: verify whatever the
+                 env; False: leave it unverified (threshold 0; the filter then warns).
     Remaining keywords (``state_low=``, ``failure_margin=``, ...) and the
     ``set_state``/``get_state`` hooks are for envs that do not describe their
     problem (see ``problem_from_env`` and ``EnvBlackBox``).
-    The certificate's threshold is 0 until it is verified.
     """
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; available: {', '.join(SOLVERS)}")
+    if verify not in (True, False, "auto"):
+        raise ValueError(f"verify must be True, False or 'auto', got {verify!r}")
     started = time.perf_counter()
+    if horizon is not None and getattr(env.unwrapped, "horizon", None) is None:
+        problem_overrides["horizon"] = horizon  # an env that states none: the problem's, for every binding too
     problem = problem_from_env(env, **problem_overrides)
     horizon = float(horizon if horizon is not None else problem.horizon)
     shape = tuple(grid_shape or getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)
@@ -144,7 +155,11 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     options = {"seed": seed, "n_controls": n_controls} if method == "sampled" else {}
     cert = Certificate(value, method, problem_data(problem), threshold=0.0, provenance=provenance,
                        method_options=options, learned=learned)
-    return cert.bind(env, set_state=set_state, get_state=get_state, **problem_overrides)
+    cert.bind(env, set_state=set_state, get_state=get_state, **problem_overrides)
+    cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
+    if verify is True or (verify == "auto" and cheap):
+        verify_certificate(cert, env, VERIFY_SAMPLES, progress=progress)
+    return cert
 
 
 def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_with, compile, progress):

@@ -164,3 +164,24 @@ def test_seeded_resets_repeat():
     a, b = BicycleEnv(), BicycleEnv()
     assert np.array_equal(a.reset(seed=3)[0], b.reset(seed=3)[0])
     assert safe_gym.__version__
+
+
+def test_a_numpy_batch_takes_every_step_at_once_and_agrees_with_the_loop():
+    """simulate on a numpy batch (the filter's candidates) runs _euler_batch: the torch loop's
+    numbers to the last bits (the heading is wrapped once, at the end), speed and steering
+    limits included, and each state as the scalar code steps it."""
+    rng = np.random.default_rng(0)
+    x = np.column_stack([rng.uniform(-5, 5, 300), rng.uniform(-5, 5, 300), rng.uniform(0, 5, 300),
+                         rng.uniform(-math.pi, math.pi, 300), rng.uniform(-0.52, 0.52, 300)])
+    x[:4, 2], x[4:8, 4], x[8, 3] = 4.99, 0.52, math.pi - 1e-3  # at the limits, and crossing pi
+    u = rng.uniform(-2, 2, (300, 2))
+    u[:8] = 2.0
+    batch = bicycle.simulate(x, u, 0.05)
+    loop = bicycle.simulate(torch.tensor(x), torch.tensor(u), 0.05).numpy()
+    scalar = np.stack([bicycle.simulate(a, b, 0.05) for a, b in zip(x, u)])
+    for other in (loop, scalar):
+        diff = batch - other
+        diff[:, 3] = (diff[:, 3] + math.pi) % (2 * math.pi) - math.pi
+        assert np.abs(diff).max() < 1e-12
+    assert (batch[:4, 2] == 5.0).all() and np.allclose(batch[4:8, 4], math.pi / 6)
+    assert -math.pi <= batch[8, 3] < 0  # crossed pi, wrapped

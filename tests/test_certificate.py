@@ -145,3 +145,14 @@ def test_with_policy_deploys_another_estimators_argmax(small_certificate, bicycl
             verified.with_policy(method)
     with pytest.raises(ValueError, match=r"unknown policy options \['node'\]"):
         verified.with_policy("grid", node=3)
+
+
+def test_values_at_a_batch_are_value_at_each(small_certificate):
+    cert = small_certificate
+    x = np.random.default_rng(0).uniform(cert.problem_data["state_low"], cert.problem_data["state_high"], (40, 5))
+    np.testing.assert_allclose(cert.values_at(x), [cert.value_at(s) for s in x], rtol=0, atol=1e-9)
+    inside = cert.contains_many(np.concatenate([x, [[5.5, 0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 9.0, 0.0]]]))
+    assert inside[:40].all() and not inside[40] and inside[41]  # the heading wraps: never outside
+    for bad in (x[0], np.full((2, 5), np.nan), np.zeros((2, 4))):
+        with pytest.raises(ValueError, match="finite numbers"):
+            cert.values_at(bad)

@@ -1,4 +1,5 @@
 import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -7,49 +8,192 @@ import pytest
 import safe_gym
 from envs.bicycle import BicycleEnv, simulate
 from safe_gym import SafetyFilterWrapper
+from safe_gym.filters import (
+    UNVERIFIED_MARGIN,
+    CertificateAction,
+    InterventionPenalty,
+    Lookahead,
+    NearestAdmissible,
+    OutsideBox,
+    PreferredHold,
+    SafestHold,
+    UnverifiedCertificateWarning,
+    ValueCheck,
+)
 
 FAR = [-4.5, 4.5, 0.5, 0.0, 0.0]      # far from the obstacle and slow: safe
 DOOMED = [-2.7, 0.0, 4.0, 0.0, 0.0]   # 20 cm away at 4 m/s: inside the tube
+VALUE = {"admit": ValueCheck(), "intervene": CertificateAction()}  # the paper's rule
 
 
 def wrapped(cert, **kw):
     return SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, **kw)
 
 
-def test_passes_actions_through_where_safe(small_certificate):
-    env = wrapped(small_certificate)
+def v_at(cert, x):
+    return cert.value_at(x) if cert.contains_at(x) else -np.inf
+
+
+def worst_held(cert, x, u, periods):
+    worst = np.inf
+    for _ in range(periods):
+        x = simulate(x, np.asarray(u, np.float64), 0.05)
+        worst = min(worst, v_at(cert, x))
+    return worst
+
+
+def test_defaults_are_a_look_ahead_at_the_verified_threshold(small_certificate):
+    cert = small_certificate
+    assert cert.epsilon == 1e-3 and cert.provenance["verification"]["n_samples"] == 30_000  # compute verifies
+    env = wrapped(cert)
+    assert env.threshold == cert.threshold
+    assert isinstance(env.admit, Lookahead) and env.admit.depth == 2 and isinstance(env.intervene, NearestAdmissible)
     env.reset(options={"state": FAR})
     action = np.array([0.5, -0.25], dtype=np.float32)
-    _, _, _, _, info = env.step(action)
-    s = info["safety"]
+    s = env.step(action)[4]["safety"]
     assert s["value"] >= env.threshold and not s["intervened"]
     assert np.array_equal(s["applied_action"], action) and np.array_equal(s["agent_action"], action)
+    assert s["predicted_value"] == pytest.approx(cert.value_at(simulate(np.array(FAR), action.astype(float), 0.05)))
+    env.reset(options={"state": DOOMED})
+    s = env.step(np.array([2.0, 0.0], dtype=np.float32))[4]["safety"]
+    assert s["value"] < 0 and s["intervened"]
 
 
-def test_replaces_actions_below_the_threshold(small_certificate):
-    env = wrapped(small_certificate, threshold=1e6)  # everything is below
+def test_an_unverified_certificate_is_warned_about_and_gets_the_margin(bicycle):
+    cert = safe_gym.compute_certificate(bicycle, grid_shape=(7, 7, 5, 7, 5), verify=False, progress=False)
+    assert cert.epsilon is None and cert.threshold == 0.0
+    with pytest.warns(UnverifiedCertificateWarning, match="not verified"):
+        env = SafetyFilterWrapper(bicycle, cert)
+    assert env.threshold == UNVERIFIED_MARGIN
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a threshold the user gives is theirs: no warning
+        assert SafetyFilterWrapper(bicycle, cert, threshold=0.2).threshold == 0.2
+
+
+def test_bad_thresholds_certificates_and_rules(small_certificate):
+    for bad in (math.nan, math.inf, "high", None.__class__):
+        with pytest.raises(ValueError, match="threshold"):
+            wrapped(small_certificate, threshold=bad)
+    with pytest.raises(TypeError, match="Certificate"):
+        SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), None)
+    with pytest.raises(ValueError, match="Lookahead"):
+        wrapped(small_certificate, admit=ValueCheck(), intervene=NearestAdmissible())
+    for make in (lambda: ValueCheck(margin=-1), lambda: ValueCheck(margin=math.nan), lambda: Lookahead(depth=0),
+                 lambda: Lookahead(depth=True), lambda: Lookahead(continuations="some"),
+                 lambda: NearestAdmissible(per_axis=1), lambda: NearestAdmissible(refine=-1),
+                 lambda: CertificateAction(guard=-1), lambda: PreferredHold("nearest"),
+                 lambda: PreferredHold("agent", reentry=3), lambda: PreferredHold("reward", floor=0.1),
+                 lambda: PreferredHold("reward", reentry=2, floor=math.nan)):
+        with pytest.raises(ValueError):
+            make()
+    with pytest.raises(ValueError, match="commit"):
+        wrapped(small_certificate, admit=Lookahead(continuations="any"), intervene=SafestHold(commit=True))
+    with pytest.raises(ValueError, match="held"):
+        wrapped(small_certificate, admit=Lookahead(continuations="any"), intervene=PreferredHold("agent"))
+    with pytest.raises(ValueError, match="full_state"):  # the bicycle's state is its whole state
+        wrapped(small_certificate, admit=Lookahead(), intervene=PreferredHold("reward"))
+    with pytest.raises(ValueError, match="full_state"):
+        wrapped(small_certificate, **{**VALUE, "intervene": CertificateAction(guard=3)})
+
+
+def test_value_check_replaces_actions_below_the_threshold(small_certificate):
+    env = wrapped(small_certificate, threshold=1e6, **VALUE)  # everything is below
     env.reset(options={"state": FAR})
     state = env.unwrapped.state
-    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
-    assert info["safety"]["intervened"]
-    assert np.array_equal(info["safety"]["applied_action"], small_certificate.safe_action_at(state))
-    env = wrapped(small_certificate)
-    env.reset(options={"state": DOOMED})
-    _, _, _, _, info = env.step(np.array([2.0, 0.0], dtype=np.float32))
-    assert info["safety"]["value"] < 0 and info["safety"]["intervened"]
+    s = env.step(np.zeros(2, dtype=np.float32))[4]["safety"]
+    assert s["intervened"] and s["predicted_value"] is None
+    assert np.array_equal(s["applied_action"], small_certificate.safe_action_at(state))
+    margin = wrapped(small_certificate, threshold=0.0, admit=ValueCheck(margin=1e6), intervene=CertificateAction())
+    margin.reset(options={"state": FAR})
+    assert margin.step(np.zeros(2, dtype=np.float32))[4]["safety"]["intervened"]  # the margin counts on top
+
+
+def test_nearest_admissible_is_the_admissible_action_nearest_to_the_agents(small_certificate):
+    """Brute force through the equations, depth 1: the applied action keeps V ahead at the
+    threshold, no grid control that does is nearer the agent's than the grid's nearest, and the
+    applied one lies on the segment from the agent's action to it, nearer."""
+    cert = small_certificate
+    state, agent = np.array([-3.3, -0.6, 2.0, 0.1, 0.0]), np.array([2.0, 0.3])
+    threshold = v_at(cert, simulate(state, agent, 0.05)) + 0.02  # the agent is refused by 2 cm
+    grid = np.array([[a, w] for a in np.linspace(-2, 2, 5) for w in np.linspace(-2, 2, 5)])
+    ok = [u for u in grid if v_at(cert, simulate(state, u, 0.05)) >= threshold]
+    assert ok and len(ok) < len(grid)
+    nearest = min(ok, key=lambda u: np.linalg.norm((u - agent) / 4.0))
+    env = wrapped(cert, threshold=threshold, admit=Lookahead(depth=1))
+    env.reset(options={"state": state})
+    s = env.step(agent.astype(np.float32))[4]["safety"]
+    applied = s["applied_action"].astype(np.float64)
+    assert s["intervened"] and v_at(cert, simulate(state, applied, 0.05)) >= threshold - 1e-6
+    assert np.linalg.norm((applied - agent) / 4) <= np.linalg.norm((nearest - agent) / 4) + 1e-6
+    t = (applied - agent) @ (nearest - agent) / ((nearest - agent) @ (nearest - agent))
+    np.testing.assert_allclose(applied, agent + t * (nearest - agent), atol=1e-6)  # on the segment
+    unrefined = wrapped(cert, threshold=threshold, admit=Lookahead(depth=1), intervene=NearestAdmissible(refine=0))
+    unrefined.reset(options={"state": state})
+    np.testing.assert_array_equal(unrefined.step(agent.astype(np.float32))[4]["safety"]["applied_action"],
+                                  nearest.astype(np.float32))
+
+
+def test_nearest_admissible_falls_back_to_the_certificates_action(small_certificate):
+    env = wrapped(small_certificate, threshold=1e9)  # nothing is admissible
+    env.reset(options={"state": FAR})
+    s = env.step(np.zeros(2, dtype=np.float32))[4]["safety"]
+    assert s["intervened"]
+    np.testing.assert_array_equal(s["applied_action"], small_certificate.safe_action_at(np.array(FAR)))
+
+
+def test_nearest_admissible_breaks_ties_towards_the_side_it_took(small_certificate):
+    """Two admissible candidates equally far from the agent's: the first in order on a fresh
+    episode, and the one nearest the last applied control after that."""
+    cert = small_certificate
+    state, agent = np.array(FAR), np.array([0.0, 0.0])
+    left, right = np.array([0.0, 1.0]), np.array([0.0, -1.0])
+    threshold = v_at(cert, simulate(state, agent, 0.05)) + 1e-3
+    assert min(v_at(cert, simulate(state, u, 0.05)) for u in (left, right)) < threshold  # not both admissible
+    rule = NearestAdmissible(candidates=[right, left, [2.0, 1.0]], refine=0)
+    env = wrapped(cert, threshold=-1e9, admit=Lookahead(depth=1), intervene=rule)
+    look, moment = env.look, None
+    from safe_gym.filters.foresight import Moment
+    moment = Moment(state, state, cert.value_at(state), state, agent.astype(np.float32))
+    env.reset()
+    assert np.array_equal(env.intervene.action(look, moment), right)  # the first of the tie
+    env.intervene._last = np.array([0.0, 2.0])  # it took the left side before
+    assert np.array_equal(env.intervene.action(look, moment), left)
+    env.reset()
+    assert np.array_equal(env.intervene.action(look, moment), right)  # a new episode forgets the side
+
+
+def test_batched_scores_are_the_single_scores(small_certificate):
+    """Lookahead.scores (one prediction for the batch) gives each action's own score, at depths
+    1-3, held and any continuations, for admitted and refused actions alike."""
+    cert = small_certificate
+    state = np.array([-3.776, -0.312, 2.636, -0.067, 0.0])
+    actions = np.array([[a, w] for a in (-2.0, 0.0, 2.0) for w in (-2.0, 0.5, 2.0)])
+    for depth, continuations in ((1, "held"), (2, "held"), (3, "held"), (2, "any")):
+        env = wrapped(cert, threshold=cert.value_at(state) - 0.1, admit=Lookahead(depth, continuations))
+        env.reset(options={"state": state})
+        look = env.look
+        from safe_gym.filters.foresight import Moment
+        moment = Moment(state, state, cert.value_at(state), state, actions[0])
+        batch = env.admit.scores(look, moment, actions)
+        bar = env.admit.bar(look)
+        for a, b in zip(actions, batch):
+            single = env.admit.score(look, moment, a)[0]
+            assert (single >= bar) == (b >= bar)
+            if single >= bar:
+                assert b == pytest.approx(single, abs=1e-9)
 
 
 def test_outside_the_box_is_unsafe_and_counted(small_certificate):
     env = wrapped(small_certificate)
     env.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})  # px 5.5 > the box's 5
-    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
-    assert info["safety"]["outside"] and info["safety"]["intervened"]
-    passing = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="pass")
+    s = env.step(np.zeros(2, dtype=np.float32))[4]["safety"]
+    assert s["outside"] and s["intervened"]
+    passing = wrapped(small_certificate, outside="pass")
     passing.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})
-    _, _, _, _, info = passing.step(np.zeros(2, dtype=np.float32))
-    assert info["safety"]["outside"] and not info["safety"]["intervened"]
+    s = passing.step(np.zeros(2, dtype=np.float32))[4]["safety"]
+    assert s["outside"] and not s["intervened"]
     with pytest.raises(ValueError, match="outside"):
-        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate, outside="maybe")
+        wrapped(small_certificate, outside="maybe")
 
 
 def test_outside_rules_per_dimension(small_certificate):
@@ -63,32 +207,30 @@ def test_outside_rules_per_dimension(small_certificate):
     }
     for (x, shifted), (passes, clipped) in cases.items():
         shift = fast if shifted else 0.0
-        env = wrapped(cert, outside=positions_pass, threshold=1e6, get_state=lambda e, s=shift: e.state + s)
+        env = wrapped(cert, outside=OutsideBox(positions_pass), threshold=1e6,
+                      get_state=lambda e, s=shift: e.state + s, **VALUE)
         env.reset(options={"state": list(x)})
-        _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
-        s = info["safety"]
+        s = env.step(np.zeros(2, dtype=np.float32))[4]["safety"]
         assert s["outside"] and s["intervened"] == (not passes)
         if clipped:
             assert s["value"] == pytest.approx(cert.value_at(cert.clip_to_box(np.array(x) + shift)))
-    strict = wrapped(cert, outside=("unsafe", "clip", "clip", "clip", "clip"), threshold=-1e6)
+    strict = wrapped(cert, outside=("unsafe", "clip", "clip", "clip", "clip"), threshold=-1e6, **VALUE)
     strict.reset(options={"state": [5.5, 0.0, 1.0, 0.0, 0.0]})
-    _, _, _, _, info = strict.step(np.zeros(2, dtype=np.float32))
-    assert info["safety"]["intervened"]  # unsafe in p_x, whatever V at the clipped state
-    for bad in (("pass",) * 4, ("pass", "pass", "clip", "clip", "maybe"), None, 5,
-                ("pass", None, "clip", "clip", "clip")):
+    assert strict.step(np.zeros(2, dtype=np.float32))[4]["safety"]["intervened"]  # unsafe in p_x
+    for bad in (("pass",) * 4, ("pass", "pass", "clip", "clip", "maybe"), 5, ("pass", None, "clip", "clip", "clip")):
         with pytest.raises(ValueError, match="one per state dimension"):
-            wrapped(cert, outside=bad)
-    with pytest.raises(ValueError, match="value"):  # a clip in one dimension is still a clip
-        wrapped(cert, outside=positions_pass, mode="lookahead")
+            wrapped(cert, outside=bad, **VALUE)
+    with pytest.raises(ValueError, match="clip"):  # a clip in one dimension is still a clip
+        wrapped(cert, outside=positions_pass)
 
 
 def test_lookahead_judges_a_predicted_state_by_the_outside_rule(small_certificate):
     x = [4.9, 0.0, 4.0, 0.0, 0.0]  # at the box's face, leaving it at 4 m/s
     for outside, passes in (("unsafe", False), (("pass", "pass", "unsafe", "unsafe", "unsafe"), True)):
-        env = wrapped(small_certificate, mode="lookahead", lookahead_depth=1, outside=outside, threshold=1e6)
+        env = wrapped(small_certificate, admit=Lookahead(depth=1), intervene=SafestHold(), outside=outside,
+                      threshold=1e6)
         env.reset(options={"state": x})
-        _, _, _, _, info = env.step(np.array([1.0, 0.0], dtype=np.float32))
-        s = info["safety"]
+        s = env.step(np.array([1.0, 0.0], dtype=np.float32))[4]["safety"]
         assert not s["outside"] and s["intervened"] == (not passes)
         assert s["predicted_value"] == (np.inf if passes else -np.inf)
     # braking keeps the bicycle in the box (V < the threshold there); full throttle leaves it, where it passes
@@ -96,7 +238,7 @@ def test_lookahead_judges_a_predicted_state_by_the_outside_rule(small_certificat
     leaving = [u for u in small_certificate.candidate_controls
                if not small_certificate.contains_at(simulate(x, u, 0.05))]
     assert small_certificate.contains_at(simulate(x, brake.astype(np.float64), 0.05)) and leaving
-    env = wrapped(small_certificate, mode="lookahead", lookahead_depth=1, continuations="held", threshold=1e6,
+    env = wrapped(small_certificate, admit=Lookahead(depth=1), intervene=SafestHold(), threshold=1e6,
                   outside=("pass", "pass", "unsafe", "unsafe", "unsafe"))
     env.reset(options={"state": x})
     s = env.step(brake)[4]["safety"]
@@ -115,152 +257,108 @@ def test_outside_clip_judges_the_nearest_state_of_the_box(small_certificate):
         y[d] = high[d] + 0.5
         assert cert.clip_to_box(y)[d] == pytest.approx(low[d] + 0.5)
     for threshold in (-1e6, 1e6):
-        env = wrapped(cert, outside="clip", threshold=threshold)
+        env = wrapped(cert, outside="clip", threshold=threshold, **VALUE)
         env.reset(options={"state": x})
-        _, _, _, _, info = env.step(np.array([2.0, 0.0], dtype=np.float32))
-        s = info["safety"]
+        s = env.step(np.array([2.0, 0.0], dtype=np.float32))[4]["safety"]
         assert s["outside"] and s["value"] == pytest.approx(cert.value_at(clipped))
         assert s["intervened"] == (threshold > 0)  # by V at the clipped state, not by being outside
         if s["intervened"]:
             assert np.array_equal(s["applied_action"], cert.safe_action_at(clipped))
-    with pytest.raises(ValueError, match="value"):
-        wrapped(cert, outside="clip", mode="lookahead")
     for bad in ([np.nan, 0.0, 1.0, 0.0, 0.0], [0.0, 1.0]):  # NaN, wrong length: refused, not clipped
         with pytest.raises(ValueError, match="finite numbers"):
             cert.clip_to_box(bad)
 
 
-def test_lookahead_predicts_one_control_period(small_certificate):
-    env = wrapped(small_certificate, mode="lookahead")
+def test_safest_hold_with_any_continuations_is_the_best_value_ahead(small_certificate):
+    env = wrapped(small_certificate, admit=Lookahead(depth=1, continuations="any"), intervene=SafestHold(),
+                  threshold=1e9)
     env.reset(options={"state": FAR})
-    action = np.array([1.0, 1.0], dtype=np.float32)
-    _, _, _, _, info = env.step(action)
-    predicted = simulate(np.array(FAR), action.astype(np.float64), 0.05)
-    assert info["safety"]["predicted_value"] == pytest.approx(small_certificate.value_at(predicted))
-
-
-def test_lookahead_applies_the_candidate_with_the_best_value_ahead(small_certificate):
-    env = wrapped(small_certificate, mode="lookahead", threshold=1e9)  # always intervenes
-    env.reset(options={"state": FAR})
-    _, _, _, _, info = env.step(np.zeros(2, dtype=np.float32))
-    ahead = [small_certificate.value_at(simulate(np.array(FAR), u, 0.05))
-             for u in small_certificate.candidate_controls]
-    assert info["safety"]["intervened"]
-    assert np.array_equal(info["safety"]["applied_action"],
+    s = env.step(np.zeros(2, dtype=np.float32))[4]["safety"]
+    ahead = [v_at(small_certificate, simulate(np.array(FAR), u, 0.05)) for u in small_certificate.candidate_controls]
+    assert s["intervened"]
+    assert np.array_equal(s["applied_action"],
                           small_certificate.candidate_controls[int(np.argmax(ahead))].astype(np.float32))
 
 
-def test_lookahead_depth_two_also_asks_for_a_recoverable_state(small_certificate):
-    """Depth 1 checks the predicted state; depth 2 also needs a held candidate that
-    keeps V above the threshold one more period (brute force through the equations)."""
+def test_depth_two_also_asks_for_a_recoverable_state(small_certificate):
+    """Depth 1 checks the predicted state; depth 2 also needs a candidate that keeps V at the
+    threshold one more period (brute force through the equations)."""
     cert, action = small_certificate, np.array([2.0, 0.0], dtype=np.float32)
-    state = [-3.776, -0.312, 2.636, -0.067, 0.0]  # accelerating towards the obstacle's edge
-
-    def passes(depth):
-        env = wrapped(cert, mode="lookahead", threshold=0.0, lookahead_depth=depth)
-        env.reset(options={"state": state})
-        return not env.step(action)[4]["safety"]["intervened"]
-
-    ahead = simulate(np.array(state), action.astype(np.float64), 0.05)
-    recoverable = max(cert.value_at(simulate(ahead, u, 0.05)) for u in cert.candidate_controls)
-    assert cert.value_at(ahead) >= 0 > recoverable
-    assert passes(1) and not passes(2)
-    with pytest.raises(ValueError, match="lookahead_depth"):
-        wrapped(cert, mode="lookahead", lookahead_depth=0)
+    state = np.array([-3.776, -0.312, 2.636, -0.067, 0.0])  # accelerating towards the obstacle's edge
+    ahead = simulate(state, action.astype(np.float64), 0.05)
+    recoverable = max(v_at(cert, simulate(ahead, u, 0.05)) for u in cert.candidate_controls)
+    threshold = (v_at(cert, ahead) + recoverable) / 2  # between the two
+    for continuations in ("held", "any"):
+        def passes(depth, c=continuations):
+            env = wrapped(cert, admit=Lookahead(depth, c), threshold=threshold)
+            env.reset(options={"state": state})
+            return not env.step(action)[4]["safety"]["intervened"]
+        assert v_at(cert, ahead) >= threshold > recoverable
+        assert passes(1) and not passes(2)
 
 
 def test_held_continuations_check_held_candidates_and_apply_the_safest_hold(small_certificate):
-    """With held continuations the agent passes when it and then one candidate held for
-    d - 1 periods keep V above the threshold; an intervention applies the candidate that,
-    held for all d periods, keeps the worst V highest (brute force through the equations)."""
+    """The agent passes when it and then one candidate held d - 1 periods keep V at the
+    threshold; SafestHold applies the candidate that, held all d periods, keeps the worst V
+    highest; with "any" continuations the one with the best look-ahead score (brute force)."""
     cert, depth = small_certificate, 3
 
-    def worst_held(x, u, periods):
-        worst = np.inf
-        for _ in range(periods):
-            x = simulate(x, np.asarray(u, np.float64), 0.05)
-            worst = min(worst, cert.value_at(x) if cert.contains_at(x) else -np.inf)
-        return worst
-
     def step(state, action, threshold, continuations="held"):
-        env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=depth,
-                      continuations=continuations)
+        env = wrapped(cert, admit=Lookahead(depth, continuations), intervene=SafestHold(), threshold=threshold)
         env.reset(options={"state": state})
         return env.step(np.asarray(action, np.float32))[4]["safety"]
 
     state, action = np.array([-3.776, -0.312, 2.636, -0.067, 0.0]), np.array([2.0, 0.0])
     ahead = simulate(state, action, 0.05)
-    passing = min(cert.value_at(ahead), max(worst_held(ahead, u, depth - 1) for u in cert.candidate_controls))
+    passing = min(v_at(cert, ahead), max(worst_held(cert, ahead, u, depth - 1) for u in cert.candidate_controls))
     for threshold in (passing - 1e-3, passing + 1e-3):
         assert step(state, action, threshold)["intervened"] == (threshold > passing)
     state = np.array([-2.421, 0.639, 3.799, -0.338, 0.0])  # fast, past the obstacle's edge: always intervenes
-    held = [worst_held(state, u, depth) for u in cert.candidate_controls]
-    greedy = [cert.value_at(simulate(state, u, 0.05)) for u in cert.candidate_controls]
+    held = [worst_held(cert, state, u, depth) for u in cert.candidate_controls]
+    greedy = [v_at(cert, simulate(state, u, 0.05)) for u in cert.candidate_controls]
     assert int(np.argmax(held)) != int(np.argmax(greedy))  # the two rules differ here
-    for continuations, scores in (("held", held), ("any", greedy)):
-        info = step(state, action, 1e9, continuations)
-        np.testing.assert_array_equal(info["applied_action"],
-                                      cert.candidate_controls[int(np.argmax(scores))].astype(np.float32))
-    with pytest.raises(ValueError, match="continuations"):
-        wrapped(cert, mode="lookahead", continuations="some")
+    s = step(state, action, 1e9)
+    np.testing.assert_array_equal(s["applied_action"], cert.candidate_controls[int(np.argmax(held))].astype(np.float32))
 
 
 def test_prefer_agent_applies_the_safe_hold_after_which_the_agent_is_least_restricted(small_certificate):
-    """prefer="agent": of the candidates whose hold keeps V above the threshold, the one
+    """PreferredHold("agent"): of the candidates whose hold keeps V at the threshold, the one
     after whose hold the agent's action scores best (depth 1: V one period after it, ties to
-    the safer hold), where the default applies the safest hold (brute force)."""
+    the safer hold), where SafestHold applies the safest hold (brute force)."""
     cert, candidates = small_certificate, small_certificate.candidate_controls
     agent = np.array([2.0, 0.0])
-
-    def value(x):
-        return cert.value_at(x) if cert.contains_at(x) else -np.inf
-
     state = np.array([-3.407, -0.182, 1.413, 0.058, 0.444])
-    threshold = value(state) - 0.05
-    assert value(simulate(state, agent, 0.05)) < threshold  # the agent is refused here
-    held = [value(simulate(state, u, 0.05)) for u in candidates]
-    after = {k: value(simulate(simulate(state, u, 0.05), agent, 0.05)) for k, u in enumerate(candidates)
+    threshold = v_at(cert, state) - 0.05
+    assert v_at(cert, simulate(state, agent, 0.05)) < threshold  # the agent is refused here
+    held = [v_at(cert, simulate(state, u, 0.05)) for u in candidates]
+    after = {k: v_at(cert, simulate(simulate(state, u, 0.05), agent, 0.05)) for k, u in enumerate(candidates)
              if held[k] >= threshold}
     preferred = max(after, key=lambda k: (after[k], held[k]))
     assert preferred != int(np.argmax(held))  # the two rules differ here
-    for prefer, k in (("safest", int(np.argmax(held))), ("agent", preferred)):
-        env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=1, continuations="held",
-                      prefer=prefer)
+    for rule, k in ((SafestHold(), int(np.argmax(held))), (PreferredHold("agent"), preferred)):
+        env = wrapped(cert, admit=Lookahead(depth=1), intervene=rule, threshold=threshold)
         env.reset(options={"state": state})
-        info = env.step(agent.astype(np.float32))[4]["safety"]
-        assert info["intervened"]
-        np.testing.assert_array_equal(info["applied_action"], candidates[k].astype(np.float32))
-    # Deeper, the candidates' scores run recoveries (here some from the hint fail and another
-    # succeeds, which moved the hint before): each from the same hint, left as it was.
-    env = wrapped(cert, mode="lookahead", threshold=value(state) - 0.3, lookahead_depth=3, continuations="held",
-                  prefer="agent")
+        s = env.step(agent.astype(np.float32))[4]["safety"]
+        assert s["intervened"]
+        np.testing.assert_array_equal(s["applied_action"], candidates[k].astype(np.float32))
+    # Deeper, the candidates' scores run recoveries: each from the same hint, left as it was.
+    env = wrapped(cert, admit=Lookahead(depth=3), intervene=PreferredHold("agent"), threshold=v_at(cert, state) - 0.3)
     env.reset(options={"state": state})
+    from safe_gym.filters.foresight import Moment
+    moment = Moment(state, state, v_at(cert, state), state, agent)
     for hint in range(len(candidates)):
-        env._last_recovery = hint
-        env._enabling(env._snapshot(state), agent, value(state))
-        assert env._last_recovery == hint
-    with pytest.raises(ValueError, match="prefer"):
-        wrapped(cert, mode="lookahead", continuations="held", prefer="nearest")
-    with pytest.raises(ValueError, match="prefer"):
-        wrapped(cert, mode="value", prefer="agent")
+        env.look.hint = hint
+        env.intervene.preferred(env.look, moment)
+        assert env.look.hint == hint
 
 
 def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_threshold(small_certificate):
-    """commit=True: on an intervened step after an intervened step, the previous candidate
-    again if its d-period hold keeps V above the threshold, else the safest hold (brute force)."""
+    """SafestHold(commit=True): on an intervened step after an intervened step, the previous
+    candidate again if its d-period hold keeps V at the threshold, else the safest hold."""
     cert, depth, candidates = small_certificate, 3, small_certificate.candidate_controls
     state = np.array(FAR)
     threshold = cert.value_at(state) - 0.1  # driving on lowers V: the agent is refused now and then
-
-    def worst_held(x, u):
-        worst = np.inf
-        for _ in range(depth):
-            x = simulate(x, np.asarray(u, np.float64), 0.05)
-            worst = min(worst, cert.value_at(x) if cert.contains_at(x) else -np.inf)
-        return worst
-
-    env = wrapped(cert, mode="lookahead", threshold=threshold, lookahead_depth=depth, continuations="held",
-                  commit=True)
+    env = wrapped(cert, admit=Lookahead(depth), intervene=SafestHold(commit=True), threshold=threshold)
     env.reset(options={"state": state})
     previous, kept, kept_not_safest = None, 0, 0
     for _ in range(40):
@@ -269,8 +367,8 @@ def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_
         if not s["intervened"]:
             previous = None
             continue
-        held = [worst_held(x, u) for u in candidates]
-        if previous is not None and worst_held(x, previous) >= threshold:
+        held = [worst_held(cert, x, u, depth) for u in candidates]
+        if previous is not None and worst_held(cert, x, previous, depth) >= threshold:
             expected, kept = previous, kept + 1
             if not np.array_equal(candidates[int(np.argmax(held))], previous):
                 kept_not_safest += 1
@@ -283,16 +381,13 @@ def test_commit_keeps_an_interventions_candidate_while_its_hold_stays_above_the_
     env.reset(options={"state": fresh[0]})  # a new episode commits to nothing from the last one
     np.testing.assert_array_equal(env.step(np.array([2.0, 0.0], dtype=np.float32))[4]["safety"]["applied_action"],
                                   fresh[1].astype(np.float32))
-    for kw in ({"continuations": "any"}, {"mode": "value", "continuations": "held"}):
-        with pytest.raises(ValueError, match="commit"):
-            wrapped(cert, **{"mode": "lookahead", **kw}, commit=True)
 
 
-def test_given_candidates_are_the_only_controls_an_intervention_applies(small_certificate):
+def test_given_candidates_are_the_only_controls_a_hold_applies(small_certificate):
     cert = small_certificate
     state = np.array([-2.421, 0.639, 3.799, -0.338, 0.0])  # fast, past the obstacle's edge
     mine = np.array([[0.0, 0.0], [-1.0, 0.5]])
-    env = wrapped(cert, mode="lookahead", threshold=1e9, candidates=mine)
+    env = wrapped(cert, admit=Lookahead(candidates=mine), intervene=SafestHold(), threshold=1e9)
     env.reset(options={"state": state})
     applied = env.step(np.array([2.0, 0.0], np.float32))[4]["safety"]["applied_action"]
     assert any(np.array_equal(applied, u.astype(np.float32)) for u in mine)
@@ -300,7 +395,18 @@ def test_given_candidates_are_the_only_controls_an_intervention_applies(small_ce
     for bad in (np.zeros((2, 3)), np.zeros((0, 2)), np.array([[np.nan, 0.0]]), np.array([high + 1.0]),
                 np.array([low - 1.0])):
         with pytest.raises(ValueError, match="candidates"):
-            wrapped(cert, mode="lookahead", candidates=bad)
+            wrapped(cert, admit=Lookahead(candidates=bad))
+        with pytest.raises(ValueError, match="candidates"):
+            wrapped(cert, intervene=NearestAdmissible(candidates=bad))
+
+
+def test_rules_are_copied_so_one_object_configures_many_envs(small_certificate):
+    rule = SafestHold(commit=True)
+    a, b = (wrapped(small_certificate, admit=Lookahead(3), intervene=rule, threshold=1e9) for _ in range(2))
+    assert a.intervene is not rule and b.intervene is not a.intervene
+    a.reset(options={"state": FAR})
+    a.step(np.zeros(2, np.float32))
+    assert a.intervene._committed is not None and b.intervene._committed is None and rule._committed is None
 
 
 def test_bad_actions(small_certificate):
@@ -308,18 +414,28 @@ def test_bad_actions(small_certificate):
     env.reset(options={"state": FAR})
     with pytest.raises(ValueError, match="NaN"):
         env.step(np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(np.array([np.inf, 0.0]))
     with pytest.raises(ValueError, match="outside the action space"):
         env.step(np.array([3.0, 0.0]))
-    clipped = wrapped(small_certificate, clip_actions=True)
+    with pytest.raises(ValueError, match="numbers"):
+        env.step(np.zeros(3))
+    clipped = gym.wrappers.ClipAction(wrapped(small_certificate))
     clipped.reset(options={"state": FAR})
-    _, _, _, _, info = clipped.step(np.array([3.0, 0.0]))
-    assert info["safety"]["agent_action"].tolist() == [2.0, 0.0]
-    with pytest.raises(ValueError, match="mode must be"):
-        wrapped(small_certificate, mode="psychic")
+    assert clipped.step(np.array([3.0, 0.0]))[4]["safety"]["agent_action"].tolist() == [2.0, 0.0]
+
+
+def test_cost_follows_safety_gymnasium(small_certificate):
+    env = wrapped(small_certificate, threshold=-1e9, **VALUE)  # never intervenes
+    env.reset(options={"state": DOOMED})
+    info = env.step(np.array([2.0, 0.0], dtype=np.float32))[4]
+    assert info["cost"] == 1.0 and info["failure"]
+    env.reset(options={"state": FAR})
+    assert env.step(np.zeros(2, np.float32))[4]["cost"] == 0.0
 
 
 def test_episode_counters_and_penalty(small_certificate):
-    env = wrapped(small_certificate, intervention_penalty=0.5, threshold=1e6)
+    env = InterventionPenalty(wrapped(small_certificate, threshold=1e6, **VALUE), penalty=0.5)
     plain = gym.make("safe_gym/Bicycle-v0")
     env.reset(options={"state": DOOMED})
     plain.reset(options={"state": DOOMED})
@@ -334,14 +450,52 @@ def test_episode_counters_and_penalty(small_certificate):
     episode = info["safety_episode"]
     assert episode["steps"] == total and episode["interventions"] == total
     assert episode["failures"] == int(info["failure"])
+    for bad in (-0.1, math.nan, "a lot"):
+        with pytest.raises(ValueError, match="penalty"):
+            InterventionPenalty(wrapped(small_certificate), bad)
+    with pytest.raises(RuntimeError, match="SafetyFilterWrapper"):
+        bare = InterventionPenalty(gym.make("safe_gym/Bicycle-v0"), 0.1)
+        bare.reset()
+        bare.step(np.zeros(2, np.float32))
+
+
+def test_an_env_it_cannot_predict_gets_the_value_check():
+    """Pendulum-v1 ignores reset(options={"state": ...}): a copy does not read the state back,
+    so the default is the value check; with hooks it is predicted through copies."""
+    import torch
+
+    def set_state(e, x):
+        e.reset()
+        e.state = np.array(x, dtype=np.float64)
+
+    env = gym.make("Pendulum-v1")
+    hooks = dict(set_state=set_state, get_state=lambda e: e.state)
+    cert = safe_gym.compute_certificate(env, grid_shape=(15, 15), state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0],
+                                        periodic_dims=[0], horizon=1.0, verify=False, progress=False,
+                                        failure_margin=lambda x: 2.0 - torch.abs(x[:, 0]), **hooks)
+    with pytest.warns(UnverifiedCertificateWarning):
+        blind = SafetyFilterWrapper(env, cert, get_state=hooks["get_state"])
+    assert isinstance(blind.admit, ValueCheck) and isinstance(blind.intervene, CertificateAction)
+    with pytest.warns(UnverifiedCertificateWarning):
+        seeing = SafetyFilterWrapper(env, cert, **hooks)
+    assert seeing.look.path == "copies" and isinstance(seeing.admit, Lookahead)
+    seeing.reset(seed=0)
+    set_state(seeing.unwrapped, [0.3, 1.0])
+    s = seeing.step(np.array([2.0], np.float32))[4]["safety"]
+    probe = gym.make("Pendulum-v1").unwrapped
+    set_state(probe, [0.3, 1.0])
+    probe.step(np.array([2.0], np.float32))
+    assert s["predicted_value"] == pytest.approx(cert.value_at(probe.state))
+    with pytest.raises(ValueError, match="cannot be predicted"):
+        with pytest.warns(UnverifiedCertificateWarning):
+            SafetyFilterWrapper(env, cert, admit=Lookahead(), get_state=hooks["get_state"])
 
 
 def test_check_env_both(small_certificate):
     from gymnasium.utils.env_checker import check_env
     from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-    env = wrapped(small_certificate)
-    check_env(env, skip_render_check=True)
+    check_env(wrapped(small_certificate), skip_render_check=True)
     sb3_check_env(wrapped(small_certificate), warn=True)
 
 
@@ -352,7 +506,7 @@ def test_vector_envs(small_certificate):
     for vec in (DummyVecEnv([make, make]), SubprocVecEnv([make, make])):
         vec.reset()
         _, _, _, infos = vec.step(np.zeros((2, 2), dtype=np.float32))
-        assert all("safety" in i for i in infos)
+        assert all("safety" in i and "cost" in i for i in infos)
         vec.close()
     gvec = gym.vector.SyncVectorEnv([make, make])
     gvec.reset(seed=0)
@@ -363,7 +517,7 @@ def test_vector_envs(small_certificate):
 def test_ppo_learns_through_the_filter(small_certificate):
     from stable_baselines3 import PPO
 
-    env = wrapped(small_certificate, intervention_penalty=0.1)
+    env = InterventionPenalty(wrapped(small_certificate), 0.1)
     model = PPO("MlpPolicy", env, n_steps=512, batch_size=128, n_epochs=2, seed=0, verbose=0)
     model.learn(2048)
     assert model.num_timesteps >= 2048
@@ -390,6 +544,8 @@ def test_evaluate_side_by_side(small_certificate):
     calls = []
     table = safe_gym.evaluate(env, lambda obs: calls.append(1) or np.zeros(2, np.float32), episodes=1, seed=3)
     assert len(table.rows) == 1 and len(calls) == table.rows[0].steps
+    short = safe_gym.evaluate(env, "random", episodes=2, certificate=small_certificate, max_steps=5)
+    assert all(r.mean_length <= 5 for r in short.rows)
     with pytest.raises(ValueError, match="unknown agent"):
         safe_gym.evaluate(env, "clever", episodes=1)
     with pytest.raises(ValueError, match="at least 1"):

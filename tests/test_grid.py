@@ -296,3 +296,15 @@ def test_single_state_interpolation_matches_the_batched_one(periodic):
         batched = g.interpolate(channels, x).numpy()
         single = np.array([g.interpolate_one(channels.numpy(), s) for s in x.numpy()])
         assert np.allclose(single, batched, atol=1e-12)
+
+
+def test_interpolate_many_is_interpolate_in_numpy():
+    """The filter's batched numpy interpolation: the same numbers as the torch path, periodic
+    wrap and clamping outside the box included."""
+    g = Grid((0.0, -1.0, -math.pi), (1.0, 1.0, math.pi), (5, 7, 9), periodic_dims=(2,))
+    values = torch.randn(g.shape, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    x = np.random.default_rng(1).uniform([-0.5, -1.5, -10.0], [1.5, 1.5, 10.0], (64, 3))
+    x[0] = [0.5, 0.0, math.pi - 1e-3]  # between the last periodic node and the first
+    np.testing.assert_allclose(g.interpolate_many(values.numpy(), x), g.interpolate(values, torch.tensor(x)).numpy(),
+                               rtol=0, atol=1e-12)
+    assert g.interpolate_many(values.numpy(), x[:1])[0] == pytest.approx(g.interpolate_one(values.numpy(), x[0]))

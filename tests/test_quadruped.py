@@ -3,6 +3,8 @@
 import numpy as np
 import pytest
 
+from safe_gym.filters import CertificateAction, Lookahead, PreferredHold, SafestHold, ValueCheck
+
 mujoco = pytest.importorskip("mujoco")
 
 from envs.quadruped.body import FULL_DIM, PROPRIO_DIM, Body, heading_frame_velocity, yaw_of  # noqa: E402
@@ -531,7 +533,7 @@ def test_a_field_is_filtered_in_the_frame_of_the_obstacle_whose_box_holds_the_ro
         warnings.simplefilter("ignore")  # the field's env arguments differ from the one obstacle's on purpose
         cert.bind(field, get_state=obstacle_frame_state, failure_margin=failure_margin)
     filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
-                                            outside="pass")
+                                            outside="pass", admit=ValueCheck(), intervene=CertificateAction())
     filtered.reset(options={"state": x})
     _, _, _, _, info = filtered.step(np.array([1.5, 0.0], np.float32))
     assert not info["safety"]["outside"] and info["safety"]["intervened"]  # inside the second obstacle's box
@@ -622,8 +624,8 @@ def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_cop
 
     for continuations in ("any", "held"):
         filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
-                                                mode="lookahead", lookahead_depth=2, outside="clip",
-                                                continuations=continuations)
+                                                admit=Lookahead(2, continuations), intervene=SafestHold(),
+                                                outside="clip")
         _, info0 = filtered.reset(options={"state": x})
         full = info0["full_state"]
         _, _, _, _, info = filtered.step(action)
@@ -639,11 +641,11 @@ def test_a_lookahead_on_the_quadruped_predicts_from_its_full_state_through_a_cop
         plain.step(applied)
         np.testing.assert_array_equal(field.full_state, plain.full_state)
     with pytest.raises(ValueError, match="continuations"):
-        safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="some")
+        Lookahead(continuations="some")
 
 
 def test_a_guarded_filter_applies_the_nearest_candidate_whose_hold_does_not_fall(small_env, tmp_path, monkeypatch):
-    """SafetyFilterWrapper(guard=H): the certificate's action, unless held H periods from the
+    """CertificateAction(guard=H): the certificate's action, unless held H periods from the
     live env's full state it falls; then the guard's choice (what the verification rolled out)."""
     import copy
 
@@ -665,23 +667,22 @@ def test_a_guarded_filter_applies_the_nearest_candidate_whose_hold_does_not_fall
     assert not np.allclose(expected, certified)
     for guard, applies in ((0, certified), (2, expected)):
         filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
-                                                outside="clip", guard=guard)
+                                                outside="clip", admit=ValueCheck(),
+                                                intervene=CertificateAction(guard=guard))
         filtered.reset(options={"full_state": full})
         _, _, _, _, info = filtered.step(np.array([1.5, 0.0], np.float32))
         assert info["safety"]["intervened"]
         np.testing.assert_array_equal(info["safety"]["applied_action"], applies)
         assert info["fell"] == (guard == 0)
     with pytest.raises(ValueError, match="guard"):
-        safe_gym.SafetyFilterWrapper(field, cert, guard=-1)
+        CertificateAction(guard=-1)
 
 
 def test_prefer_reward_applies_the_safe_hold_that_earns_the_most_reward(small_env, tmp_path):
-    """prefer="reward" (look-ahead through env copies): of the holds whose worst V stays at
+    """PreferredHold("reward") (look-ahead through env copies): of the holds whose worst V stays at
     the threshold or, below it, at V now, the one whose d periods earn the env the most reward
     (ties to the safer hold); "safest" takes the hold with the highest worst V (brute force)."""
     import copy
-
-    import gymnasium as gym
 
     import safe_gym
     from envs.quadruped.env import obstacle_frame_state
@@ -709,26 +710,22 @@ def test_prefer_reward_applies_the_safe_hold_that_earns_the_most_reward(small_en
     safest, rewarded = int(np.argmax([w for w, _ in holds])), max(kept, key=kept.__getitem__)
     assert safest != rewarded  # the two rules differ here
     for prefer, k in (("safest", safest), ("reward", rewarded)):
+        rule = SafestHold() if prefer == "safest" else PreferredHold(prefer)
         filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=1e9, get_state=obstacle_frame_state,
-                                                mode="lookahead", lookahead_depth=2, outside="clip",
-                                                continuations="held", candidates=candidates, prefer=prefer)
+                                                admit=Lookahead(2, candidates=candidates), intervene=rule,
+                                                outside="clip")
         filtered.reset(options={"full_state": full})
         info = filtered.step(np.array([1.5, 0.0], np.float32))[4]["safety"]
         np.testing.assert_array_equal(info["applied_action"], candidates[k])
-    with pytest.raises(ValueError, match="reward"):
-        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, mode="lookahead",
-                                     continuations="held", prefer="reward")
 
 
 def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp_path):
-    """reentry=N (prefer="reward"), where the holds at V now or above earn no reward: a hold
+    """PreferredHold("reward", reentry=N), where the holds at V now or above earn no reward: a hold
     that dips under V now but through the copy gets back to the threshold within N periods
     without failing (in its d periods, or after them under one held candidate) counts as safe
     too, ranked by its d periods' reward (brute force); reentry=0 leaves it out, and so does
     a dip below V = 0."""
     import copy
-
-    import gymnasium as gym
 
     import safe_gym
     from envs.quadruped.env import obstacle_frame_state
@@ -766,9 +763,8 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
     agent = candidates[int(np.argmin([p[0][0] for p, _ in first]))]
     for reentry, admitted in ((0, kept), (periods, {**kept, **back})):
         filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=threshold, get_state=obstacle_frame_state,
-                                                mode="lookahead", lookahead_depth=depth, outside="clip",
-                                                continuations="held", candidates=candidates, prefer="reward",
-                                                reentry=reentry)
+                                                admit=Lookahead(depth, candidates=candidates), outside="clip",
+                                                intervene=PreferredHold("reward", reentry=reentry))
         filtered.reset(options={"full_state": full})
         info = filtered.step(agent)[4]["safety"]
         assert info["intervened"]
@@ -781,9 +777,9 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
     cert.value_at = lambda x: value_at(x) - shift
     try:
         filtered = safe_gym.SafetyFilterWrapper(field, cert, threshold=threshold - shift,
-                                                get_state=obstacle_frame_state, mode="lookahead",
-                                                lookahead_depth=depth, outside="clip", continuations="held",
-                                                candidates=candidates, prefer="reward", reentry=periods)
+                                                get_state=obstacle_frame_state, outside="clip",
+                                                admit=Lookahead(depth, candidates=candidates),
+                                                intervene=PreferredHold("reward", reentry=periods))
         filtered.reset(options={"full_state": full})
         info = filtered.step(agent)[4]["safety"]
     finally:
@@ -791,16 +787,10 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
     assert info["intervened"] and not np.array_equal(info["applied_action"], candidates[k])
     for bad in (-1, 1.5, True):
         with pytest.raises(ValueError, match="reentry"):
-            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
-                                         reentry=bad)
+            PreferredHold("reward", reentry=bad)
     for floor, reentry in ((float("nan"), 4), ("low", 4), (0.1, 0)):
-        with pytest.raises(ValueError, match="reentry_floor"):
-            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer="reward",
-                                         reentry=reentry, reentry_floor=floor)
-    for prefer in ("safest", "agent"):
-        with pytest.raises(ValueError, match="reentry"):
-            safe_gym.SafetyFilterWrapper(field, cert, mode="lookahead", continuations="held", prefer=prefer,
-                                         reentry=4)
-    with pytest.raises(ValueError, match="reward"):
-        safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, mode="lookahead",
-                                     continuations="held", prefer="reward", reentry=4)
+        with pytest.raises(ValueError, match="floor"):
+            PreferredHold("reward", reentry=reentry, floor=floor)
+    with pytest.raises(ValueError, match="reentry"):
+        PreferredHold("agent", reentry=4)
+

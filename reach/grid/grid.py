@@ -13,6 +13,8 @@ from reach._checks import as_batch
 
 __all__ = ["Grid"]
 
+_PAIR = np.array([0, 1])  # the lower and the upper node of an axis
+
 
 class Grid:
     """Nodes of a box in R^d.
@@ -160,6 +162,32 @@ class Grid:
             half = len(flat) // 2
             flat = [a + w * (b - a) for a, b in zip(flat[:half], flat[half:])]
         return flat[0]
+
+    def interpolate_many(self, values: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """``interpolate`` for a small batch in numpy: values [*shape], x [B, d] -> [B].
+
+        The same clamping rule; the 2^d corners' flat indices and weights grow one
+        axis at a time, and one gather reads them all, so a safety filter's dozens of
+        candidate states cost a few times what one state does.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        index = np.zeros((len(x), 1), dtype=np.int64)
+        weight = np.ones((len(x), 1))
+        for d in range(self.ndim):
+            n = self.shape[d]
+            pos = (x[:, d] - self.lo[d]) / self.spacing[d]
+            if self.is_periodic(d):
+                pos = np.mod(pos, n)
+                i0 = np.minimum(pos.astype(np.int64), n - 1)
+                i1 = (i0 + 1) % n
+            else:
+                pos = np.clip(pos, 0.0, n - 1.0)
+                i0 = np.minimum(pos.astype(np.int64), n - 2)
+                i1 = i0 + 1
+            w = (pos - i0)[:, None, None]
+            index = (index[:, :, None] * n + (i0[:, None, None] + (i1 - i0)[:, None, None] * _PAIR)).reshape(len(x), -1)
+            weight = (weight[:, :, None] * (1.0 - w + (2.0 * w - 1.0) * _PAIR)).reshape(len(x), -1)
+        return (weight * values.reshape(-1)[index]).sum(axis=1)
 
     def contains_one(self, x: Sequence[float]) -> bool:
         """``contains`` for one state."""

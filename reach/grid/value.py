@@ -75,6 +75,10 @@ class GridValue:
         """V(state, 0) for one state (n floats), fast: the safety filter's per-step call."""
         return self.grid.interpolate_one(self._numpy("values", self.values), state)
 
+    def value_many(self, states: np.ndarray) -> np.ndarray:
+        """V(x, 0) at a small batch of states [B, n] (numpy) -> [B]: a filter's candidate states."""
+        return self.grid.interpolate_many(self._numpy("values", self.values), states)
+
     def grad_one(self, state) -> np.ndarray:
         """dV/dx at one state, [n] numpy."""
         return self.grid.interpolate_one(self._numpy("grad", self._gradient_field(0.0)), state)

@@ -1,0 +1,124 @@
+"""How the filter admits the agent's action: by V now, or by V ahead through the black box.
+
+Each rule scores actions: a score >= the threshold (plus the rule's margin) admits.
+``score`` is the agent's, ``scores`` a batch of candidate controls (what an
+intervention picks among), both the same numbers.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["CONTINUATIONS", "Lookahead", "ValueCheck"]
+
+CONTINUATIONS = ("held", "any")
+
+
+def _margin(margin) -> float:
+    try:
+        value = float(margin)
+    except (TypeError, ValueError):
+        value = math.nan
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"margin must be a finite number >= 0 (in V's units), got {margin!r}")
+    return value
+
+
+class ValueCheck:
+    """Admit while V(x) >= threshold + margin: the paper's rule. The action is not looked
+    at, so the margin has to cover how far V can fall in one control period under any
+    action (on the bicycle up to about v dt = 0.25 at 5 m/s and dt = 0.05 s). For envs the
+    filter cannot predict; a look-ahead measures that fall instead."""
+
+    predicts = False
+
+    def __init__(self, margin: float = 0.0) -> None:
+        self.margin = _margin(margin)
+
+    def bar(self, look) -> float:
+        return look.threshold + self.margin
+
+    def score(self, look, moment, action: np.ndarray) -> tuple[float, float | None]:
+        """(score, predicted V one period ahead or None): here V now, whatever the action."""
+        return moment.value, None
+
+    def scores(self, look, moment, actions: np.ndarray) -> np.ndarray:
+        return np.full(len(actions), moment.value)
+
+    def __repr__(self) -> str:
+        return f"ValueCheck(margin={self.margin:g})"
+
+
+class Lookahead:
+    """Admit the agent's action if V stays >= threshold + margin over the next ``depth``
+    control periods: the action for one period through the black box (or an env copy),
+    then, for depth d > 1, a continuation that keeps V there for the d - 1 periods after.
+
+    continuations="held" (the default): some candidate control held for the d - 1
+    periods (k (d - 1) periods at most, for k candidates; the one that did last time is
+    tried first). "any": some sequence of candidates, one per period (1 + k + ... +
+    k^(d-1) periods). A step the env reports as a failure scores -inf; a state leaving
+    the box is judged by the outside rule. ``candidates`` [K, m]: the controls a
+    continuation (and a hold-choosing intervention) holds; default: the certificate's
+    (Ham-CA: the control box's corners), else its Ham-NN classifier's control set.
+    """
+
+    predicts = True
+
+    def __init__(self, depth: int = 2, continuations: str = "held", margin: float = 0.0, candidates=None) -> None:
+        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 1:
+            raise ValueError(f"depth must be an integer >= 1 (control periods), got {depth!r}")
+        if continuations not in CONTINUATIONS:
+            raise ValueError(f"continuations must be one of {CONTINUATIONS}, got {continuations!r}")
+        self.depth, self.continuations, self.margin = int(depth), continuations, _margin(margin)
+        self.candidates = candidates
+
+    def bar(self, look) -> float:
+        return look.threshold + self.margin
+
+    def score(self, look, moment, action: np.ndarray) -> tuple[float, float]:
+        """(the worst V over ``depth`` periods from the moment under ``action`` first, V one period ahead)."""
+        return self.tree(look, moment.snapshot, action, self.depth, with_value=True)
+
+    def tree(self, look, snapshot, action: np.ndarray, depth: int, with_value: bool = False):
+        """The worst V over ``depth`` periods: ``action`` for the first, then the best continuation."""
+        ahead, state, failed = look.advance(snapshot, action)
+        value = look.judge(state, failed)
+        score, bar = value, self.bar(look)
+        if depth > 1 and look.candidates is not None and value >= bar:
+            if self.continuations == "held":
+                score = min(value, look.recoverable(ahead, depth - 1, bar))
+            else:
+                score = min(value, max(self.tree(look, ahead, u, depth - 1) for u in look.candidates))
+        return (score, value) if with_value else score
+
+    def scores(self, look, moment, actions: np.ndarray) -> np.ndarray:
+        """``score`` for a batch [K, m]: the first period of every action in one prediction,
+        each held continuation tried on every action still waiting for one, hint first."""
+        snaps, states, failed = look.advance_batch([moment.snapshot] * len(actions), actions)
+        first = look.judge_batch(states, failed)
+        bar, depth = self.bar(look), self.depth
+        if depth == 1 or look.candidates is None:
+            return first
+        if self.continuations == "any":
+            return np.array([min(v, max(self.tree(look, s, u, depth - 1) for u in look.candidates))
+                             if v >= bar else v for v, s in zip(first, snaps)])
+        best = np.where(first >= bar, -np.inf, first)
+        waiting = np.flatnonzero(first >= bar)
+        order = sorted(range(len(look.candidates)), key=lambda k: k != look.hint)
+        for k in order:
+            if not len(waiting):
+                break
+            worst, now = np.full(len(waiting), np.inf), [snaps[i] for i in waiting]
+            u = np.repeat(look.candidates[k][None], len(waiting), 0)
+            for _ in range(depth - 1):
+                now, states, failed = look.advance_batch(now, u)
+                worst = np.minimum(worst, look.judge_batch(states, failed))
+            best[waiting] = np.maximum(best[waiting], worst)
+            waiting = waiting[worst < bar]
+        return np.minimum(first, best)
+
+    def __repr__(self) -> str:
+        return f"Lookahead(depth={self.depth}, continuations={self.continuations!r}, margin={self.margin:g})"

@@ -1,0 +1,69 @@
+"""What the filter uses when it is told nothing: its threshold, its rules, and the
+presets of systems that need their own (the quadruped's)."""
+
+from __future__ import annotations
+
+import warnings
+
+from safe_gym.filters.admit import Lookahead, ValueCheck
+from safe_gym.filters.intervene import CertificateAction, NearestAdmissible
+from safe_gym.filters.prefer import PreferredHold
+
+__all__ = ["PRESETS", "UNVERIFIED_MARGIN", "UnverifiedCertificateWarning", "completed", "default_threshold",
+           "preset"]
+
+# The threshold in place of a verified delta, in V's units (l's: metres for this package's
+# systems): room for a grid's interpolation error and a held control. On the bicycle a
+# look-ahead of depth 2 at this margin kept 1,000 random agents out of the obstacle.
+UNVERIFIED_MARGIN = 0.05
+
+
+class UnverifiedCertificateWarning(UserWarning):
+    """The filter was given a certificate no verification has given a threshold."""
+
+
+def default_threshold(cert) -> float:
+    """The certificate's verified delta; for an unverified one, a warning and UNVERIFIED_MARGIN."""
+    if cert.epsilon is not None:
+        return float(cert.threshold)
+    warnings.warn(f"this certificate is not verified: the filter keeps V >= {UNVERIFIED_MARGIN:g} "
+                  "(UNVERIFIED_MARGIN) in place of a verified threshold, with no guarantee. Verify it (safe_gym.verify_certificate, or "
+                  "safe-gym verify) for a threshold with one.", UnverifiedCertificateWarning, stacklevel=3)
+    return UNVERIFIED_MARGIN
+
+
+def _quadruped() -> dict:
+    """The quadruped's filter: a 5-period look-ahead through full-state copies over nine
+    commands, the hold that earns the task most (committed, with re-entry plans where the
+    safe holds stand still), the fall-guarded certificate action as the last resort, and
+    speeds judged at the box's nearest state (its walking overshoots them beside an obstacle)."""
+    commands = [[v, w] for v in (1.5, 0.0, 0.5) for w in (-1.0, 0.0, 1.0)]
+    return {"admit": Lookahead(depth=5, continuations="held", candidates=commands),
+            "intervene": PreferredHold("reward", commit=True, reentry=10, floor=0.05,
+                                       fallback=CertificateAction(guard=10)),
+            "outside": "clip"}
+
+
+# env id -> a function returning its rules {"admit", "intervene", "outside"}.
+PRESETS = {"safe_gym/Quadruped-v0": _quadruped}
+
+
+def preset(env) -> dict:
+    """The rules of the env's preset ({} when it has none)."""
+    spec = getattr(env, "spec", None)
+    make = PRESETS.get(spec.id) if spec is not None else None
+    return make() if make is not None else {}
+
+
+def completed(look, admit, intervene) -> tuple:
+    """(admit, intervene) with the defaults where None: a look-ahead of depth 2 and the nearest
+    admissible action where the env can be predicted, else the value check and the
+    certificate's action."""
+    if admit is None:
+        admit = Lookahead() if look.can_predict else ValueCheck()
+    if intervene is None:
+        intervene = NearestAdmissible() if admit.predicts else CertificateAction()
+    if intervene.predicts and not admit.predicts:
+        raise ValueError(f"{type(intervene).__name__} chooses among predicted actions: use it with a Lookahead, "
+                         "not a ValueCheck")
+    return admit, intervene

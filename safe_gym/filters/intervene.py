@@ -1,0 +1,195 @@
+"""What the filter applies when it refuses the agent's action.
+
+``action(look, moment)`` returns the control; ``reset()`` forgets what an episode
+kept; ``passed()`` is told when the agent's action went through. The wrapper copies
+the rule it is given, so one rule object can configure many envs.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from safe_gym.guard import guarded_action
+
+__all__ = ["CertificateAction", "NearestAdmissible", "SafestHold"]
+
+
+class CertificateAction:
+    """The certificate's own safe action at the (judged) state: what its verification rolled
+    out. ``guard=H`` (envs with a ``full_state``) overrules it where, held H periods from the
+    live env's full state through a copy, it fails: the nearest candidate whose hold does not
+    is applied (``safe_gym.guard``); verify with the same ``guard`` for the delta of that policy."""
+
+    predicts = False
+
+    def __init__(self, guard: int = 0) -> None:
+        if isinstance(guard, bool) or not isinstance(guard, (int, np.integer)) or guard < 0:
+            raise ValueError(f"guard must be an integer >= 0 (control periods), got {guard!r}")
+        self.guard = int(guard)
+
+    def check(self, look) -> None:
+        if self.guard and not look.full:
+            raise ValueError(f"guard= looks ahead from the env's full state; {type(look.env.unwrapped).__name__} "
+                             "has no partial state with a full_state")
+        if self.guard and look.candidates is None:
+            raise ValueError("guard= needs candidate controls to fall back on (a Ham-NN or Ham-CA certificate's, "
+                             "or candidates=)")
+
+    def action(self, look, moment) -> np.ndarray:
+        action = look.cert.safe_action_at(moment.judged)
+        if not self.guard:
+            return action
+        space = look.env.action_space
+        scale = np.asarray(space.high - space.low, dtype=np.float64)
+        return guarded_action(look._sim, look.full_state(), action.astype(look.candidates.dtype), look.candidates,
+                              self.guard, scale)
+
+    def reset(self) -> None:
+        pass
+
+    def passed(self) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return f"CertificateAction(guard={self.guard})"
+
+
+class NearestAdmissible:
+    """The admissible action nearest to the agent's: the least the filter can change.
+
+    Admissible: the admission rule scores it at the bar (for a look-ahead, V ahead stays
+    at the threshold). Among ``candidates`` (default: ``per_axis`` points on each axis of
+    the control box, its corners and centre among them, and the certificate's own
+    candidates) the admissible one nearest to the agent's action (Euclidean distance, each
+    control coordinate over the box's width), then along the segment from the agent's
+    action to it the admissible point nearest to the agent's (``refine`` points, one
+    batched prediction). Where no candidate is admissible: ``fallback`` (default: the
+    certificate's action).
+
+    Ties (a goal straight behind the obstacle, where turning left and right are equally
+    far from driving straight on) go to the candidate nearest the control this rule applied
+    last in the episode, so the filter keeps to the side it chose, and then to the first
+    in the candidates' order (the lower value of the first control first).
+    """
+
+    predicts = True
+
+    def __init__(self, candidates=None, per_axis: int = 5, refine: int = 8, fallback=None) -> None:
+        if isinstance(per_axis, bool) or not isinstance(per_axis, (int, np.integer)) or per_axis < 2:
+            raise ValueError(f"per_axis must be an integer >= 2, got {per_axis!r}")
+        if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
+            raise ValueError(f"refine must be an integer >= 0 (points on the segment), got {refine!r}")
+        self.given, self.per_axis, self.refine = candidates, int(per_axis), int(refine)
+        self.fallback = fallback or CertificateAction()
+        self._last = None
+
+    def check(self, look) -> None:
+        space = look.env.action_space
+        low, high = space.low.astype(np.float64), space.high.astype(np.float64)
+        if self.given is not None:
+            grid = np.asarray(self.given, dtype=np.float64)
+            if grid.ndim != 2 or grid.shape[1:] != space.shape or not len(grid) or not np.isfinite(grid).all() \
+                    or ((grid < low) | (grid > high)).any():
+                raise ValueError(f"candidates must be [K, {space.shape[0]}] finite controls in the action space")
+        else:
+            axes = [np.linspace(lo, hi, self.per_axis) for lo, hi in zip(low, high)]
+            grid = np.array(list(itertools.product(*axes)))
+            if look.candidates is not None:
+                grid = np.unique(np.concatenate([grid, look.candidates]), axis=0)
+        self._grid, self._scale = grid, np.where(high > low, high - low, 1.0)
+        self.fallback.check(look)
+
+    def action(self, look, moment) -> np.ndarray:
+        admit, agent = look.admit, moment.agent.astype(np.float64)
+        bar = admit.bar(look)
+        scores = admit.scores(look, moment, self._grid)
+        ok = np.flatnonzero(scores >= bar)
+        if not len(ok):
+            self._last = None
+            return self.fallback.action(look, moment)
+        distance = np.linalg.norm((self._grid[ok] - agent) / self._scale, axis=1)
+        near = ok[np.isclose(distance, distance.min(), rtol=0, atol=1e-9)]
+        if len(near) > 1 and self._last is not None:  # a tie: keep to the side taken last
+            near = near[np.argsort(np.linalg.norm((self._grid[near] - self._last) / self._scale, axis=1),
+                                   kind="stable")]
+        target = self._grid[near[0]]
+        if self.refine:
+            t = np.arange(1, self.refine + 1) / (self.refine + 1)
+            points = agent + t[:, None] * (target - agent)
+            good = np.flatnonzero(admit.scores(look, moment, points) >= bar)
+            if len(good):
+                target = points[good[0]]
+        self._last = target
+        return target.copy()
+
+    def reset(self) -> None:
+        self._last = None
+        self.fallback.reset()
+
+    def passed(self) -> None:
+        pass
+
+    def __repr__(self) -> str:
+        return f"NearestAdmissible(per_axis={self.per_axis}, refine={self.refine}, fallback={self.fallback!r})"
+
+
+class SafestHold:
+    """The candidate the look-ahead ranks safest: with held continuations, the one that held
+    for the look-ahead's d periods keeps the worst V highest (a committed manoeuvre, where a
+    greedy choice from a value that wavers with a gait alternates stop and go); with "any"
+    continuations, the one whose look-ahead score is highest. ``commit=True`` (held) keeps an
+    intervention's candidate on the steps after it while the agent's action is still refused
+    and its d-period hold keeps V at the threshold. Where every candidate fails or leaves the
+    box: ``fallback`` (default: the certificate's action)."""
+
+    predicts = True
+
+    def __init__(self, commit: bool = False, fallback=None) -> None:
+        self.commit, self.fallback, self._committed = bool(commit), fallback or CertificateAction(), None
+
+    def check(self, look) -> None:
+        if self.commit and look.admit.continuations != "held":
+            raise ValueError("commit=True commits to a held candidate: it is for Lookahead(continuations='held')")
+        self.fallback.check(look)
+
+    def action(self, look, moment) -> np.ndarray:
+        candidates, depth = look.candidates, look.admit.depth
+        if candidates is None:
+            return self.fallback.action(look, moment)
+        if look.admit.continuations == "held":
+            k = self._committed
+            if k is not None and look.held(moment.snapshot, candidates[k], depth, floor=look.threshold) \
+                    >= look.threshold:
+                return candidates[k].copy()  # the manoeuvre under way is still safe: keep it
+            k = self.preferred(look, moment)
+            if k is not None:
+                self._committed = k if self.commit else None
+                return candidates[k].copy()
+            scores, best = [], -np.inf
+            for u in candidates:  # branch and bound: a hold stops once it is below the best so far
+                scores.append(look.held(moment.snapshot, u, depth, floor=best))
+                best = max(best, scores[-1])
+        else:
+            scores = [look.admit.tree(look, moment.snapshot, u, depth) for u in candidates]
+        if max(scores) == -np.inf:  # every candidate fails or leaves the box
+            self._committed = None
+            return self.fallback.action(look, moment)
+        k = int(np.argmax(scores))
+        self._committed = k if self.commit else None
+        return candidates[k].copy()
+
+    def preferred(self, look, moment) -> int | None:
+        """A subclass's pick among the holds before the safest (``PreferredHold``); here none."""
+        return None
+
+    def reset(self) -> None:
+        self._committed = None
+        self.fallback.reset()
+
+    def passed(self) -> None:
+        self._committed = None  # a manoeuvre lasts while the agent's action is refused
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(commit={self.commit}, fallback={self.fallback!r})"
