@@ -173,7 +173,8 @@ def test_a_numpy_batch_takes_every_step_at_once_and_agrees_with_the_loop():
     rng = np.random.default_rng(0)
     x = np.column_stack([rng.uniform(-5, 5, 300), rng.uniform(-5, 5, 300), rng.uniform(0, 5, 300),
                          rng.uniform(-math.pi, math.pi, 300), rng.uniform(-0.52, 0.52, 300)])
-    x[:4, 2], x[4:8, 4], x[8, 3] = 4.99, 0.52, math.pi - 1e-3  # at the limits, and crossing pi
+    x[:4, 2], x[4:8, 4] = 4.99, 0.52  # at the limits
+    x[8] = [0.0, 0.0, 3.0, math.pi - 1e-3, 0.3]  # turning left across pi
     u = rng.uniform(-2, 2, (300, 2))
     u[:8] = 2.0
     batch = bicycle.simulate(x, u, 0.05)
