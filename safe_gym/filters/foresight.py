@@ -7,8 +7,8 @@ Three ways to predict, chosen from what the env offers:
 - ``simulate``: the env's own batched simulator (the bicycle, the car), from the
   state; a batch of candidate controls is one call.
 - copies: a copy of the env put in the state (``reset(options={"state": x})`` or
-  the ``set_state``/``get_state`` hooks) and stepped; used only where a probe shows
-  that the copy reads back the state it was put in.
+  the ``set_state``/``get_state`` hooks) and stepped, reporting the env's failures and
+  reward; used only where a probe shows that the copy reads back the state it was put in.
 - full states: for an env whose state does not determine it (``partial_state``,
   the quadruped), a copy put in the live env's ``full_state``: it predicts what the
   env itself will do, reports the env's failures and earns the env's reward.
@@ -39,7 +39,7 @@ class Foresight:
 
     threshold: V the filter keeps; candidates: [K, m] controls the rules hold (or None).
     ``hint`` is the held continuation that kept V up last (tried first next time),
-    ``reward`` the env's reward of the last predicted period (full states only).
+    ``reward`` the env's reward of the last predicted period (through a copy only).
     """
 
     def __init__(self, env, certificate, threshold: float, outside, candidates, get_state=None, set_state=None):
@@ -78,10 +78,17 @@ class Foresight:
     # -- one control period ahead ------------------------------------------------------
 
     def advance(self, snapshot, action: np.ndarray):
-        """(snapshot, state, failed) one control period after ``snapshot`` under ``action``."""
-        if not self.full:
+        """(snapshot, state, failed) one control period after ``snapshot`` under ``action``.
+        Through a copy (full states, or the copies path) the env's failure and reward come too."""
+        if self.path == "simulate":
             ahead = self._box.step_one(snapshot, action)
             return ahead, ahead, False
+        if self.path == "copies":
+            box = self._box
+            box._set(box._copy, np.array(snapshot, dtype=np.float64))
+            _, self.reward, _, _, info = box._copy.step(np.asarray(action).astype(box._action_dtype))
+            ahead = np.asarray(box._get(box._copy), dtype=np.float64).reshape(-1)
+            return ahead, ahead, bool(info.get("failure", False))
         sim = self._sim
         sim.reset(options={"full_state": snapshot})
         _, self.reward, _, _, info = sim.step(action)

@@ -18,7 +18,7 @@ class PreferredHold(SafestHold):
     already, at V now or above: a hold that does not make things worse), apply the one after
     which the agent's action scores best (``prefer="agent"``: its look-ahead from where the
     hold ends) or whose d periods earn the env the most reward (``"reward"``, summed through
-    the copy: full-state look-aheads only); ties to the safer hold; none qualifying: the
+    the copy: look-aheads through env copies only); ties to the safer hold; none qualifying: the
     safest hold (``SafestHold``). In front of an obstacle the agent walks straight at, the
     safest hold is to stand, for good; the task's reward picks the slow walk past it.
 
@@ -53,9 +53,10 @@ class PreferredHold(SafestHold):
     def check(self, look) -> None:
         if look.admit.continuations != "held":
             raise ValueError("PreferredHold chooses among held candidates: it is for Lookahead(continuations='held')")
-        if self.prefer == "reward" and not look.full:
+        if self.prefer == "reward" and look.path not in ("full", "copies"):
             raise ValueError("prefer='reward' sums the env's reward along a look-ahead through a copy of the env: it "
-                             "is for envs with a partial state and a full_state (the quadruped)")
+                             "is for envs predicted through copies (a full_state, or set_state/get_state hooks), "
+                             "not through a simulate() that returns no reward")
         super().check(look)
 
     def preferred(self, look, moment) -> int | None:
