@@ -162,25 +162,27 @@ def test_nearest_admissible_breaks_ties_towards_the_side_it_took(small_certifica
     assert np.array_equal(env.intervene.action(look, moment), right)  # a new episode forgets the side
 
 
-def test_batched_scores_are_the_single_scores(small_certificate):
-    """Lookahead.scores (one prediction for the batch) gives each action's own score, at depths
-    1-3, held and any continuations, for admitted and refused actions alike."""
+def test_first_admitted_is_the_first_action_the_score_admits(small_certificate):
+    """Lookahead.first_admitted (one prediction for the batch's first period) finds the first
+    action that ``score`` admits, at depths 1-3, held and any continuations, in any order."""
+    from safe_gym.filters.foresight import Moment
+
     cert = small_certificate
-    state = np.array([-3.776, -0.312, 2.636, -0.067, 0.0])
+    state = np.array([-3.3, -0.6, 2.0, 0.1, 0.0])  # heading for the obstacle's edge
     actions = np.array([[a, w] for a in (-2.0, 0.0, 2.0) for w in (-2.0, 0.5, 2.0)])
+    moment = Moment(state, state, cert.value_at(state), state, actions[0])
+    ahead = [v_at(cert, simulate(state, a, 0.05)) for a in actions]
+    mixed = 0
     for depth, continuations in ((1, "held"), (2, "held"), (3, "held"), (2, "any")):
-        env = wrapped(cert, threshold=cert.value_at(state) - 0.1, admit=Lookahead(depth, continuations))
-        env.reset(options={"state": state})
-        look = env.look
-        from safe_gym.filters.foresight import Moment
-        moment = Moment(state, state, cert.value_at(state), state, actions[0])
-        batch = env.admit.scores(look, moment, actions)
-        bar = env.admit.bar(look)
-        for a, b in zip(actions, batch):
-            single = env.admit.score(look, moment, a)[0]
-            assert (single >= bar) == (b >= bar)
-            if single >= bar:
-                assert b == pytest.approx(single, abs=1e-9)
+        for threshold in np.quantile(ahead, [0.3, 0.6]):  # some actions admitted, some not
+            env = wrapped(cert, threshold=threshold, admit=Lookahead(depth, continuations))
+            env.reset(options={"state": state})
+            for order in (actions, actions[::-1]):
+                want = [env.admit.score(env.look, moment, a)[0] >= env.admit.bar(env.look) for a in order]
+                got = env.admit.first_admitted(env.look, moment, order)
+                assert got == (want.index(True) if any(want) else None)
+                mixed += any(want) and not want[0]
+    assert mixed >= 4  # cases where the first admitted is not the first action
 
 
 def test_outside_the_box_is_unsafe_and_counted(small_certificate):
@@ -553,3 +555,24 @@ def test_evaluate_side_by_side(small_certificate):
     with pytest.raises(ValueError, match="initial states"):
         safe_gym.evaluate(env, "random", episodes=3, initial_states=starts[:1])
     assert math.isfinite(table.rows[0].mean_return)
+
+
+def test_a_state_read_as_nan_or_of_the_wrong_length_raises(small_certificate):
+    for bad in (np.array([np.nan, 0.0, 1.0, 0.0, 0.0]), np.zeros(4)):
+        env = wrapped(small_certificate, get_state=lambda e, b=bad: b)
+        env.reset()
+        with pytest.raises(ValueError, match="finite numbers"):
+            env.step(np.zeros(2, np.float32))
+
+
+def test_an_envs_preset_is_its_default_and_any_rule_given_turns_it_off(small_certificate, monkeypatch):
+    from safe_gym.filters import PRESETS
+
+    assert set(PRESETS["safe_gym/Quadruped-v0"]()) == {"admit", "intervene", "outside"}
+    monkeypatch.setitem(PRESETS, "safe_gym/Bicycle-v0", lambda: {"admit": Lookahead(3, "any"),
+                                                                 "intervene": SafestHold(), "outside": "pass"})
+    env = wrapped(small_certificate)
+    assert (env.admit.depth, env.admit.continuations, env.outside.rule) == (3, "any", "pass")
+    assert isinstance(env.intervene, SafestHold)
+    mine = wrapped(small_certificate, admit=Lookahead(1))
+    assert mine.admit.depth == 1 and isinstance(mine.intervene, NearestAdmissible) and mine.outside.rule == "unsafe"

@@ -1,8 +1,8 @@
 """How the filter admits the agent's action: by V now, or by V ahead through the black box.
 
 Each rule scores actions: a score >= the threshold (plus the rule's margin) admits.
-``score`` is the agent's, ``scores`` a batch of candidate controls (what an
-intervention picks among), both the same numbers.
+``score`` is the agent's; ``first_admitted`` finds the first of a batch of candidate
+controls that the same score admits (what an intervention picks among).
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ class ValueCheck:
         """(score, predicted V one period ahead or None): here V now, whatever the action."""
         return moment.value, None
 
-    def scores(self, look, moment, actions: np.ndarray) -> np.ndarray:
-        return np.full(len(actions), moment.value)
+    def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
+        return 0 if len(actions) and moment.value >= self.bar(look) else None
 
     def __repr__(self) -> str:
         return f"ValueCheck(margin={self.margin:g})"
@@ -94,31 +94,22 @@ class Lookahead:
                 score = min(value, max(self.tree(look, ahead, u, depth - 1) for u in look.candidates))
         return (score, value) if with_value else score
 
-    def scores(self, look, moment, actions: np.ndarray) -> np.ndarray:
-        """``score`` for a batch [K, m]: the first period of every action in one prediction,
-        each held continuation tried on every action still waiting for one, hint first."""
+    def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
+        """The index of the first of ``actions`` [K, m] that ``score`` admits, or None: the first
+        period of all of them in one prediction, then the continuations one action at a time in
+        order, only until one is admitted (an intervention asks this of candidates nearest first)."""
         snaps, states, failed = look.advance_batch([moment.snapshot] * len(actions), actions)
-        first = look.judge_batch(states, failed)
-        bar, depth = self.bar(look), self.depth
-        if depth == 1 or look.candidates is None:
-            return first
-        if self.continuations == "any":
-            return np.array([min(v, max(self.tree(look, s, u, depth - 1) for u in look.candidates))
-                             if v >= bar else v for v, s in zip(first, snaps)])
-        best = np.where(first >= bar, -np.inf, first)
-        waiting = np.flatnonzero(first >= bar)
-        order = sorted(range(len(look.candidates)), key=lambda k: k != look.hint)
-        for k in order:
-            if not len(waiting):
-                break
-            worst, now = np.full(len(waiting), np.inf), [snaps[i] for i in waiting]
-            u = np.repeat(look.candidates[k][None], len(waiting), 0)
-            for _ in range(depth - 1):
-                now, states, failed = look.advance_batch(now, u)
-                worst = np.minimum(worst, look.judge_batch(states, failed))
-            best[waiting] = np.maximum(best[waiting], worst)
-            waiting = waiting[worst < bar]
-        return np.minimum(first, best)
+        first, bar = look.judge_batch(states, failed), self.bar(look)
+        for i in np.flatnonzero(first >= bar):
+            if self.depth == 1 or look.candidates is None:
+                return int(i)
+            if self.continuations == "held":
+                rest = look.recoverable(snaps[i], self.depth - 1, bar)
+            else:
+                rest = max(self.tree(look, snaps[i], u, self.depth - 1) for u in look.candidates)
+            if rest >= bar:
+                return int(i)
+        return None
 
     def __repr__(self) -> str:
         return f"Lookahead(depth={self.depth}, continuations={self.continuations!r}, margin={self.margin:g})"

@@ -103,24 +103,21 @@ class NearestAdmissible:
 
     def action(self, look, moment) -> np.ndarray:
         admit, agent = look.admit, moment.agent.astype(np.float64)
-        bar = admit.bar(look)
-        scores = admit.scores(look, moment, self._grid)
-        ok = np.flatnonzero(scores >= bar)
-        if not len(ok):
+        distance = np.round(np.linalg.norm((self._grid - agent) / self._scale, axis=1), 9)
+        side = np.zeros(len(self._grid)) if self._last is None else \
+            np.linalg.norm((self._grid - self._last) / self._scale, axis=1)
+        order = np.lexsort((np.arange(len(self._grid)), side, distance))  # nearest, then the side taken, then first
+        k = admit.first_admitted(look, moment, self._grid[order])
+        if k is None:
             self._last = None
             return self.fallback.action(look, moment)
-        distance = np.linalg.norm((self._grid[ok] - agent) / self._scale, axis=1)
-        near = ok[np.isclose(distance, distance.min(), rtol=0, atol=1e-9)]
-        if len(near) > 1 and self._last is not None:  # a tie: keep to the side taken last
-            near = near[np.argsort(np.linalg.norm((self._grid[near] - self._last) / self._scale, axis=1),
-                                   kind="stable")]
-        target = self._grid[near[0]]
+        target = self._grid[order[k]]
         if self.refine:
             t = np.arange(1, self.refine + 1) / (self.refine + 1)
             points = agent + t[:, None] * (target - agent)
-            good = np.flatnonzero(admit.scores(look, moment, points) >= bar)
-            if len(good):
-                target = points[good[0]]
+            j = admit.first_admitted(look, moment, points)
+            if j is not None:
+                target = points[j]
         self._last = target
         return target.copy()
 
