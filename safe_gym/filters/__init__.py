@@ -10,7 +10,8 @@ defaults:  ``PRESETS`` (per env id), ``UNVERIFIED_MARGIN``, ``UnverifiedCertific
 
 from safe_gym.filters.admit import Lookahead, ValueCheck
 from safe_gym.filters.defaults import PRESETS, UNVERIFIED_MARGIN, UnverifiedCertificateWarning, preset
-from safe_gym.filters.intervene import CertificateAction, NearestAdmissible, SafestHold
+from safe_gym.filters.holds import SafestHold
+from safe_gym.filters.intervene import CertificateAction, NearestAdmissible
 from safe_gym.filters.outside import OutsideBox
 from safe_gym.filters.penalty import InterventionPenalty
 from safe_gym.filters.prefer import PreferredHold

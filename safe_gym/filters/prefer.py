@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from safe_gym.filters.intervene import SafestHold
+from safe_gym.filters.holds import SafestHold
 
 __all__ = ["PREFERENCES", "PreferredHold"]
 
