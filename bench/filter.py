@@ -13,25 +13,27 @@
    (through the state hooks): a random agent on the defaults from 1,000 states called safe.
 
     python bench/filter.py                     # all of it (about 40 minutes here)
-    python bench/filter.py --systems bicycle   # the bicycle only
+    python bench/filter.py --systems overhead  # one part; the others keep their figures
     python bench/filter.py --quick             # a smoke run
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
 
 import gymnasium as gym
 import numpy as np
 import torch
-from _report import command, machine, write
+from _report import BENCH, command, machine, write
 
 import safe_gym
 from envs.bicycle import goal_seeking_action
 from safe_gym.evaluate import run_episodes
 from safe_gym.filters import CertificateAction, Lookahead, NearestAdmissible, ValueCheck
 
+PARTS = ("bicycle", "overhead", "car", "pendulum")
 FILTERS = {"defaults": {}, "value check": {"admit": ValueCheck(), "intervene": CertificateAction()},
            "look-ahead, 1 period": {"admit": Lookahead(depth=1), "intervene": NearestAdmissible()}}
 
@@ -76,33 +78,36 @@ def pursue(env, agent, episodes, label):
             "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps}
 
 
-def overhead(cert, steps=2000):
-    """Mean extra microseconds per step of the filter: passing through and intervening on the
-    defaults, and the value check alone. Each step starts from the same state (a reset, timed
-    alike in every run), so the filter's decision stays what the case says."""
+def overhead(steps=400, rounds=7):
+    """Extra microseconds per step of the filter: passing through and intervening on the
+    defaults, and the value check alone passing through. Each step starts from the same state
+    (a reset, timed alike in every run), so the filter's decision stays what the case says;
+    plain and filtered steps alternate in rounds, and each keeps its fastest round (the least
+    disturbed by whatever else the machine runs)."""
+    env = gym.make("safe_gym/Bicycle-v0")
+    cert = safe_gym.compute_certificate(env, progress=False)
     rng = np.random.default_rng(0)
     actions = rng.uniform(-2, 2, size=(steps, 2)).astype(np.float32)
-    cases = {"pass_through": ([-4.5, 4.5, 0.5, 0.0, 0.0], actions),
-             "intervening": ([-3.2, 0.0, 3.0, 0.0, 0.0], np.tile([[2.0, 0.0]], (steps, 1)).astype(np.float32)),
-             "value_check": ([-4.5, 4.5, 0.5, 0.0, 0.0], actions)}
+    far, near = [-4.5, 4.5, 0.5, 0.0, 0.0], [-3.2, 0.0, 3.0, 0.0, 0.0]
+    cases = {"pass_through": (far, actions, {}),
+             "intervening": (near, np.tile(np.float32([[2.0, 0.0]]), (steps, 1)), {}),
+             "value_check": (far, actions, FILTERS["value check"])}
     out = {}
-    for case, (state, acts) in cases.items():
-        times = {}
-        for name in ("plain", "filtered"):
-            env = gym.make("safe_gym/Bicycle-v0", terminate_on_failure=False).unwrapped
-            if name == "filtered":
-                env = safe_gym.SafetyFilterWrapper(env, cert, **(FILTERS["value check"] if case == "value_check"
-                                                                 else {}))
-            start = time.perf_counter()
-            intervened = 0
-            for a in acts:
-                env.reset(options={"state": state})
-                info = env.step(a)[4]
-                intervened += bool(info.get("safety", {}).get("intervened"))
-            times[name] = (time.perf_counter() - start) / steps
-        out[case] = {"us": (times["filtered"] - times["plain"]) * 1e6, "plain_step_us": times["plain"] * 1e6,
-                     "intervened_share": intervened / steps}
-    return out
+    for case, (state, acts, rules) in cases.items():
+        plain = gym.make("safe_gym/Bicycle-v0").unwrapped
+        filtered = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0").unwrapped, cert, **rules)
+        best = {"plain": np.inf, "filtered": np.inf}
+        for _ in range(rounds):
+            for name, env_ in (("plain", plain), ("filtered", filtered)):
+                start, acted = time.perf_counter(), 0
+                for a in acts:
+                    env_.reset(options={"state": state})
+                    acted += bool(env_.step(a)[4].get("safety", {}).get("intervened"))
+                best[name] = min(best[name], (time.perf_counter() - start) / steps)
+        out[case] = {"us": (best["filtered"] - best["plain"]) * 1e6, "plain_step_us": best["plain"] * 1e6,
+                     "intervened_share": acted / steps}
+        print(case, out[case], flush=True)
+    return {"command": command(), "date": machine()["date"], **out}
 
 
 def bicycle(episodes, pursuit_episodes):
@@ -127,7 +132,7 @@ def bicycle(episodes, pursuit_episodes):
     info = cert.provenance["verification"]
     return {"certify_seconds": certify_s, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
             "verification": info, "random": [r.__dict__ for r in rows], "pursuit": pursuit,
-            "overhead_us": overhead(cert)}
+            "command": command(), "date": machine()["date"]}
 
 
 def pendulum_hooks():
@@ -167,7 +172,7 @@ def _random_rows(env, cert, episodes, seconds, set_state=None, get_state=None):
     rows = [run_episodes(filtered, "random", episodes, 0, "random, filtered (defaults)", starts, max_steps=200)]
     print(rows[-1], flush=True)
     return {"certify_seconds": seconds, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
-            "rows": [r.__dict__ for r in rows], "rules": rules}
+            "rows": [r.__dict__ for r in rows], "rules": rules, "command": command(), "date": machine()["date"]}
 
 
 class _HookedStarts(gym.Wrapper):
@@ -189,12 +194,14 @@ def markdown(result) -> str:
     info = result["machine"]
     b = result.get("bicycle")
     lines = ["## The safety filter on its defaults", "",
-             f"`{result['command']}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}."]
+             f"On {info['cpu']}, {info['cores']} cores, torch {info['torch']}; each part names the command that made "
+             "it (`python bench/filter.py` runs them all)."]
     if b:
         ver = {r["epsilon"]: r for r in b["verification"]["results"]}
         grid = "x".join(map(str, b["grid"]))
         n = b["verification"]["n_samples"]
-        lines += ["", f"Bicycle: `compute_certificate(env)` on its defaults: Ham-CA on the {grid} grid, verified with "
+        lines += ["", f"`{b['command']}`, {b['date']}. Bicycle: `compute_certificate(env)` on its defaults: "
+                  f"Ham-CA on the {grid} grid, verified with "
                   f"{n:,} rollouts ({b['certify_seconds']:.0f} s in all): threshold delta(1e-3) = "
                   f"{b['threshold']:.3g}, mu = {ver[1e-3]['mu']:.1f} %. `SafetyFilterWrapper(env, cert)` (defaults: a "
                   "2-period look-ahead, the nearest admissible action) beside the value check (the paper's rule, "
@@ -211,18 +218,20 @@ def markdown(result) -> str:
         lines += [f"| {p['label']} | {p['failures']} | {p['goal_rate']:.0%} | "
                   f"{'' if p['goal_seconds'] is None else format(p['goal_seconds'], '.1f')} | "
                   f"{p['interventions_per_step']:.3f} |" for p in b["pursuit"]]
-        o = b["overhead_us"]
-        lines += ["", "Overhead per filtered step (filtered minus plain step of "
-                  f"{o['pass_through']['plain_step_us']:.0f} us): passing through {o['pass_through']['us']:.0f} us, "
-                  f"intervening {o['intervening']['us']:.0f} us "
-                  f"(on {o['intervening']['intervened_share']:.0%} of its steps), the value check alone "
-                  f"{o['value_check']['us']:.0f} us."]
+    o = result.get("overhead")
+    if o:
+        lines += ["", f"`{o['command']}`, {o['date']}. Overhead per filtered step on the bicycle (filtered minus "
+                  f"plain step of {o['pass_through']['plain_step_us']:.0f} us; the fastest of 7 alternating rounds "
+                  f"of 400 steps): on the defaults passing through **{o['pass_through']['us']:.0f} us**, intervening "
+                  f"**{o['intervening']['us']:.0f} us** (on {o['intervening']['intervened_share']:.0%} of its steps); "
+                  f"the value check alone, passing through, **{o['value_check']['us']:.0f} us**."]
     for name, label in (("car", "Slip-wheel car (its default 11^6 grid, Ham-CA, verified)"),
                         ("pendulum", "Pendulum-v1 through set_state/get_state hooks (61x61 grid, |theta| <= 2 rad)")):
         if name in result:
             r = result[name]
             row = r["rows"][0]
-            lines += ["", f"{label}: threshold {r['threshold']:.3g}; a random agent on the defaults from "
+            lines += ["", f"`{r['command']}`, {r['date']}. {label}: threshold {r['threshold']:.3g}; a random "
+                      "agent on the defaults from "
                       f"{row['episodes']:,} starts with V >= delta, 200 steps: **{row['failures']} failures**, "
                       f"{row['interventions_per_step']:.3f} interventions per step ({r['certify_seconds']:.0f} s to "
                       "certify)."]
@@ -233,16 +242,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--pursuit-episodes", type=int, default=100)
-    ap.add_argument("--systems", nargs="+", choices=("bicycle", "car", "pendulum"),
-                    default=["bicycle", "car", "pendulum"])
+    ap.add_argument("--systems", nargs="+", choices=PARTS, default=list(PARTS),
+                    help="the parts to run; the others keep their last figures (bench/results/filter.json)")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
         args.episodes, args.pursuit_episodes = 10, 3
     torch.set_num_threads(1)
-    result = {"machine": machine(), "command": command()}
+    kept = BENCH / "results" / "filter.json"
+    result = json.loads(kept.read_text()) if kept.exists() and not args.quick else {}
+    result = {k: v for k, v in result.items() if k in PARTS}  # a part not run keeps its last figures
+    result["machine"] = machine()
     if "bicycle" in args.systems:
         result["bicycle"] = bicycle(args.episodes, args.pursuit_episodes)
+    if "overhead" in args.systems:
+        result["overhead"] = overhead()
     result.update(other_systems(args.episodes, args.systems))
     text = markdown(result)
     print(text)
