@@ -112,4 +112,5 @@ class Lookahead:
         return None
 
     def __repr__(self) -> str:
-        return f"Lookahead(depth={self.depth}, continuations={self.continuations!r}, margin={self.margin:g})"
+        given = "" if self.candidates is None else f", candidates={np.asarray(self.candidates).tolist()}"
+        return f"Lookahead(depth={self.depth}, continuations={self.continuations!r}, margin={self.margin:g}{given})"
