@@ -67,7 +67,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if certificate.policy is None or certificate._bound_to is not env.unwrapped:
             certificate.bind(env, set_state=set_state, get_state=get_state)
         self.certificate = certificate
-        self.threshold = default_threshold(certificate) if threshold is None else _finite(threshold)
+        self.threshold = _finite(default_threshold(certificate) if threshold is None else threshold)
         rules = preset(env) if admit is None and intervene is None and outside is None else {}
         outside = rules.get("outside", outside)
         outside = copy.deepcopy(outside) if isinstance(outside, OutsideBox) else OutsideBox(outside or "unsafe")

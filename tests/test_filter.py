@@ -76,6 +76,13 @@ def test_bad_thresholds_certificates_and_rules(small_certificate):
             wrapped(small_certificate, threshold=bad)
     with pytest.raises(TypeError, match="Certificate"):
         SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), None)
+    saved = small_certificate.threshold
+    small_certificate.threshold = math.nan  # a NaN from a certificate file switches nothing off either
+    try:
+        with pytest.raises(ValueError, match="threshold"):
+            wrapped(small_certificate)
+    finally:
+        small_certificate.threshold = saved
     with pytest.raises(ValueError, match="Lookahead"):
         wrapped(small_certificate, admit=ValueCheck(), intervene=NearestAdmissible())
     for make in (lambda: ValueCheck(margin=-1), lambda: ValueCheck(margin=math.nan), lambda: Lookahead(depth=0),
