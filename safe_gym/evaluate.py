@@ -137,6 +137,6 @@ def evaluate(env: gym.Env, agent, episodes: int = 100, seed: int = 0, *,
     name = f"{label} " if label else ""
     rows = [run_episodes(plain, agent, episodes, seed, f"{name}unfiltered", initial_states, max_steps)]
     if filtered is not None:
-        label = f"{name}filtered (threshold {filtered.threshold:.3g})"
-        rows.append(run_episodes(filtered, agent, episodes, seed, label, initial_states, max_steps))
+        row = f"{name}filtered (threshold {filtered.threshold:.3g})"
+        rows.append(run_episodes(filtered, agent, episodes, seed, row, initial_states, max_steps))
     return Evaluation(rows)
