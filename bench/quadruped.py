@@ -85,7 +85,7 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
         for c, rule, where in ((cert, "violation", path), (by_l, "margin", by_l_path)):
             verify_certificate(c, env, samples, EPSILONS, beta, falls=rule, samples=(values, costs[rule], hold),
                                rollout_seconds=seconds, guard=guard)
-            c.save(where)
+            c.save(where, overwrite=True)
     row = row_of(cert)
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
     row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]

@@ -13,7 +13,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import tempfile
 import warnings
 from pathlib import Path
@@ -28,13 +27,13 @@ from reach.deepreach import NeuralValue
 from reach.grid import GridValue
 from reach.hamiltonian.neural import NeuralHamiltonian
 from reach.policy import ValueGradientPolicy
+from safe_gym import certificate_files as files_
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
 from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.problem import problem_from_env
 
 __all__ = ["Certificate"]
 
-FORMAT = "safe-gym/certificate/1"
 VALUE_FILE = "value.safetensors"
 VALUE_KINDS = {"GridValue": GridValue, "NeuralValue": NeuralValue}
 POLICY_OPTIONS = {"seed", "n_controls", "nodes"}  # make_estimator's keywords
@@ -302,44 +301,34 @@ class Certificate:
 
     # -- files -------------------------------------------------------------------------
 
-    def save(self, path: str | os.PathLike) -> Path:
-        """Write the certificate directory (atomically: a temporary directory, then a rename)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        shutil.rmtree(tmp, ignore_errors=True)
-        tmp.mkdir(parents=True)
-        self.value_function.save(tmp / VALUE_FILE)
-        files = [VALUE_FILE] + (self.learned.save(tmp) if self.learned is not None else [])
-        manifest = {
-            "format": FORMAT, "value_kind": type(self.value_function).__name__, "method": self.method,
-            "method_options": self.method_options, "problem": self.problem_data, "threshold": self.threshold,
-            "epsilon": self.epsilon, "beta": self.beta, "provenance": self.provenance,
-            "files": {name: _sha256(tmp / name) for name in files}, "learned": self.learned is not None,
-        }
-        if self.policy_spec is not None:  # only when set: older manifests keep their hashes
-            manifest["policy"] = self.policy_spec
-        manifest["manifest_sha256"] = _manifest_hash(manifest)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
-        if path.exists():
-            shutil.rmtree(path)
-        os.replace(tmp, path)
-        return path
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+        """Write the certificate folder at ``path`` and return it.
+
+        An existing path is refused unless it is a certificate and ``overwrite`` is set; a folder
+        that is not a certificate (or holds other files) is never touched. The replacement is
+        crash-safe: a kill at any moment leaves the old or the new certificate loadable at ``path``
+        (``safe_gym.certificate_files``)."""
+        def fill(folder: Path) -> dict:
+            self.value_function.save(folder / VALUE_FILE)
+            files = [VALUE_FILE] + (self.learned.save(folder) if self.learned is not None else [])
+            manifest = {
+                "format": files_.FORMAT, "value_kind": type(self.value_function).__name__, "method": self.method,
+                "method_options": self.method_options, "problem": self.problem_data, "threshold": self.threshold,
+                "epsilon": self.epsilon, "beta": self.beta, "provenance": self.provenance,
+                "files": {name: files_.sha256(folder / name) for name in files}, "learned": self.learned is not None,
+            }
+            if self.policy_spec is not None:  # only when set: older manifests keep their hashes
+                manifest["policy"] = self.policy_spec
+            return manifest
+
+        return files_.write(path, fill, overwrite=overwrite)
 
     @classmethod
     def load(cls, path: str | os.PathLike, env: gym.Env | None = None, **bind_options) -> Certificate:
-        """Read and verify a certificate directory; with ``env``, also bind (and check) it."""
-        path = Path(path)
-        try:
-            manifest = json.loads((path / "manifest.json").read_text())
-        except (OSError, json.JSONDecodeError) as e:
-            raise ValueError(f"{path} is not a certificate directory (manifest.json: {e})") from None
-        if manifest.get("format") != FORMAT:
-            raise ValueError(f"{path}: unknown certificate format {manifest.get('format')!r}")
-        if manifest.get("manifest_sha256") != _manifest_hash(manifest):
-            raise ValueError(f"{path}/manifest.json was edited or damaged: its content hash does not match")
-        for name, digest in manifest["files"].items():
-            if not (path / name).exists() or _sha256(path / name) != digest:
-                raise ValueError(f"{path}/{name} is missing, truncated or edited: its SHA-256 does not match")
+        """Read and check a certificate folder (its hashes, and its contents as data); with
+        ``env``, also bind (and check) it. A save interrupted mid-swap is recovered first."""
+        path = files_.locate(path)
+        manifest = files_.read_manifest(path)
         kind = VALUE_KINDS.get(manifest["value_kind"])
         if kind is None:
             raise ValueError(f"{path}: value kind {manifest['value_kind']!r} is not supported by this version")
@@ -372,14 +361,6 @@ def _jsonable(obj):
     return json.loads(json.dumps(obj, default=repr))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def _content_sha256(path: Path) -> str:
     """SHA-256 of a safetensors file's tensors and metadata, not of its bytes: the header's
     metadata is written in no fixed order, so two saves of one value differ byte for byte."""
@@ -391,8 +372,3 @@ def _content_sha256(path: Path) -> str:
             h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
             h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
     return h.hexdigest()
-
-
-def _manifest_hash(manifest: dict) -> str:
-    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
-    return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()

@@ -25,7 +25,7 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
           "it with 30,000 rollouts ...", flush=True)
     cert = compute_certificate(env, method="ham-ca", grid_shape=grid_shape, seed=seed)
     certify_s = time.perf_counter() - start
-    cert.save(out / "bicycle.cert")
+    cert.save(out / "bicycle.cert", overwrite=True)  # the demo's own folder
     cert = Certificate.load(out / "bicycle.cert", env=env)
     rows = []
     for agent in ("random", "goal"):

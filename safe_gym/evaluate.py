@@ -13,6 +13,7 @@ import numpy as np
 
 from safe_gym.certificate import Certificate
 from safe_gym.filter import SafetyFilterWrapper
+from safe_gym.validate import env_instance, integer
 
 __all__ = ["Evaluation", "RunStats", "as_policy", "evaluate"]
 
@@ -86,8 +87,9 @@ def as_policy(agent, env: gym.Env) -> Callable[[np.ndarray], np.ndarray]:
 def run_episodes(env: gym.Env, agent, episodes: int, seed: int, label: str,
                  initial_states: Sequence | None = None, max_steps: int | None = None) -> RunStats:
     """Roll ``agent`` out for ``episodes`` episodes; episode i resets with seed + i."""
-    if episodes < 1:
-        raise ValueError(f"episodes must be at least 1, got {episodes}")
+    episodes, seed = integer("episodes", episodes, low=1), integer("seed", seed, low=0)
+    if max_steps is not None:
+        max_steps = integer("max_steps", max_steps, low=1)
     if initial_states is not None and len(initial_states) < episodes:
         raise ValueError(f"{episodes} episodes need as many initial states, got {len(initial_states)}")
     policy = as_policy(agent, env)
@@ -128,6 +130,9 @@ def evaluate(env: gym.Env, agent, episodes: int = 100, seed: int = 0, *,
            (``admit=``, ``intervene=``, ``threshold=``, ...), for a plain env.
     A step fails where the env says so (``info["failure"]``, or a ``cost`` above 0).
     """
+    env_instance("env", env)
+    if certificate is not None and not isinstance(certificate, Certificate):
+        raise TypeError(f"certificate must be a safe_gym.Certificate or None, got {type(certificate).__name__}")
     if isinstance(env, SafetyFilterWrapper):
         filtered, plain = env, env.env
     elif certificate is not None:

@@ -5,7 +5,7 @@ what happens outside the certificate's box."""
 from __future__ import annotations
 
 import copy
-import math
+import warnings
 
 import gymnasium as gym
 import numpy as np
@@ -15,6 +15,7 @@ from safe_gym.filters.defaults import UnverifiedCertificateWarning, completed, d
 from safe_gym.filters.foresight import Foresight, Moment
 from safe_gym.filters.outside import OutsideBox
 from safe_gym.guard import candidate_controls
+from safe_gym.validate import number
 
 __all__ = ["SafetyFilterWrapper", "UnverifiedCertificateWarning"]
 
@@ -68,6 +69,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             certificate.bind(env, set_state=set_state, get_state=get_state)
         self.certificate = certificate
         self.threshold = _finite(default_threshold(certificate) if threshold is None else threshold)
+        if threshold is not None and certificate.epsilon is not None and self.threshold < certificate.threshold:
+            warnings.warn(f"threshold {self.threshold:g} is below the certificate's verified delta "
+                          f"{certificate.threshold:g}: the verification does not cover the states it admits",
+                          stacklevel=2)
         rules = preset(env) if admit is None and intervene is None and outside is None else {}
         outside = rules.get("outside", outside)
         outside = copy.deepcopy(outside) if isinstance(outside, OutsideBox) else OutsideBox(outside or "unsafe")
@@ -148,12 +153,5 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 
 def _finite(threshold) -> float:
-    try:
-        value = float(threshold)
-    except (TypeError, ValueError):
-        value = math.nan
-    if not math.isfinite(value):
-        raise ValueError(f"threshold must be a finite value of V, got {threshold!r} (a NaN would switch the "
-                         "filter off)")
-    return value
+    return number("threshold (a NaN would switch the filter off)", threshold)
 

@@ -18,7 +18,7 @@ from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, problem_data
-from safe_gym.estimators import make_estimator
+from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.ham_nn import (
     HamNNSettings,
     augmentation_data,
@@ -28,6 +28,7 @@ from safe_gym.ham_nn import (
     learn_hamiltonian,
 )
 from safe_gym.problem import problem_from_env
+from safe_gym.validate import env_instance, integer, number
 from safe_gym.verification import verify_certificate
 
 __all__ = ["VERIFY_SAMPLES", "compute_certificate"]
@@ -70,16 +71,14 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     ``set_state``/``get_state`` hooks are for envs that do not describe their
     problem (see ``problem_from_env`` and ``EnvBlackBox``).
     """
-    if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; available: {', '.join(SOLVERS)}")
-    if verify not in (True, False, "auto"):
-        raise ValueError(f"verify must be True, False or 'auto', got {verify!r}")
+    _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls, augment_rounds, verify)
     started = time.perf_counter()
     if horizon is not None and getattr(env.unwrapped, "horizon", None) is None:
         problem_overrides["horizon"] = horizon  # an env that states none: the problem's, for every binding too
     problem = problem_from_env(env, **problem_overrides)
     horizon = float(horizon if horizon is not None else problem.horizon)
-    shape = tuple(grid_shape or getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)
+    shape = tuple(int(n) for n in grid_shape) if grid_shape else tuple(
+        getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)
     if len(shape) != problem.state_dim:
         raise ValueError(f"grid_shape {shape} has {len(shape)} axes for a {problem.state_dim}-D state")
     box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
@@ -205,4 +204,26 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
                                           progress=progress)
         info["control"] = dict(u_info, collect_seconds=collect_s)
     return value, estimator, info
+
+
+def _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls, augment_rounds, verify) -> None:
+    """compute_certificate's arguments, refused before any query of the env."""
+    env_instance("env", env)
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; available: {', '.join(SOLVERS)}")
+    if verify not in (True, False, "auto"):
+        raise ValueError(f"verify must be True, False or 'auto', got {verify!r}")
+    if grid_shape is not None:
+        if isinstance(grid_shape, (str, bytes)) or not hasattr(grid_shape, "__len__"):
+            raise TypeError(f"grid_shape must be a sequence of node counts, got {grid_shape!r}")
+        for i, n in enumerate(grid_shape):
+            integer(f"grid_shape[{i}] (nodes)", n, low=3)
+    if horizon is not None:
+        number("horizon (seconds)", horizon, low=0, low_open=True)
+    integer("seed", seed, low=0)
+    integer("n_controls", n_controls, low=1)
+    if augment_rounds is not None:
+        integer("augment_rounds", augment_rounds, low=0)
 

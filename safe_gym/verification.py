@@ -19,6 +19,7 @@ from reach.verify import RULES, Verification, max_violations, rollout_costs, sel
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
 from safe_gym.rollout_log import RolloutLog, fingerprint, seconds_in
+from safe_gym.validate import env_instance, integer, number
 
 __all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
 
@@ -271,8 +272,18 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     stopped verification resumes from it, a finished one reads its rollouts back; a file
     from other states, settings or another policy is refused.
     """
-    if n_samples < 1 or not epsilons:
-        raise ValueError("n_samples must be positive and epsilons non-empty")
+    if not isinstance(cert, Certificate):
+        raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
+    env_instance("env", env)
+    n_samples, seed, guard = integer("n_samples", n_samples, low=1), integer("seed", seed, low=0), \
+        integer("guard (control periods)", guard, low=0)
+    if isinstance(epsilons, (int, float)) or not epsilons:
+        raise ValueError(f"epsilons must be a non-empty sequence of rates in (0, 1), got {epsilons!r}")
+    epsilons = tuple(number(f"epsilons[{i}]", e, low=0, high=1, low_open=True, high_open=True)
+                     for i, e in enumerate(epsilons))
+    beta = number("beta", beta, low=0, high=1, low_open=True, high_open=True)
+    if rollout_seconds is not None:
+        number("rollout_seconds", rollout_seconds, low=0)
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     for eps in epsilons:  # checked before the rollouts, not after them

@@ -70,8 +70,10 @@ def test_edited_truncated_or_missing_files_raise(small_certificate, tmp_path):
     (truncated / "value.safetensors").write_bytes(data[: len(data) // 2])
     with pytest.raises(ValueError, match="SHA-256 does not match"):
         Certificate.load(truncated)
-    with pytest.raises(ValueError, match="not a certificate directory"):
+    with pytest.raises(FileNotFoundError, match="no certificate at"):
         Certificate.load(tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="not a certificate directory"):
+        Certificate.load(tmp_path)
 
 
 def test_unbound_certificate_has_no_policy(small_certificate, tmp_path):

@@ -104,7 +104,8 @@ def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_p
     done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "verify", "bicycle", "--certificate", str(cert_dir),
                            "--grid-policy", "1", "-o", str(tmp_path / "one.cert")], capture_output=True, text=True,
                           timeout=120)
-    assert done.returncode != 0 and "at least 2 nodes" in done.stderr and not (tmp_path / "one.cert").exists()
+    assert done.returncode == 2 and "--grid-policy: must be an integer >= 2" in done.stderr
+    assert not (tmp_path / "one.cert").exists()
     done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "verify", "bicycle", "--certificate", str(cert_dir),
                            "--guard", "2", "-o", str(tmp_path / "guarded.cert")], capture_output=True, text=True,
                           timeout=120)  # the guard looks ahead from a full state: the bicycle has none

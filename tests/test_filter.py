@@ -71,8 +71,11 @@ def test_an_unverified_certificate_is_warned_about_and_gets_the_margin(bicycle):
 
 
 def test_bad_thresholds_certificates_and_rules(small_certificate):
-    for bad in (math.nan, math.inf, "high", None.__class__):
+    for bad in (math.nan, math.inf):
         with pytest.raises(ValueError, match="threshold"):
+            wrapped(small_certificate, threshold=bad)
+    for bad in ("high", None.__class__, True):
+        with pytest.raises(TypeError, match="threshold"):
             wrapped(small_certificate, threshold=bad)
     with pytest.raises(TypeError, match="Certificate"):
         SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), None)
@@ -86,7 +89,7 @@ def test_bad_thresholds_certificates_and_rules(small_certificate):
     with pytest.raises(ValueError, match="Lookahead"):
         wrapped(small_certificate, admit=ValueCheck(), intervene=NearestAdmissible())
     for make in (lambda: ValueCheck(margin=-1), lambda: ValueCheck(margin=math.nan), lambda: Lookahead(depth=0),
-                 lambda: Lookahead(depth=True), lambda: Lookahead(continuations="some"),
+                 lambda: Lookahead(depth=1.5), lambda: Lookahead(continuations="some"),
                  lambda: NearestAdmissible(per_axis=1), lambda: NearestAdmissible(refine=-1),
                  lambda: CertificateAction(guard=-1), lambda: PreferredHold("nearest"),
                  lambda: PreferredHold("agent", reentry=3), lambda: PreferredHold("reward", floor=0.1),
@@ -460,7 +463,7 @@ def test_episode_counters_and_penalty(small_certificate):
     assert episode["steps"] == total and episode["interventions"] == total
     assert episode["failures"] == int(info["failure"])
     for bad in (-0.1, math.nan, "a lot"):
-        with pytest.raises(ValueError, match="penalty"):
+        with pytest.raises((ValueError, TypeError), match="penalty"):
             InterventionPenalty(wrapped(small_certificate), bad)
     with pytest.raises(RuntimeError, match="SafetyFilterWrapper"):
         bare = InterventionPenalty(gym.make("safe_gym/Bicycle-v0"), 0.1)
@@ -557,7 +560,7 @@ def test_evaluate_side_by_side(small_certificate):
     assert all(r.mean_length <= 5 for r in short.rows)
     with pytest.raises(ValueError, match="unknown agent"):
         safe_gym.evaluate(env, "clever", episodes=1)
-    with pytest.raises(ValueError, match="at least 1"):
+    with pytest.raises(ValueError, match="episodes must be an integer >= 1"):
         safe_gym.evaluate(env, "random", episodes=0)
     with pytest.raises(ValueError, match="initial states"):
         safe_gym.evaluate(env, "random", episodes=3, initial_states=starts[:1])

@@ -4,6 +4,7 @@ linspace(lo, hi, n) with both ends, except periodic axes, which exclude hi
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 
 import numpy as np
@@ -28,7 +29,11 @@ class Grid:
 
     def __init__(self, lo: Sequence[float], hi: Sequence[float], shape: Sequence[int],
                  periodic_dims: Sequence[int] = ()) -> None:
+        if any(isinstance(n, bool) or int(n) != n for n in shape):  # 7.5 nodes is a mistake, not 7
+            raise ValueError(f"Grid: nodes per axis must be integers, got shape {tuple(shape)}")
         lo, hi, shape = tuple(map(float, lo)), tuple(map(float, hi)), tuple(map(int, shape))
+        if not all(map(math.isfinite, lo + hi)):
+            raise ValueError(f"Grid: lo and hi must be finite, got {lo} and {hi}")
         if not (len(lo) == len(hi) == len(shape)) or not shape:
             raise ValueError(f"Grid: lo, hi and shape need the same length, got {len(lo)}, {len(hi)}, {len(shape)}")
         if any(n < 3 for n in shape):

@@ -7,9 +7,9 @@ controls that the same score admits (what an intervention picks among).
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
+
+from safe_gym.validate import integer, number
 
 __all__ = ["CONTINUATIONS", "Lookahead", "ValueCheck"]
 
@@ -17,13 +17,7 @@ CONTINUATIONS = ("held", "any")
 
 
 def _margin(margin) -> float:
-    try:
-        value = float(margin)
-    except (TypeError, ValueError):
-        value = math.nan
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"margin must be a finite number >= 0 (in V's units), got {margin!r}")
-    return value
+    return number("margin (in V's units)", margin, low=0)
 
 
 class ValueCheck:
@@ -68,8 +62,7 @@ class Lookahead:
     predicts = True
 
     def __init__(self, depth: int = 2, continuations: str = "held", margin: float = 0.0, candidates=None) -> None:
-        if isinstance(depth, bool) or not isinstance(depth, (int, np.integer)) or depth < 1:
-            raise ValueError(f"depth must be an integer >= 1 (control periods), got {depth!r}")
+        depth = integer("depth (control periods)", depth, low=1)
         if continuations not in CONTINUATIONS:
             raise ValueError(f"continuations must be one of {CONTINUATIONS}, got {continuations!r}")
         self.depth, self.continuations, self.margin = int(depth), continuations, _margin(margin)

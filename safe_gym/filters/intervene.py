@@ -12,6 +12,7 @@ import itertools
 import numpy as np
 
 from safe_gym.guard import guarded_action
+from safe_gym.validate import integer
 
 __all__ = ["CertificateAction", "NearestAdmissible"]
 
@@ -25,9 +26,7 @@ class CertificateAction:
     predicts = False
 
     def __init__(self, guard: int = 0) -> None:
-        if isinstance(guard, bool) or not isinstance(guard, (int, np.integer)) or guard < 0:
-            raise ValueError(f"guard must be an integer >= 0 (control periods), got {guard!r}")
-        self.guard = int(guard)
+        self.guard = integer("guard (control periods)", guard, low=0)
 
     def check(self, look) -> None:
         if self.guard and not look.full:
@@ -77,11 +76,8 @@ class NearestAdmissible:
     predicts = True
 
     def __init__(self, candidates=None, per_axis: int = 5, refine: int = 8, fallback=None) -> None:
-        if isinstance(per_axis, bool) or not isinstance(per_axis, (int, np.integer)) or per_axis < 2:
-            raise ValueError(f"per_axis must be an integer >= 2, got {per_axis!r}")
-        if isinstance(refine, bool) or not isinstance(refine, (int, np.integer)) or refine < 0:
-            raise ValueError(f"refine must be an integer >= 0 (points on the segment), got {refine!r}")
-        self.given, self.per_axis, self.refine = candidates, int(per_axis), int(refine)
+        self.given, self.per_axis = candidates, integer("per_axis", per_axis, low=2)
+        self.refine = integer("refine (points on the segment)", refine, low=0)
         self.fallback = fallback or CertificateAction()
         self._last = None
 

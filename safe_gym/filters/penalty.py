@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
+
+from safe_gym.validate import number
 
 __all__ = ["InterventionPenalty"]
 
@@ -21,13 +21,7 @@ class InterventionPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """
 
     def __init__(self, env: gym.Env, penalty: float) -> None:
-        try:
-            value = float(penalty)
-        except (TypeError, ValueError):
-            value = math.nan
-        if not math.isfinite(value) or value < 0:
-            raise ValueError(f"penalty must be a finite number >= 0 (a negative one would reward interventions), "
-                             f"got {penalty!r}")
+        value = number("penalty (>= 0: a negative one would reward interventions)", penalty, low=0)
         gym.utils.RecordConstructorArgs.__init__(self, penalty=value)
         gym.Wrapper.__init__(self, env)
         self.penalty = value

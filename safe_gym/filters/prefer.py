@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from safe_gym.filters.holds import SafestHold
+from safe_gym.validate import integer, number
 
 __all__ = ["PREFERENCES", "PreferredHold"]
 
@@ -35,14 +34,8 @@ class PreferredHold(SafestHold):
         super().__init__(commit=commit, fallback=fallback)
         if prefer not in PREFERENCES:
             raise ValueError(f"prefer must be one of {PREFERENCES}, got {prefer!r}")
-        if isinstance(reentry, bool) or not isinstance(reentry, (int, np.integer)) or reentry < 0:
-            raise ValueError(f"reentry must be a whole number of periods (0: off), got {reentry!r}")
-        try:
-            floor_ok = math.isfinite(float(floor))
-        except (TypeError, ValueError):
-            floor_ok = False
-        if not floor_ok:
-            raise ValueError(f"floor must be a finite value of V, got {floor!r}")
+        reentry = integer("reentry (control periods; 0: off)", reentry, low=0)
+        floor = number("floor (a value of V)", floor)
         if floor and not reentry:
             raise ValueError("floor is the floor of reentry's plans: give reentry=N too")
         if reentry and prefer != "reward":
