@@ -31,7 +31,7 @@ __all__ = ["FORMAT", "MANIFEST", "check_target", "is_certificate", "locate", "re
 
 FORMAT = "safe-gym/certificate/1"
 MANIFEST = "manifest.json"
-_LEFTOVER = r"\.{name}\.[A-Za-z0-9_]{{8}}\.(new|old)"  # mkdtemp's 8 random characters
+_LEFTOVER = r"\.{name}\.[A-Za-z0-9_]{{8}}\.(new|old|probe)"  # mkdtemp's 8 random characters
 
 
 def is_certificate(path: Path) -> bool:

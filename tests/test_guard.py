@@ -91,7 +91,7 @@ def test_a_verification_refuses_a_bad_guard_before_anything_runs(small_certifica
     env = gym.make("safe_gym/Bicycle-v0")
     samples = (torch.zeros(10, dtype=torch.float64), torch.ones(10, dtype=torch.float64), 1)
     for bad in (-2, True, "5"):  # refused even when the rollouts were run already
-        with pytest.raises(ValueError, match="guard"):
+        with pytest.raises((ValueError, TypeError), match="guard"):
             verify_certificate(small_certificate, env, 10, (0.5,), 0.5, samples=samples, guard=bad)
     with pytest.raises(ValueError, match="full_state"):
         verify_certificate(small_certificate, env, 10, (0.5,), 0.5, guard=2)

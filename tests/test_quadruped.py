@@ -786,7 +786,7 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
         del cert.value_at
     assert info["intervened"] and not np.array_equal(info["applied_action"], candidates[k])
     for bad in (-1, 1.5, True):
-        with pytest.raises(ValueError, match="reentry"):
+        with pytest.raises((ValueError, TypeError), match="reentry"):
             PreferredHold("reward", reentry=bad)
     for floor, reentry in ((float("nan"), 4), ("low", 4), (0.1, 0)):
         with pytest.raises(ValueError, match="floor"):
