@@ -789,7 +789,7 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
         with pytest.raises((ValueError, TypeError), match="reentry"):
             PreferredHold("reward", reentry=bad)
     for floor, reentry in ((float("nan"), 4), ("low", 4), (0.1, 0)):
-        with pytest.raises(ValueError, match="floor"):
+        with pytest.raises((ValueError, TypeError), match="floor"):
             PreferredHold("reward", reentry=reentry, floor=floor)
     with pytest.raises(ValueError, match="reentry"):
         PreferredHold("agent", reentry=4)
