@@ -9,6 +9,13 @@
      to the goal and interventions per step.
    - Beside the defaults: the value check (the paper's rule) and a one-period look-ahead.
    - Overhead per filtered step: passing through, intervening, the value check alone.
+   - What the threshold leaves a pursuer (``feasible``): the filter keeps min(V, l) >= delta,
+     so l >= delta: the car never comes nearer than 2.5 m + delta to the obstacle's centre.
+     The bicycle's turning radius is L / tan(pi / 6) = 1.73 m at any speed and it cannot
+     reverse, so from a start whose both full-lock turning circles come nearer than that, no
+     control gets round the obstacle without crossing the filter's edge: the share of the
+     env's starts (200,000 draws) with one circle clear estimates the most goals any safe
+     filter can reach.
 2. Slip-wheel car (its default grid certificate, verified) and Gymnasium's Pendulum-v1
    (through the state hooks): a random agent on the defaults from 1,000 states called safe.
 
@@ -29,11 +36,11 @@ import torch
 from _report import BENCH, command, machine, write
 
 import safe_gym
-from envs.bicycle import goal_seeking_action
+from envs.bicycle import OBSTACLE_RADIUS, WHEELBASE, goal_seeking_action
 from safe_gym.evaluate import run_episodes
 from safe_gym.filters import CertificateAction, Lookahead, NearestAdmissible, ValueCheck
 
-PARTS = ("bicycle", "overhead", "car", "pendulum")
+PARTS = ("bicycle", "feasible", "overhead", "car", "pendulum")
 FILTERS = {"defaults": {}, "value check": {"admit": ValueCheck(), "intervene": CertificateAction()},
            "look-ahead, 1 period": {"admit": Lookahead(depth=1), "intervene": NearestAdmissible()}}
 
@@ -76,6 +83,26 @@ def pursue(env, agent, episodes, label):
             times.append(n * env.unwrapped.dt)
     return {"label": label, "episodes": episodes, "failures": failures, "goal_rate": goals / episodes,
             "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps}
+
+
+def feasible_share(clearance: float, draws: int = 200_000, seed: int = 0) -> float:
+    """The share of the env's starts from which one of the two full-lock turning circles keeps
+    2.5 m + ``clearance`` from the obstacle's centre (an upper bound: the steering's ramp from 0
+    is left out)."""
+    rng = np.random.default_rng(seed)  # the env's start distribution (BicycleEnv.reset)
+    x, y = rng.uniform(-4.5, -3.5, draws), rng.uniform(-1.5, 1.5, draws)
+    heading = rng.uniform(-np.pi / 8, np.pi / 8, draws)
+    radius = WHEELBASE / np.tan(np.pi / 6)
+    clear = np.zeros(draws, dtype=bool)
+    for side in (1.0, -1.0):
+        cx, cy = x - side * radius * np.sin(heading), y + side * radius * np.cos(heading)
+        clear |= np.hypot(cx, cy) - radius >= OBSTACLE_RADIUS + clearance
+    return float(clear.mean())
+
+
+def feasible(thresholds: dict) -> dict:
+    rows = [{"clearance": c, "source": source, "share": feasible_share(c)} for source, c in thresholds.items()]
+    return {"rows": rows, "command": command(), "date": machine()["date"]}
 
 
 def overhead(steps=400, rounds=7):
@@ -218,6 +245,15 @@ def markdown(result) -> str:
         lines += [f"| {p['label']} | {p['failures']} | {p['goal_rate']:.0%} | "
                   f"{'' if p['goal_seconds'] is None else format(p['goal_seconds'], '.1f')} | "
                   f"{p['interventions_per_step']:.3f} |" for p in b["pursuit"]]
+    f = result.get("feasible")
+    if f:
+        lines += ["", f"`{f['command']}`, {f['date']}. What the threshold leaves a pursuer: the filter "
+                  "keeps l >= delta, so the car stays 2.5 m + delta from the obstacle's centre; with a 1.73 m "
+                  "turning radius at any speed and no reverse gear, the share of the env's starts (200,000 draws) "
+                  "with a full-lock turning circle clear of that estimates the most goals *any* safe filter can "
+                  "reach (a turning-circle argument: the steering's ramp from 0, which lowers it, is left out):", "",
+                  "| clearance kept | from | starts that can get round at all |", "|---|---|---|"]
+        lines += [f"| {r['clearance']:.3g} m | {r['source']} | {r['share']:.1%} |" for r in f["rows"]]
     o = result.get("overhead")
     if o:
         lines += ["", f"`{o['command']}`, {o['date']}. Overhead per filtered step on the bicycle (filtered minus "
@@ -245,7 +281,10 @@ def main() -> None:
     ap.add_argument("--systems", nargs="+", choices=PARTS, default=list(PARTS),
                     help="the parts to run; the others keep their last figures (bench/results/filter.json)")
     ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--delta", nargs=2, action="append", metavar=("GRID", "DELTA"), default=[],
+                    help="feasible: also the clearance of a certificate verified elsewhere (its grid and delta)")
     args = ap.parse_args()
+    args.delta = {grid: float(delta) for grid, delta in args.delta}
     if args.quick:
         args.episodes, args.pursuit_episodes = 10, 3
     torch.set_num_threads(1)
@@ -255,6 +294,13 @@ def main() -> None:
     result["machine"] = machine()
     if "bicycle" in args.systems:
         result["bicycle"] = bicycle(args.episodes, args.pursuit_episodes)
+    if "feasible" in args.systems:
+        measured = {"the true obstacle": 0.0, "0.1 m": 0.1, "0.2 m": 0.2}
+        if "bicycle" in result:
+            measured[f"delta(1e-3) of the default certificate ({'x'.join(map(str, result['bicycle']['grid']))})"] = \
+                result["bicycle"]["threshold"]
+        measured.update({f"delta(1e-3) on {k}": v for k, v in args.delta.items()})
+        result["feasible"] = feasible(measured)
     if "overhead" in args.systems:
         result["overhead"] = overhead()
     result.update(other_systems(args.episodes, args.systems))
