@@ -33,6 +33,7 @@ import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
+from envs._render import check_mode, course
 from envs._task import safety_info, substeps
 
 __all__ = ["BicycleEnv", "dynamics", "drift", "goal_seeking_action", "input_matrix", "simulate", "failure_margin"]
@@ -205,7 +206,7 @@ class BicycleEnv(gym.Env):
     (-3.948, 1.1, 0.0)
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     # The safety problem, as plain data (see DESIGN.md).
     state_names = STATE_NAMES
@@ -218,8 +219,7 @@ class BicycleEnv(gym.Env):
     def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, wheelbase: float = WHEELBASE,
                  goal: tuple[float, float] = (4.0, 0.0), goal_radius: float = 0.5,
                  terminate_on_failure: bool = True, envelope: str = "box", render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"BicycleEnv has no render modes, got render_mode={render_mode!r}")
+        self.render_mode = check_mode("BicycleEnv", render_mode, self.metadata["render_modes"])
         if not (sim_dt > 0 and wheelbase > 0 and goal_radius > 0):
             raise ValueError("sim_dt, wheelbase and goal_radius must be positive")
         self._steps_per_action = substeps(control_dt, sim_dt)
@@ -268,6 +268,13 @@ class BicycleEnv(gym.Env):
         return input_matrix(x, self.wheelbase)
 
     # -- gymnasium ---------------------------------------------------------------
+
+    def render(self):
+        """render_mode="rgb_array": the course from above as [256, 256, 3] uint8; else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        x = self._state
+        return course(ARENA, OBSTACLE_RADIUS, self.goal, self.goal_radius, x[0], x[1], x[3], self.wheelbase)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

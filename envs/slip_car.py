@@ -47,6 +47,7 @@ import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
+from envs._render import check_mode, course
 from envs._task import safety_info, substeps
 
 __all__ = ["SlipCarEnv", "dynamics", "failure_margin", "goal_seeking_action", "simulate", "sliding"]
@@ -207,7 +208,7 @@ class SlipCarEnv(gym.Env):
     (-9.697, 6.133)
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     state_names = STATE_NAMES
     control_names = CONTROL_NAMES
@@ -218,8 +219,7 @@ class SlipCarEnv(gym.Env):
 
     def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, goal: tuple[float, float] = (10.0, 0.0),
                  goal_radius: float = 1.5, terminate_on_failure: bool = True, render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"SlipCarEnv has no render modes, got render_mode={render_mode!r}")
+        self.render_mode = check_mode("SlipCarEnv", render_mode, self.metadata["render_modes"])
         if not (sim_dt > 0 and goal_radius > 0):
             raise ValueError("sim_dt and goal_radius must be positive")
         self._steps_per_action = substeps(control_dt, sim_dt)
@@ -250,6 +250,13 @@ class SlipCarEnv(gym.Env):
     def goal_seeking_action(self) -> np.ndarray:
         """The obstacle-blind task policy at the current state (see ``goal_seeking_action``)."""
         return goal_seeking_action(self._state, self.goal)
+
+    def render(self):
+        """render_mode="rgb_array": the course from above as [256, 256, 3] uint8; else None."""
+        if self.render_mode != "rgb_array":
+            return None
+        x = self._state
+        return course(ARENA, OBSTACLE_RADIUS, self.goal, self.goal_radius, x[0], x[1], x[2], 2.0)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

@@ -145,8 +145,11 @@ class Certificate:
             raise ValueError(f"this certificate was computed for another problem: {', '.join(wrong)} differ. "
                              f"Certify this env (safe-gym certify) or load the certificate made for it.")
         self._check_identity(env)
-        kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
-        if cert_id and kwargs != self.provenance.get("env_kwargs", kwargs):
+        kwargs = env_parameters(env)
+        recorded = self.provenance.get("env_kwargs", kwargs)
+        recorded = {k: v for k, v in recorded.items() if k not in NOT_DYNAMICS} if isinstance(recorded, dict) \
+            else recorded
+        if cert_id and kwargs != recorded:
             warnings.warn(f"env parameters {kwargs} differ from the certificate's "
                           f"{self.provenance.get('env_kwargs')}; the guarantee is for the latter", stacklevel=3)
 
@@ -350,6 +353,16 @@ def problem_data(problem) -> dict:
             "control_low": list(problem.control_box.low), "control_high": list(problem.control_box.high),
             "periodic_dims": list(problem.periodic_dims), "horizon": problem.horizon,
             "state_names": list(problem.state_names) if problem.state_names else None}
+
+
+# Keywords of gym.make that change what an env shows, not what it does.
+NOT_DYNAMICS = ("render_mode",)
+
+
+def env_parameters(env: gym.Env) -> dict:
+    """The env's make() keywords the guarantee depends on (JSON-able): all but NOT_DYNAMICS."""
+    kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
+    return {k: v for k, v in kwargs.items() if k not in NOT_DYNAMICS}
 
 
 def _batch(x) -> torch.Tensor:

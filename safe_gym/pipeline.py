@@ -17,7 +17,7 @@ from reach.deepreach import DeepReachSettings, train_value
 from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
-from safe_gym.certificate import Certificate, _jsonable, problem_data
+from safe_gym.certificate import Certificate, _jsonable, env_parameters, problem_data
 from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.ham_nn import (
     HamNNSettings,
@@ -141,7 +141,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
     provenance = {
         "env_id": env.spec.id if env.spec else type(env.unwrapped).__name__,
-        "env_kwargs": _jsonable(env.spec.kwargs) if env.spec else {},
+        "env_kwargs": env_parameters(env),
         **({"env_identity": env.unwrapped.black_box_identity()}
            if hasattr(env.unwrapped, "black_box_identity") else {}),
         "method": method, "solver": solver, "grid_shape": list(shape) if solver == "grid" else None,

@@ -1,0 +1,99 @@
+"""Stable-Baselines3 under the filter: an env factory for ``make_vec_env`` and a callback that
+puts the filter's figures in SB3's logger.
+
+>>> from stable_baselines3 import PPO
+>>> from stable_baselines3.common.env_util import make_vec_env
+>>> from safe_gym.sb3 import SafetyLogger, filtered
+>>> venv = make_vec_env(filtered("safe_gym/Bicycle-v0", "bike.cert"), n_envs=2,
+...                     monitor_kwargs={"info_keywords": ("safety_episode",)})  # doctest: +SKIP
+>>> PPO("MlpPolicy", venv).learn(100_000, callback=SafetyLogger())              # doctest: +SKIP
+
+``filtered`` loads the certificate inside each worker (no certificate or simulator is
+pickled across processes, so ``SubprocVecEnv`` works as ``DummyVecEnv`` does), and, given to
+``make_vec_env`` as its env, puts SB3's ``Monitor`` outside the filter, where it sees the
+filter's ``info["safety_episode"]``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Callable
+
+import gymnasium as gym
+import numpy as np
+
+from safe_gym.certificate import Certificate
+from safe_gym.filter import SafetyFilterWrapper
+
+try:
+    from stable_baselines3.common.callbacks import BaseCallback
+except ImportError as e:  # the sb3 extra
+    raise ImportError("safe_gym.sb3 needs Stable-Baselines3: pip install 'safe-gym[sb3]'") from e
+
+__all__ = ["SafetyLogger", "filtered"]
+
+
+def filtered(env_id: str, certificate: str | os.PathLike, *, env_kwargs: dict | None = None,
+             **filter_options) -> Callable[..., gym.Env]:
+    """A factory ``make()`` -> ``SafetyFilterWrapper(gym.make(env_id, **env_kwargs), cert)``
+    with the certificate folder loaded (and checked) in the process that makes the env. ``make_vec_env``
+    calls it once per env; its keywords (``env_kwargs=`` of ``make_vec_env``) reach gym.make."""
+    if not isinstance(env_id, str):
+        raise TypeError(f"env_id must be a registered Gymnasium id, got {type(env_id).__name__}")
+    base = dict(env_kwargs or {})
+
+    def make(**kwargs) -> gym.Env:
+        import safe_gym  # noqa: F401 - registers the ids in a fresh worker
+
+        env = gym.make(env_id, **{**base, **kwargs})
+        return SafetyFilterWrapper(env, Certificate.load(certificate, env=env), **filter_options)
+
+    return make
+
+
+class SafetyLogger(BaseCallback):
+    """Log the filter's figures to SB3's logger (TensorBoard, CSV, stdout as configured) at the
+    end of each rollout: ``safety/interventions_per_step``, ``safety/correction`` (mean
+    ||applied - proposed|| over the action box's widths, 0 where the agent's action passed),
+    ``safety/threshold``, and the totals since training began ``safety/failures`` (steps that
+    touched the failure set: ``info["cost"] > 0``) and ``safety/steps``. The totals are also
+    attributes (``failures``, ``steps``, ``interventions``) for a script to read afterwards.
+    Works with any VecEnv whose envs are ``SafetyFilterWrapper`` s (or wrap one)."""
+
+    def __init__(self, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.failures = self.steps = self.interventions = 0
+        self._window = [0, 0, 0.0]  # steps, interventions, summed correction
+        self._threshold = math.nan
+
+    def _on_training_start(self) -> None:
+        space = self.training_env.action_space
+        self._width = np.where(space.high > space.low, space.high - space.low, 1.0).astype(np.float64)
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", ()):
+            safety = info.get("safety")
+            if safety is None:
+                raise RuntimeError("SafetyLogger needs a SafetyFilterWrapper in each env: an info has no 'safety'")
+            self.steps += 1
+            self.failures += float(info.get("cost", 0.0)) > 0
+            self._window[0] += 1
+            if safety["intervened"]:
+                self.interventions += 1
+                self._window[1] += 1
+                gap = (np.asarray(safety["applied_action"], np.float64) - np.asarray(safety["agent_action"],
+                                                                                     np.float64)) / self._width
+                self._window[2] += float(np.linalg.norm(gap))
+            self._threshold = float(safety["threshold"])
+        return True
+
+    def _on_rollout_end(self) -> None:
+        steps, interventions, correction = self._window
+        if steps:
+            self.logger.record("safety/interventions_per_step", interventions / steps)
+            self.logger.record("safety/correction", correction / steps)
+        self.logger.record("safety/threshold", self._threshold)
+        self.logger.record("safety/failures", self.failures)
+        self.logger.record("safety/steps", self.steps)
+        self._window = [0, 0, 0.0]
