@@ -35,7 +35,6 @@ import dataclasses
 import hashlib
 import json
 import multiprocessing
-import os
 import time
 from pathlib import Path
 
@@ -47,6 +46,7 @@ from tqdm.auto import tqdm
 
 from reach._checks import as_batch
 from reach._digest import tensor_digest
+from reach._files import replace_atomically
 from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
 from reach.problem import ReachProblem
@@ -187,9 +187,8 @@ class _Job:
     def label_chunk(self, i: int, states, gradients, rows: int) -> int:
         tensors = self.samples(i, states, gradients, rows)
         path = _chunk_path(self.out, i)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata={"fingerprint": self.fingerprint, "index": str(i)})
-        os.replace(tmp, path)
+        meta = {"fingerprint": self.fingerprint, "index": str(i)}
+        replace_atomically(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
         return rows
 
     def samples(self, i: int, states, gradients, rows: int) -> dict:
@@ -356,9 +355,7 @@ def _chunk_done(out: Path, i: int, fingerprint: str) -> bool:
 
 
 def _write_json(path: Path, data: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
-    os.replace(tmp, path)
+    replace_atomically(path, lambda tmp: tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n"))
 
 
 def _no_margin(x):

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
@@ -19,6 +18,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from reach._digest import tensor_digest
+from reach._files import replace_atomically
 
 __all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint"]
 
@@ -149,9 +149,7 @@ def save_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer
             tensors[f"opt.{pid}.{k}"] = torch.as_tensor(v).detach().cpu().contiguous()
     meta = {"tag": tag, "state": json.dumps(state), "param_groups": json.dumps(groups["param_groups"])}
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    os.replace(tmp, path)
+    replace_atomically(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
 
 def load_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[dict, dict]:

@@ -48,7 +48,9 @@ def check_target(path, overwrite: bool = False) -> Path:
     """Raise before any work unless a certificate can be written at ``path``: nothing there, or
     (with ``overwrite``) a certificate, inside a folder this process may write."""
     path = Path(path)
-    if path.exists() or path.is_symlink():
+    if path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+        pass  # an empty folder holds nothing to lose: the certificate takes its place
+    elif path.exists() or path.is_symlink():
         if not is_certificate(path):
             what = "a file" if path.is_file() else "a folder that is not a certificate (or holds other files)"
             raise FileExistsError(f"{path} is {what}: a certificate is written only to a new path or over a "
@@ -71,11 +73,14 @@ def check_target(path, overwrite: bool = False) -> Path:
 def write(path, fill: Callable[[Path], dict], *, overwrite: bool = False) -> Path:
     """Write a certificate folder at ``path``: ``fill(folder)`` writes its files there and returns
     the manifest (without its own hash), then the folder replaces ``path`` crash-safely."""
+    if not isinstance(overwrite, bool):
+        raise TypeError(f"overwrite must be True or False, got {overwrite!r}")
     path = check_target(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
     new = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".new", dir=path.parent))
     try:
         manifest = fill(new)
+        _check_contents(path, manifest)  # what load would refuse is never written
         manifest["manifest_sha256"] = manifest_hash(manifest)
         (new / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         _settle(new)
@@ -148,6 +153,8 @@ def manifest_hash(manifest: dict) -> str:
 # -- helpers -----------------------------------------------------------------------------
 
 def _swap(new: Path, path: Path) -> None:
+    if path.is_dir() and not any(path.iterdir()):
+        os.rmdir(path)
     if not path.exists():
         os.rename(new, path)
         _sync_dir(path.parent)
@@ -221,6 +228,8 @@ def _check_contents(path: Path, m: dict) -> None:
             if m.get(key) is not None:
                 number(key, m[key], low=0, high=1, low_open=True, high_open=True)
         problem = m["problem"]
+        if not isinstance(problem, dict):
+            raise ValueError(f"problem must be a table of the boxes and horizon, got {problem!r}")
         for kind in ("state", "control"):
             low, high = problem[f"{kind}_low"], problem[f"{kind}_high"]
             if not isinstance(low, list) or not isinstance(high, list) or len(low) != len(high) or not low:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+import warnings
 from dataclasses import asdict
 from pathlib import Path
 
@@ -68,7 +69,10 @@ def _load_agent(spec: str):
     cls = getattr(stable_baselines3, algo.upper(), None)
     if cls is None or not isinstance(cls, type) or not hasattr(cls, "load"):
         raise UsageError(f"unknown SB3 algorithm {algo!r} in --agent {spec}")
-    return cls.load(path, device="cpu")
+    try:
+        return cls.load(path, device="cpu")
+    except Exception as e:  # noqa: BLE001 - SB3 raises what its zip reader raises
+        raise UsageError(f"--agent {spec}: {algo.upper()} cannot load it: {' '.join(str(e).split())}") from None
 
 
 def _certificate(path: str, env: gym.Env):
@@ -170,8 +174,9 @@ def cmd_verify(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    from safe_gym.demo import run_demo
+    from safe_gym.demo import check_demo_folder, run_demo
 
+    check_demo_folder(Path(args.out))
     run_demo(Path(args.out), grid_shape=tuple(args.grid), episodes=args.episodes, seed=args.seed)
     return 0
 
@@ -185,9 +190,10 @@ def cmd_check(args) -> int:
         # saturates on the box's faces, where the two rightly differ.
         kwargs = {"envelope": "paper"}
     env = _make(args.env, **kwargs)
+    table = markdown(estimator_table(env, n_pairs=args.pairs, seed=args.seed))  # an env without a model: refused
     print(f"Hamiltonian estimators from black-box queries of {env.spec.id} {kwargs or ''} "
           f"vs its white-box model, {args.pairs} random (x, p) pairs, float64:\n")
-    print(markdown(estimator_table(env, n_pairs=args.pairs, seed=args.seed)))
+    print(table)
     return 0
 
 
@@ -197,10 +203,15 @@ COMMANDS = {"certify": cmd_certify, "evaluate": cmd_evaluate, "verify": cmd_veri
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    debug = args.debug or args.debug_anywhere
+    shown = warnings.showwarning
+    if not debug:  # a warning is a line for the user, not a source location
+        warnings.showwarning = lambda message, category, *_, **__: print(
+            f"safe-gym {args.command}: warning: {' '.join(str(message).split())}", file=sys.stderr)
     try:
         return COMMANDS[args.command](args)
     except USER_ERRORS as e:
-        if args.debug:
+        if debug:
             raise
         message = " ".join(str(e).split()) or type(e).__name__  # one line, whatever the message
         print(f"safe-gym {args.command}: error: {message}", file=sys.stderr)
@@ -209,6 +220,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"safe-gym {args.command}: interrupted (a run given the same --checkpoint or --work-dir "
               "resumes)", file=sys.stderr)
         return 130
+    finally:
+        warnings.showwarning = shown
 
 
 if __name__ == "__main__":

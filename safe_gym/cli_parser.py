@@ -44,12 +44,20 @@ def real(low: float | None = None, high: float | None = None, *, open_ends: bool
     return parse
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, its errors in one line (with where to look) instead of the usage block."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 class _Help(argparse.HelpFormatter):
     """Each option's default after its help, unless the help already says it."""
 
     def _get_help_string(self, action):
         text = action.help or ""
-        shown = action.default not in (None, argparse.SUPPRESS, False, True) and action.option_strings
+        shown = action.option_strings and action.default is not None and action.default is not argparse.SUPPRESS \
+            and not isinstance(action.default, bool)
         if shown and "default" not in text and "%(default)" not in text:
             text += " (default: %(default)s)"
         return text
@@ -58,12 +66,15 @@ class _Help(argparse.HelpFormatter):
 def build_parser() -> argparse.ArgumentParser:
     from safe_gym.estimators import METHODS
 
-    parser = argparse.ArgumentParser(prog="safe-gym", description="Reachability certificates and safety "
+    parser = _Parser(prog="safe-gym", description="Reachability certificates and safety "
                                      "filters for black-box Gymnasium environments.", formatter_class=_Help)
     parser.add_argument("--version", action="version", version=f"safe-gym {__version__}")
+    parser.add_argument("--debug", dest="debug_anywhere", action="store_true",
+                        help="show the full traceback of an error (also after the command)")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", help="show the full traceback of an error")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{certify,evaluate,verify,demo,check}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{certify,evaluate,verify,demo,check}",
+                                parser_class=_Parser)
 
     def command(name: str, help: str) -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help, description=help, parents=[common], formatter_class=_Help)

@@ -13,11 +13,30 @@ from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.plots import brt_slice, rollout
 
+DEMO_FILES = {"report.md", "brt_slice.png", "bicycle.cert"}
+
+
+def check_demo_folder(out: Path) -> None:
+    """Raise FileExistsError unless ``out`` is absent, an empty folder, or an earlier demo's."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise FileExistsError(f"{out} is a file: the demo writes a folder; choose another -o")
+    names = {p.name for p in out.iterdir()}
+    report = out / "report.md"
+    earlier = report.is_file() and report.read_text(errors="replace").startswith("# safe-gym demo")
+    if names and not (earlier and names <= DEMO_FILES):
+        raise FileExistsError(f"{out} holds files that are not an earlier demo's ({', '.join(sorted(names)[:3])}"
+                              f"{', ...' if len(names) > 3 else ''}): nothing of yours is overwritten; choose "
+                              "another -o")
+
 
 def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed: int = 0) -> Evaluation:
     """Certify the bicycle with Ham-CA (verified: the filter's threshold is its delta), evaluate a
     random and a goal-seeking agent without and with the filter on its defaults, write report.md,
-    a BRT slice PNG and the certificate."""
+    a BRT slice PNG and the certificate into ``out``: a new or empty folder, or the output of an
+    earlier demo (checked before the work, so nothing of the user's is overwritten)."""
+    check_demo_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make("safe_gym/Bicycle-v0")
     start = time.perf_counter()

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import contextlib
+import math
+import os
 import tempfile
 import time
 from dataclasses import replace
@@ -81,6 +83,8 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)
     if len(shape) != problem.state_dim:
         raise ValueError(f"grid_shape {shape} has {len(shape)} axes for a {problem.state_dim}-D state")
+    if solver == "grid":
+        _check_memory(shape, dtype)
     box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
     grid = Grid(problem.state_box.low, problem.state_box.high, shape, periodic_dims=problem.periodic_dims)
     settings = settings or SolverSettings.with_accuracy(accuracy)
@@ -226,4 +230,18 @@ def _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls,
     integer("n_controls", n_controls, low=1)
     if augment_rounds is not None:
         integer("augment_rounds", augment_rounds, low=0)
+
+
+def _check_memory(shape, dtype) -> None:
+    """Refuse a grid whose solve cannot fit in this machine's memory (about 16 arrays of the
+    grid's size live at once), instead of being killed by the system hours or seconds in."""
+    nodes = math.prod(shape)
+    need = 16 * nodes * torch.empty((), dtype=dtype).element_size()
+    try:
+        have = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):  # platforms without sysconf: no check
+        return
+    if need > have:
+        raise ValueError(f"grid_shape {tuple(shape)} has {nodes:,} nodes: its solve needs about {need / 2**30:,.0f} "
+                         f"GiB, this machine has {have / 2**30:,.0f} GiB; use fewer nodes or solver='deepreach'")
 

@@ -25,7 +25,9 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-__all__ = ["RolloutLog", "fingerprint", "seconds_in"]
+from reach._files import check_file_target, replace_atomically
+
+__all__ = ["RolloutLog", "check_checkpoint", "fingerprint", "seconds_in"]
 
 FORMAT = "safe-gym-rollouts-1"
 
@@ -40,6 +42,23 @@ def fingerprint(settings: dict, *arrays: np.ndarray) -> str:
     return h.hexdigest()
 
 
+def check_checkpoint(path) -> Path:
+    """Refuse, before any rollout, a checkpoint path that is a folder, lies under a file, or holds
+    a file that is not a rollouts file (perhaps the user's: never overwritten)."""
+    path = check_file_target(path, "checkpoint")
+    if path.exists():
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                ours = (f.metadata() or {}).get("format") == FORMAT
+        except Exception as e:  # noqa: BLE001 - not a safetensors file
+            raise ValueError(f"checkpoint {path} exists and is not a rollouts file ({e}); nothing of yours is "
+                             "overwritten: pass another path, or delete it") from None
+        if not ours:
+            raise ValueError(f"checkpoint {path} exists and is not a rollouts file; nothing of yours is "
+                             "overwritten: pass another path, or delete it")
+    return path
+
+
 class RolloutLog:
     """Finished parts ``{k: {name: array}}`` of one set of rollouts, in ``path``."""
 
@@ -51,15 +70,17 @@ class RolloutLog:
         self._unsaved = False
 
     def _read(self) -> dict[int, dict[str, np.ndarray]]:
+        check_file_target(self.path, "checkpoint")
+        if not self.path.exists():
+            return {}
         try:
             with safe_open(str(self.path), framework="pt") as f:
                 meta = f.metadata() or {}
                 names = list(f.keys())
                 tensors = {name: f.get_tensor(name) for name in names}
-        except FileNotFoundError:
-            return {}
-        except Exception:  # noqa: BLE001 - damaged or not ours: redone below, or refused if ours
-            return {}
+        except Exception as e:  # noqa: BLE001 - not a safetensors file: perhaps the user's, never overwritten
+            raise ValueError(f"checkpoint {self.path} exists and is not a rollouts file ({e}); nothing of yours "
+                             "is overwritten: pass another path, or delete it") from None
         if meta.get("format") != FORMAT or meta.get("fingerprint") != self.key:
             raise ValueError(f"{self.path} holds rollouts of another verification (other states, settings or "
                              f"policy); pass another checkpoint file or delete it")
@@ -83,10 +104,9 @@ class RolloutLog:
         tensors = {f"{k}.{name}": torch.from_numpy(a.copy()) for k, part in self.parts.items()
                    for name, a in part.items()}
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp")
         seconds = self.seconds + time.monotonic() - self._started  # every run's time on them
-        save_file(tensors, str(tmp), metadata={"format": FORMAT, "fingerprint": self.key, "seconds": repr(seconds)})
-        os.replace(tmp, self.path)
+        meta = {"format": FORMAT, "fingerprint": self.key, "seconds": repr(seconds)}
+        replace_atomically(self.path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
         self._saved, self._unsaved = time.monotonic(), False
 
 

@@ -5,6 +5,7 @@ default threshold."""
 from __future__ import annotations
 
 import copy
+import math
 import pickle
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -15,10 +16,10 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta
+from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta, zero_violation_samples
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
-from safe_gym.rollout_log import RolloutLog, fingerprint, seconds_in
+from safe_gym.rollout_log import RolloutLog, check_checkpoint, fingerprint, seconds_in
 from safe_gym.validate import env_instance, integer, number
 
 __all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
@@ -255,8 +256,10 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     step, "paper" every 2.5 ms (rounded to black-box steps) from V at the
     rollout's time-to-go, T - t (the paper's verification, METHOD.md 6.2; envs
     with a closed-form black box and values with time, DeepReach's, only).
-    The certificate's threshold becomes delta at the smallest epsilon, its
-    epsilon and beta are set, and every result is kept in its provenance.
+    The certificate's threshold becomes delta at the smallest epsilon (0 where no rollout
+    fails above any V, delta = -inf), its epsilon and beta are set, and every result is
+    kept in its provenance. Too few samples to certify an epsilon raise ValueError before
+    any rollout (or after them, under the conditional rule), the certificate unchanged.
     ``falls`` (envs that report ``info["fell"]``, rolled out through env copies):
     "violation" counts a fall as unsafe whatever V (the env's failure);
     "margin" judges the rollout by l alone (the paper's failure set).
@@ -284,10 +287,14 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     beta = number("beta", beta, low=0, high=1, low_open=True, high_open=True)
     if rollout_seconds is not None:
         number("rollout_seconds", rollout_seconds, low=0)
+    if checkpoint is not None:
+        check_checkpoint(checkpoint)
     if rule not in RULES:
         raise ValueError(f"rule must be one of {RULES}, got {rule!r}")
     for eps in epsilons:  # checked before the rollouts, not after them
-        max_violations(1, eps, beta)
+        if max_violations(n_samples, eps, beta) < 0:
+            raise ValueError(f"n_samples={n_samples} cannot certify epsilon={eps:g} at beta={beta:g}: even 0 "
+                             f"violations need {zero_violation_samples(eps, beta):,} samples")
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     started = time.perf_counter()
@@ -308,7 +315,13 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
         started -= rollout_seconds or 0.0
     results = [select_delta(values.numpy(), costs.numpy(), eps, beta, rule) for eps in epsilons]
     strictest = min(results, key=lambda r: r.epsilon)
-    cert.threshold, cert.epsilon, cert.beta = float(strictest.delta), strictest.epsilon, beta
+    if strictest.delta == math.inf:  # the conditional rule's count can fall short: keep the old threshold
+        raise ValueError(f"too few of the {n_samples:,} samples counted under rule={rule!r} to certify "
+                         f"epsilon={strictest.epsilon:g}: the certificate is left as it was; verify with more samples")
+    # No violation above any V (delta = -inf): every sampled state is certified; the filter keeps
+    # the value's own safe set, V >= 0, rather than a threshold that would never intervene.
+    threshold = 0.0 if strictest.delta == -math.inf else float(strictest.delta)
+    cert.threshold, cert.epsilon, cert.beta = threshold, strictest.epsilon, beta
     cert.provenance["verification"] = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps,
                                        "falls": falls, "guard": int(guard),
                                        "seconds": time.perf_counter() - started,

@@ -92,7 +92,7 @@ def test_check_and_help():
 
 def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_path):
     out = tmp_path / "grid.cert"
-    printed = safe_gym_cli("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "2000",
+    printed = safe_gym_cli("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "3000",
                            "--epsilon", "0.01", "--grid-policy", "3", "-o", str(out))
     assert "written to" in printed
     manifest = json.loads((out / "manifest.json").read_text())
@@ -114,7 +114,7 @@ def test_verify_with_the_grid_policy_writes_a_second_certificate(cert_dir, tmp_p
 
 def test_verify_keeps_its_rollouts_in_a_checkpoint(cert_dir, tmp_path):
     kept = tmp_path / "rollouts.safetensors"
-    args = ("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "1500", "--epsilon", "0.01",
+    args = ("verify", "bicycle", "--certificate", str(cert_dir), "--samples", "2500", "--epsilon", "0.01",
             "--checkpoint", str(kept), "-o")
     first = safe_gym_cli(*args, str(tmp_path / "a.cert"))
     assert kept.exists()

@@ -119,6 +119,7 @@ COMPUTE_CASES = {
     "grid-two-nodes": (dict(grid_shape=(2, 7, 5, 7, 5)), ValueError, r"grid_shape\[0\]"),
     "grid-rank": (dict(grid_shape=(7, 7)), ValueError, "2 axes for a 5-D state"),
     "grid-text": (dict(grid_shape="77575"), TypeError, "grid_shape"),
+    "grid-beyond-memory": (dict(grid_shape=(100_000, 100_000, 5, 7, 5)), ValueError, "GiB, this machine has"),
     "horizon-nan": (dict(horizon=NAN), ValueError, "horizon"),
     "horizon-negative": (dict(horizon=-1.0), ValueError, "horizon"),
     "method-unknown": (dict(method="ham-xx"), ValueError, "unknown method"),
@@ -277,7 +278,7 @@ def test_the_cli_refuses_bad_values_as_it_parses(capsys, argv):
         main(argv)
     assert done.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err[-1].startswith(f"safe-gym {argv[0]}: error: argument")
+    assert len(err) == 1 and err[0].startswith(f"safe-gym {argv[0]}: error: argument"), err
 
 
 def test_debug_shows_the_traceback_and_version_prints(capsys):
@@ -299,6 +300,83 @@ def test_every_option_has_help_and_shows_its_default():
         text = sub.format_help()
         for action in sub._actions:
             assert action.help, f"{name} {action.option_strings or action.dest} has no help"
-            if action.option_strings and action.default not in (None, False, True, "==SUPPRESS=="):
+            shown = action.default is not None and not isinstance(action.default, bool)  # 0 is shown, False not
+            if action.option_strings and shown and action.default != "==SUPPRESS==":
                 assert "default" in (action.help or "") or f"(default: {action.default}" in " ".join(
                     text.split()), f"{name} {action.option_strings} hides its default {action.default!r}"
+
+
+# -- what a new user's try found (nothing of theirs lost, nothing written that load refuses) --
+
+def test_too_few_samples_are_refused_before_any_rollout(saved, capsys):
+    cert = Certificate.load(saved, env=bike())
+    before = (cert.threshold, cert.epsilon)
+    with pytest.raises(ValueError, match="cannot certify epsilon=0.01 at beta=1e-10"):
+        safe_gym.verify_certificate(cert, bike(), 1000, progress=False)
+    assert (cert.threshold, cert.epsilon) == before
+    assert "even 0 violations need 2,292 samples" in one_line_error(
+        capsys, ["verify", "bicycle", "--certificate", str(saved), "--samples", "1000"], "verify")
+    assert Certificate.load(saved).threshold == before[0]  # the input untouched
+
+
+def test_a_certificate_load_would_refuse_is_never_written(small_certificate, tmp_path):
+    import copy
+
+    bad = copy.copy(small_certificate)
+    bad.threshold = math.inf
+    with pytest.raises(ValueError, match="threshold must be a finite number"):
+        bad.save(tmp_path / "inf.cert")
+    with pytest.raises(TypeError, match="overwrite must be True or False"):
+        small_certificate.save(tmp_path / "c.cert", overwrite="no")
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "empty").mkdir()  # an empty folder holds nothing to lose
+    assert Certificate.load(small_certificate.save(tmp_path / "empty")).threshold == small_certificate.threshold
+
+
+@pytest.mark.parametrize("command", ["verify", "certify"])
+def test_a_checkpoint_path_holding_the_users_file_is_refused_and_kept(saved, tmp_path, capsys, command):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my important notes")
+    sibling = tmp_path / "r.st.tmp"
+    sibling.write_text("mine too")
+    tail = ["--samples", "3000", "--epsilon", "0.01", "-o", str(tmp_path / "v.cert")] if command == "verify" else \
+        ["--grid", "5", "5", "5", "5", "5", "--no-verify", "-o", str(tmp_path / "v.cert")]
+    head = [command, "bicycle"] + (["--certificate", str(saved)] if command == "verify" else [])
+    assert "not a" in one_line_error(capsys, head + ["--checkpoint", str(notes)] + tail, command)
+    assert notes.read_text() == "my important notes"
+    assert "is a folder" in one_line_error(capsys, head + ["--checkpoint", str(tmp_path)] + tail, command)
+    assert main(head + ["--checkpoint", str(tmp_path / "r.st")] + tail) == 0  # a new file: written
+    assert sibling.read_text() == "mine too" and (tmp_path / "r.st").is_file()
+
+
+def test_the_demo_refuses_a_folder_of_the_users_before_any_work(tmp_path, capsys):
+    mine = tmp_path / "dd"
+    mine.mkdir()
+    (mine / "report.md").write_text("MY REPORT")
+    assert "nothing of yours is overwritten" in one_line_error(capsys, ["demo", "-o", str(mine)], "demo")
+    assert (mine / "report.md").read_text() == "MY REPORT"
+
+
+def test_the_cli_prints_warnings_in_one_line_and_takes_debug_anywhere(saved, capsys):
+    table = ["evaluate", "bicycle", "--certificate", str(saved), "--episodes", "1", "--format", "json",
+             "--threshold=-5"]
+    assert main(table) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [e for e in err if e.startswith("safe-gym evaluate: warning: ")] and err
+    from safe_gym.cli import UsageError
+
+    with pytest.raises(UsageError):
+        main(["--debug", "evaluate", "bicycle", "--certificate", "/nowhere/c.cert"])
+
+
+def test_a_manifest_without_a_problem_table_says_so(saved, tmp_path):
+    from safe_gym.certificate_files import manifest_hash
+
+    copy = tmp_path / "c.cert"
+    shutil.copytree(saved, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    manifest["problem"] = None
+    manifest["manifest_sha256"] = manifest_hash(manifest)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(ValueError, match="problem must be a table"):
+        Certificate.load(copy)

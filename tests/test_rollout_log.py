@@ -23,8 +23,14 @@ def test_the_log_keeps_parts_and_refuses_another_fingerprint(tmp_path):
     assert seconds_in(path) >= 0.0 and seconds_in(tmp_path / "none") is None
     with pytest.raises(ValueError, match="another verification"):
         RolloutLog(path, "abd", n_parts=3)
-    path.write_bytes(b"not a safetensors file")  # never written whole: redone, not trusted
-    assert RolloutLog(path, "abc", n_parts=3).parts == {}
+    path.write_bytes(b"my notes")  # not a rollouts file: perhaps the user's, refused and kept
+    with pytest.raises(ValueError, match="not a rollouts file"):
+        RolloutLog(path, "abc", n_parts=3)
+    assert path.read_bytes() == b"my notes"
+    with pytest.raises(ValueError, match="is a folder"):
+        RolloutLog(tmp_path, "abc", n_parts=3)
+    with pytest.raises(ValueError, match="is a file"):
+        RolloutLog(path / "r.safetensors", "abc", n_parts=3)
 
 
 class Stopped(Exception):

@@ -8,14 +8,14 @@ from pathlib import Path
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import load_file, save_file
 
+from envs._files import replace_atomically
+
 
 def save_arrays(path, arrays: dict, meta: dict) -> None:
     """numpy arrays and a JSON-able header, via a temporary file renamed into place."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(arrays, str(tmp), metadata={"meta": json.dumps(meta)})
-    tmp.replace(path)
+    replace_atomically(path, lambda tmp: save_file(arrays, str(tmp), metadata={"meta": json.dumps(meta)}))
 
 
 def load_arrays(path, what: str, needed: tuple[str, ...]) -> tuple[dict, dict]:

@@ -45,7 +45,6 @@ import functools
 import inspect
 import json
 import math
-import os
 import time
 from pathlib import Path
 
@@ -54,6 +53,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from tqdm import tqdm
 
+from envs._files import replace_atomically
 from envs.quadruped import mirror
 from envs.quadruped.body import ACTION_DIM, PROPRIO_DIM
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW, COMMAND_MIXES, FRAMES, YAW_WEIGHT, LocomotionEnv
@@ -95,9 +95,8 @@ def save_checkpoint(path: Path, model, meta: dict) -> None:
         tensors[f"{name}.count"] = torch.tensor([float(rms.count)], dtype=torch.float64)
     header = {"meta": json.dumps({**meta, "num_timesteps": int(model.num_timesteps)}),
               "param_groups": json.dumps(opt["param_groups"])}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp), metadata=header)
-    os.replace(tmp, path)
+    replace_atomically(path, lambda tmp: save_file({k: v.contiguous() for k, v in tensors.items()}, str(tmp),
+                                                   metadata=header))
 
 
 def load_checkpoint(path: Path, model, meta: dict, weights_only: bool = False) -> None:

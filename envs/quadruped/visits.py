@@ -26,6 +26,7 @@ from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 from tqdm import tqdm
 
+from envs._files import replace_atomically
 from envs.quadruped.body import FULL_DIM
 from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import POLICY_FILE, LowLevelPolicy
@@ -75,10 +76,9 @@ def _run_chunk(args) -> tuple[int, int]:
                 break
     arrays = {"full": np.stack(states), "next": np.stack(nexts), "fell": np.array(fells, np.uint8),
               "command": np.stack(current)}
-    tmp = path.with_name(path.name + ".tmp")
     seconds = f"{time.perf_counter() - started:.3f}"  # the chunk's own clock survives a resumed collection
-    save_file(arrays, str(tmp), metadata={"fingerprint": settings["fingerprint"], "seconds": seconds})
-    tmp.replace(path)
+    meta = {"fingerprint": settings["fingerprint"], "seconds": seconds}
+    replace_atomically(path, lambda tmp: save_file(arrays, str(tmp), metadata=meta))
     return chunk, len(states)
 
 
@@ -100,9 +100,8 @@ def collect_visits(out_dir, n_chunks: int = 40, runs_per_chunk: int = 5, steps_p
         if old["fingerprint"] != settings["fingerprint"]:
             raise ValueError(f"{out_dir} holds a collection with other settings; use another directory")
     else:
-        tmp = manifest.with_name("manifest.json.tmp")
-        tmp.write_text(json.dumps({"fingerprint": settings["fingerprint"], "n_chunks": n_chunks}))
-        tmp.replace(manifest)
+        text = json.dumps({"fingerprint": settings["fingerprint"], "n_chunks": n_chunks})
+        replace_atomically(manifest, lambda tmp: tmp.write_text(text))
     jobs = [(str(out_dir), c, settings) for c in range(n_chunks)]
     bar = tqdm(total=n_chunks, disable=not progress, desc="visits", unit="chunk")
     with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as pool:

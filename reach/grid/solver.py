@@ -29,6 +29,7 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from reach._digest import tensor_digest
+from reach._files import check_file_target, replace_atomically
 from reach.grid.grid import Grid
 from reach.grid.upwind import BOUNDARIES, SCHEMES
 from reach.grid.value import GridValue
@@ -224,19 +225,21 @@ def _save_checkpoint(path, fingerprint, values, tau, steps, slices) -> None:
     tensors.update({f"slice_{i}": v.detach().cpu().contiguous() for i, (_, v) in enumerate(slices)})
     meta = {"fingerprint": fingerprint, "tau": repr(tau), "steps": str(steps),
             "slice_times": json.dumps([t for t, _ in slices])}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=meta)
-    os.replace(tmp, path)  # atomic: a crash leaves the old checkpoint or the new one
+    replace_atomically(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))  # old or new, never half
 
 
 def _load_checkpoint(path, fingerprint, device):
-    path = Path(path)
+    path = check_file_target(path, "checkpoint")
     if not path.exists():
         return None
     from safetensors import safe_open
 
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+    except Exception as e:  # noqa: BLE001 - not a safetensors file: perhaps the user's, never overwritten
+        raise ValueError(f"checkpoint {path} exists and is not a solver checkpoint ({e}); nothing of yours is "
+                         "overwritten: pass another path, or delete it") from None
     if meta.get("fingerprint") != fingerprint:
         raise ValueError(f"checkpoint {path} belongs to another solve (grid, settings, horizon, l or the "
                          f"Hamiltonian differ); delete it or pass another path")

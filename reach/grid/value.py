@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import json
 import os
-from pathlib import Path
 
 import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
 from reach._checks import as_batch
+from reach._files import replace_atomically
 from reach.grid.grid import Grid
 from reach.grid.upwind import first_order
 
@@ -109,10 +109,7 @@ class GridValue:
             tensors["slices"] = self.slices.detach().cpu().contiguous()
         meta = {"format": FORMAT, "grid": json.dumps(self.grid.to_json()), "horizon": repr(self.horizon),
                 "slice_times": json.dumps(self.slice_times), "info": json.dumps(self.info)}
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        save_file(tensors, str(tmp), metadata=meta)
-        os.replace(tmp, path)
+        replace_atomically(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
     @classmethod
     def load(cls, path: str | os.PathLike, device=None) -> GridValue:
