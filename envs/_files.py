@@ -25,6 +25,8 @@ def replace_atomically(path, write: Callable[[Path], object]) -> Path:
         mask = os.umask(0)
         os.umask(mask)
         os.chmod(tmp, 0o666 & ~mask)  # mkstemp's 0600 would differ from the user's other files
+        with open(tmp, "rb") as handle:  # on disk before the rename makes it the file
+            os.fsync(handle.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(OSError):

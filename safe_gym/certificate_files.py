@@ -1,8 +1,8 @@
 """Certificate folders on disk: written crash-safely, never over what is not a certificate,
 recovered after an interrupted replacement, and read back as checked data.
 
-A save writes a complete new folder beside the target (``.<name>.<random>.new``), then swaps
-it in with two renames: the old certificate to ``.<name>.<random>.old``, the new one to the
+A save writes a complete new folder beside the target (``.<name>.<random>.safe-gym-new``), then
+swaps it in with two renames: the old certificate to ``.<name>.<random>.safe-gym-old``, the new one to the
 target. A process killed at any step leaves the target holding the old certificate or the new
 one, or (between the two renames) neither but both beside it; ``locate`` finds that case and
 renames the newest complete one back into place. The manifest's SHA-256 sums detect damage,
@@ -31,7 +31,8 @@ __all__ = ["FORMAT", "MANIFEST", "check_target", "is_certificate", "locate", "re
 
 FORMAT = "safe-gym/certificate/1"
 MANIFEST = "manifest.json"
-_LEFTOVER = r"\.{name}\.[A-Za-z0-9_]{{8}}\.(new|old|probe)"  # mkdtemp's 8 random characters
+_LEFTOVER = r"\.{name}\.[A-Za-z0-9_]{{8}}\.safe-gym-(new|old|probe)"  # mkdtemp's 8 random characters
+CERTIFICATE_FILES = {MANIFEST, "value.safetensors", "h_net.safetensors", "u_net.safetensors"}
 
 
 def is_certificate(path: Path) -> bool:
@@ -44,13 +45,18 @@ def is_certificate(path: Path) -> bool:
         return False
 
 
-def check_target(path, overwrite: bool = False) -> Path:
+def check_target(path, overwrite: bool = False, *, writing: Path | None = None) -> Path:
     """Raise before any work unless a certificate can be written at ``path``: nothing there, or
     (with ``overwrite``) a certificate, inside a folder this process may write."""
     path = Path(path)
-    if path.is_dir() and not path.is_symlink() and not any(path.iterdir()):
+    if path.is_symlink():
+        raise FileExistsError(f"{path} is a symbolic link: give the folder it points to, or another path")
+    if path.is_dir() and not any(path.iterdir()):
         pass  # an empty folder holds nothing to lose: the certificate takes its place
-    elif path.exists() or path.is_symlink():
+    elif not path.exists() and not overwrite and any(_intact(p) for p in _leftovers(path) if p != writing):
+        raise FileExistsError(f"a save to {path} was interrupted and left a certificate beside it: load it "
+                              "(Certificate.load recovers it) or pass overwrite=True (CLI: --overwrite)")
+    elif path.exists():
         if not is_certificate(path):
             what = "a file" if path.is_file() else "a folder that is not a certificate (or holds other files)"
             raise FileExistsError(f"{path} is {what}: a certificate is written only to a new path or over a "
@@ -64,7 +70,7 @@ def check_target(path, overwrite: bool = False) -> Path:
     if not ancestor.is_dir():
         raise NotADirectoryError(f"cannot write {path}: {ancestor} is a file")
     try:  # a real probe: os.access says yes to root everywhere, /proc included
-        os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".probe", dir=ancestor))
+        os.rmdir(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".safe-gym-probe", dir=ancestor))
     except OSError as e:
         raise PermissionError(f"cannot write {path}: {ancestor} does not take new folders ({e.strerror})") from None
     return path
@@ -77,14 +83,14 @@ def write(path, fill: Callable[[Path], dict], *, overwrite: bool = False) -> Pat
         raise TypeError(f"overwrite must be True or False, got {overwrite!r}")
     path = check_target(path, overwrite)
     path.parent.mkdir(parents=True, exist_ok=True)
-    new = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".new", dir=path.parent))
+    new = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".safe-gym-new", dir=path.parent))
     try:
         manifest = fill(new)
         _check_contents(path, manifest)  # what load would refuse is never written
         manifest["manifest_sha256"] = manifest_hash(manifest)
         (new / MANIFEST).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
         _settle(new)
-        check_target(path, overwrite)  # again: something may have appeared while the files were written
+        check_target(path, overwrite, writing=new)  # again: something may have appeared meanwhile
         _swap(new, path)
     except BaseException:
         shutil.rmtree(new, ignore_errors=True)
@@ -92,6 +98,18 @@ def write(path, fill: Callable[[Path], dict], *, overwrite: bool = False) -> Pat
     for leftover in _leftovers(path):  # of saves interrupted before this one
         shutil.rmtree(leftover, ignore_errors=True)
     return path
+
+
+def _ours(folder: Path) -> bool:
+    """A leftover this module made: nothing in it but a certificate's files (a probe: nothing)."""
+    try:
+        names = {p.name for p in folder.iterdir()}
+    except OSError:
+        return False
+    if folder.name.endswith("probe"):
+        return not names
+    partial = re.compile(r"\.(value|h_net|u_net)\.safetensors\.[A-Za-z0-9_]{8}\.tmp")  # a write cut short
+    return all(n in CERTIFICATE_FILES or partial.fullmatch(n) for n in names)
 
 
 def locate(path) -> Path:
@@ -103,12 +121,13 @@ def locate(path) -> Path:
     if not complete:
         raise FileNotFoundError(f"no certificate at {path}")
     # The save wrote its new folder completely before the first rename: prefer it.
-    best = max(complete, key=lambda p: (p.suffix == ".new", p.stat().st_mtime))
+    best = max(complete, key=lambda p: (p.name.endswith("new"), p.stat().st_mtime))
     try:
         os.rename(best, path)
-    except OSError:  # a read-only place: read it where it is
-        return best
-    warnings.warn(f"{path}: recovered the certificate of an interrupted save ({best.suffix[1:]} version)",
+    except OSError:  # another process recovered it first, or a read-only place: read it where it is
+        return path if path.exists() else best
+    warnings.warn(f"{path}: recovered the certificate of an interrupted save ({best.name.rsplit('-', 1)[1]} "
+                  "version)",
                   stacklevel=3)
     return path
 
@@ -133,6 +152,9 @@ def read_manifest(path: Path) -> dict:
         if not (path / name).is_file() or sha256(path / name) != digest:
             raise ValueError(f"{path}/{name} is missing, truncated or edited: its SHA-256 does not match")
         _check_tensors(path / name)
+    unlisted = sorted({p.name for p in path.iterdir()} - set(files) - {MANIFEST})
+    if unlisted:  # a file the manifest does not name would be read unchecked (a u_net dropped in)
+        raise ValueError(f"{path} holds files its manifest does not name ({', '.join(unlisted)}): not loaded")
     _check_contents(path, manifest)
     return manifest
 
@@ -159,12 +181,12 @@ def _swap(new: Path, path: Path) -> None:
         os.rename(new, path)
         _sync_dir(path.parent)
         return
-    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".old", dir=path.parent))
+    old = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".safe-gym-old", dir=path.parent))
     os.rmdir(old)  # the name is reserved; the rename takes it
     os.rename(path, old)
     os.rename(new, path)
     _sync_dir(path.parent)
-    shutil.rmtree(old)
+    shutil.rmtree(old, ignore_errors=True)  # the new certificate is in place: a stale copy is no failure
 
 
 def _settle(folder: Path) -> None:
@@ -195,7 +217,8 @@ def _leftovers(path: Path) -> list[Path]:
     pattern = re.compile(_LEFTOVER.format(name=re.escape(path.name)))
     if not path.parent.is_dir():
         return []
-    return [p for p in path.parent.iterdir() if pattern.fullmatch(p.name) and p.is_dir()]
+    return [p for p in path.parent.iterdir()
+            if pattern.fullmatch(p.name) and p.is_dir() and not p.is_symlink() and _ours(p)]
 
 
 def _intact(folder: Path) -> bool:

@@ -24,6 +24,9 @@ ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0", "slipcar": "safe_gym/SlipCar-v0
                "quadruped": "safe_gym/Quadruped-v0"}
 
 
+SB3_ALGORITHMS = ("a2c", "ddpg", "dqn", "ppo", "sac", "td3")
+
+
 class UsageError(Exception):
     """A mistake in the command line: said in one line, exit status 2."""
 
@@ -44,6 +47,8 @@ def _make(name: str, **kwargs) -> gym.Env:
                          "Gymnasium id") from None
     except TypeError as e:  # the env's constructor refused a keyword of --env-kwargs
         raise UsageError(f"{env_id} does not take --env-kwargs {json.dumps(kwargs)}: {e}") from None
+    except ImportError as e:  # a "module:Env-v0" id whose module is not installed
+        raise UsageError(f"env {name!r}: {e}") from None
 
 
 def _env_kwargs(text: str | None) -> dict:
@@ -61,10 +66,14 @@ def _load_agent(spec: str):
     is loaded by SB3, which unpickles it: an agent file is code, unlike a certificate."""
     if spec in ("random", "goal"):
         return spec
-    algo, _, path = spec.rpartition(":") if ":" in spec and not spec.startswith("/") else ("ppo", "", spec)
+    prefix, sep, rest = spec.partition(":")  # "sac:model.zip"; "C:\\m\\model.zip" is a path
+    algo, path = (prefix, rest) if sep and prefix.lower() in SB3_ALGORITHMS else ("ppo", spec)
     if not Path(path).is_file() and not Path(path + ".zip").is_file():
         raise UsageError(f"--agent {spec}: no file {path}; give random, goal, or an SB3 model file")
-    import stable_baselines3
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise UsageError(f"--agent {spec}: agent files need Stable-Baselines3: pip install 'safe-gym[sb3]'") from None
 
     cls = getattr(stable_baselines3, algo.upper(), None)
     if cls is None or not isinstance(cls, type) or not hasattr(cls, "load"):

@@ -12,6 +12,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 import gymnasium as gym
+import numpy as np
 import torch
 
 from reach.dataset import collect
@@ -79,7 +80,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         problem_overrides["horizon"] = horizon  # an env that states none: the problem's, for every binding too
     problem = problem_from_env(env, **problem_overrides)
     horizon = float(horizon if horizon is not None else problem.horizon)
-    shape = tuple(int(n) for n in grid_shape) if grid_shape else tuple(
+    shape = tuple(int(n) for n in grid_shape) if grid_shape is not None else tuple(
         getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)
     if len(shape) != problem.state_dim:
         raise ValueError(f"grid_shape {shape} has {len(shape)} axes for a {problem.state_dim}-D state")
@@ -220,7 +221,7 @@ def _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls,
     if verify not in (True, False, "auto"):
         raise ValueError(f"verify must be True, False or 'auto', got {verify!r}")
     if grid_shape is not None:
-        if isinstance(grid_shape, (str, bytes)) or not hasattr(grid_shape, "__len__"):
+        if isinstance(grid_shape, (str, bytes)) or np.ndim(grid_shape) != 1:
             raise TypeError(f"grid_shape must be a sequence of node counts, got {grid_shape!r}")
         for i, n in enumerate(grid_shape):
             integer(f"grid_shape[{i}] (nodes)", n, low=3)

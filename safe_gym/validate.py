@@ -21,9 +21,13 @@ def number(name: str, value, *, low: float | None = None, high: float | None = N
 
     A bool, a string or None is a TypeError (``True`` is not a threshold); NaN, an infinity or a
     number outside the bounds a ValueError."""
+    value = _scalar(value)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be a number, got {type(value).__name__} {value!r}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an int beyond any float
+        x = math.inf
     if not math.isfinite(x):
         raise ValueError(f"{name} must be a finite number, got {value!r}")
     if (low is not None and (x < low or (low_open and x == low))) or \
@@ -34,6 +38,7 @@ def number(name: str, value, *, low: float | None = None, high: float | None = N
 
 def integer(name: str, value, *, low: int | None = None, high: int | None = None) -> int:
     """``value`` as an int inside [low, high], else raise; 7.0 is accepted, 7.5 and True are not."""
+    value = _scalar(value)
     if isinstance(value, bool) or not isinstance(value, numbers.Real):
         raise TypeError(f"{name} must be an integer, got {type(value).__name__} {value!r}")
     if not isinstance(value, numbers.Integral) and not (math.isfinite(value) and float(value).is_integer()):
@@ -50,6 +55,14 @@ def env_instance(name: str, env) -> gym.Env:
         return env
     hint = f" (make it first: gym.make({env!r}))" if isinstance(env, str) else ""
     raise TypeError(f"{name} must be a gymnasium.Env{hint}, got {type(env).__name__}")
+
+
+def _scalar(value):
+    """A 0-d numpy array or a one-element torch tensor as its Python number (a bool stays a
+    bool, and is refused); anything else as it is."""
+    if hasattr(value, "item") and getattr(value, "ndim", None) == 0:
+        return value.item()
+    return value
 
 
 def _interval(low, high, low_open, high_open) -> str:

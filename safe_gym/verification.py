@@ -280,7 +280,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     env_instance("env", env)
     n_samples, seed, guard = integer("n_samples", n_samples, low=1), integer("seed", seed, low=0), \
         integer("guard (control periods)", guard, low=0)
-    if isinstance(epsilons, (int, float)) or not epsilons:
+    if np.ndim(epsilons) != 1 or len(epsilons) == 0:
         raise ValueError(f"epsilons must be a non-empty sequence of rates in (0, 1), got {epsilons!r}")
     epsilons = tuple(number(f"epsilons[{i}]", e, low=0, high=1, low_open=True, high_open=True)
                      for i, e in enumerate(epsilons))

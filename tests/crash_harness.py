@@ -3,7 +3,7 @@
 A step is a call of one of ``STEPS`` (renames, removals, mode changes, fsyncs, folder
 creation, the value file's and the manifest's writes, and whatever they call of each other)
 made while the save runs. ``steps_of`` records them; ``killed_at(save, k)`` forks a child that
-runs the save and SIGKILLs itself just before its k-th step, as a power cut or an OOM kill
+runs the save and SIGKILLs itself just before its k-th step, as an OOM kill or a kill -9
 would stop it. Used by tests/test_certificate_files.py and bench/reliability.py.
 """
 

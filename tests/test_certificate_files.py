@@ -59,11 +59,46 @@ def test_a_failed_save_leaves_nothing_and_spares_siblings(tmp_path):
 
 
 def test_files_of_a_certificate_share_one_mode(tmp_path):
+    import os
+
     cert = tiny(0.1).save(tmp_path / "c.cert")
-    modes = {p.stat().st_mode & 0o777 for p in cert.iterdir()}
-    assert len(modes) == 1 and modes.pop() & 0o444 == 0o444  # readable, like any file the user writes
+    mask = os.umask(0)
+    os.umask(mask)
+    assert {p.stat().st_mode & 0o777 for p in cert.iterdir()} == {0o666 & ~mask}  # like any file the user writes
+    assert cert.stat().st_mode & 0o777 == 0o777 & ~mask  # not mkdtemp's 0700
 
 
+def test_only_a_saves_own_leftovers_are_cleared_or_recovered(tmp_path):
+    """A folder of the user's named like a leftover is neither deleted nor put in place."""
+    backup = tmp_path / ".mine.cert.20240501.safe-gym-old"
+    backup.mkdir()
+    (backup / "thesis.tex").write_text("mine")
+    tiny(0.1).save(tmp_path / "mine.cert")
+    assert (backup / "thesis.tex").read_text() == "mine"
+    with pytest.raises(FileNotFoundError):
+        Certificate.load(tmp_path / "other.cert")
+    (tmp_path / "mine.cert" / "u_net.safetensors").write_bytes(b"dropped in")  # never read unchecked
+    with pytest.raises(ValueError, match="does not name"):
+        Certificate.load(tmp_path / "mine.cert")
+
+
+def test_a_save_over_an_interrupted_swap_needs_overwrite(tmp_path):
+    target = tiny(0.1).save(tmp_path / "c.cert")
+    target.rename(tmp_path / ".c.cert.abcd1234.safe-gym-old")  # killed between the two renames
+    with pytest.raises(FileExistsError, match="interrupted"):
+        tiny(0.2).save(target)
+    assert tiny(0.2).save(target, overwrite=True) and Certificate.load(target).threshold == 0.2
+
+
+def test_a_symbolic_link_is_refused(tmp_path):
+    real = tiny(0.1).save(tmp_path / "real.cert")
+    (tmp_path / "link.cert").symlink_to(real)
+    with pytest.raises(FileExistsError, match="symbolic link"):
+        tiny(0.2).save(tmp_path / "link.cert", overwrite=True)
+    assert Certificate.load(real).threshold == 0.1
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="the crash test forks")
 def test_a_save_killed_at_any_step_leaves_the_old_or_the_new_certificate(tmp_path):
     """Kill the replacement of a certificate (threshold 0.1 -> 0.2) just before each of its
     filesystem steps: the path then loads, as one of the two, every time."""
@@ -90,8 +125,8 @@ def test_a_save_killed_at_any_step_leaves_the_old_or_the_new_certificate(tmp_pat
 def test_an_interrupted_swap_is_recovered_on_load(tmp_path):
     """Between the two renames no folder is at the path; load puts the new one back."""
     target = tiny(0.1).save(tmp_path / "c.cert")
-    new = tiny(0.2).save(tmp_path / ".c.cert.abcd1234.new")
-    target.rename(tmp_path / ".c.cert.efgh5678.old")
+    new = tiny(0.2).save(tmp_path / ".c.cert.abcd1234.safe-gym-new")
+    target.rename(tmp_path / ".c.cert.efgh5678.safe-gym-old")
     with pytest.warns(UserWarning, match="recovered"):
         assert Certificate.load(target).threshold == 0.2
     assert target.is_dir() and not new.exists()

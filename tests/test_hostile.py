@@ -380,3 +380,19 @@ def test_a_manifest_without_a_problem_table_says_so(saved, tmp_path):
     (copy / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(ValueError, match="problem must be a table"):
         Certificate.load(copy)
+
+
+def test_what_a_review_found_is_one_line_or_accepted(small_certificate, tmp_path, capsys):
+    import torch
+
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    argv = ["certify", "bicycle", "--solver", "deepreach", "--iterations", "2", "--width", "8", "--points", "16",
+            "--no-verify", "--checkpoint", str(notes), "-o", str(tmp_path / "x")]
+    assert "not a training checkpoint" in one_line_error(capsys, argv, "certify") and notes.read_text() == "mine"
+    assert "No module named" in one_line_error(capsys, ["certify", "nosuchmodule:Env-v0", "-o",
+                                                        str(tmp_path / "y")], "certify")
+    for threshold in (np.array(0.6), torch.tensor(0.6), np.float32(0.6)):  # numbers in numpy's and torch's clothes
+        assert SafetyFilterWrapper(bike(), small_certificate, threshold=threshold).threshold == pytest.approx(0.6)
+    with pytest.raises(ValueError, match="epsilons"):
+        safe_gym.verify_certificate(small_certificate, bike(), 3000, epsilons=np.array([]))

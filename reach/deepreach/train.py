@@ -30,6 +30,7 @@ from pathlib import Path
 import torch
 from tqdm.auto import tqdm
 
+from reach._files import check_file_target
 from reach.deepreach.value import NeuralValue, input_dim
 from reach.hamiltonian.base import Hamiltonian
 from reach.nets import SIREN
@@ -164,6 +165,8 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     tag = json.dumps({"settings": _tagged(s), "value_scale": scale, "box": [problem.state_box.low,
                       problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
     state = {"iteration": 0, "losses": [], "seconds": 0.0}
+    if checkpoint is not None:
+        check_file_target(checkpoint, "checkpoint")  # before the training, not at its first save
     if checkpoint is not None and Path(checkpoint).exists():
         state, extra = load_checkpoint(checkpoint, tag, net, opt)
         gen.set_state(extra["generator"].to(gen.get_state().device))
