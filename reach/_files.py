@@ -45,3 +45,16 @@ def check_file_target(path, what: str) -> Path:
     if not ancestor.is_dir():
         raise ValueError(f"{what} {path} cannot be written: {ancestor} is a file")
     return path
+
+
+def checkpoint_metadata(path, what: str) -> dict:
+    """The header of the safetensors checkpoint ``path``; a file of another kind (perhaps the
+    user's) is a ValueError, so that it is never overwritten."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return f.metadata() or {}
+    except Exception as e:  # noqa: BLE001 - whatever the reader raises: not a safetensors file
+        raise ValueError(f"checkpoint {path} exists and is not a {what} ({e}); nothing of yours is overwritten: "
+                         "pass another path, or delete it") from None

@@ -18,7 +18,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from reach._digest import tensor_digest
-from reach._files import check_file_target, replace_atomically
+from reach._files import check_file_target, checkpoint_metadata, replace_atomically
 
 __all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint"]
 
@@ -155,15 +155,9 @@ def save_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer
 def load_checkpoint(path, tag: str, model: nn.Module, opt: torch.optim.Optimizer) -> tuple[dict, dict]:
     """Restore ``save_checkpoint``'s model and optimiser in place; returns (state, extra).
     Raises ValueError if the file belongs to another training."""
-    from safetensors import safe_open
 
     path = check_file_target(path, "checkpoint")
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-    except Exception as e:  # noqa: BLE001 - not a safetensors file: perhaps the user's, never overwritten
-        raise ValueError(f"checkpoint {path} exists and is not a training checkpoint ({e}); nothing of yours is "
-                         "overwritten: pass another path, or delete it") from None
+    meta = checkpoint_metadata(path, "training checkpoint")
     if meta.get("tag") != tag:
         raise ValueError(f"checkpoint {path} belongs to another training (settings or data differ); "
                          f"delete it or pass another path")

@@ -25,7 +25,7 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 
-from reach._files import check_file_target, replace_atomically
+from reach._files import check_file_target, checkpoint_metadata, replace_atomically
 
 __all__ = ["RolloutLog", "check_checkpoint", "fingerprint", "seconds_in"]
 
@@ -47,13 +47,7 @@ def check_checkpoint(path) -> Path:
     a file that is not a rollouts file (perhaps the user's: never overwritten)."""
     path = check_file_target(path, "checkpoint")
     if path.exists():
-        try:
-            with safe_open(str(path), framework="pt") as f:
-                ours = (f.metadata() or {}).get("format") == FORMAT
-        except Exception as e:  # noqa: BLE001 - not a safetensors file
-            raise ValueError(f"checkpoint {path} exists and is not a rollouts file ({e}); nothing of yours is "
-                             "overwritten: pass another path, or delete it") from None
-        if not ours:
+        if checkpoint_metadata(path, "rollouts file").get("format") != FORMAT:
             raise ValueError(f"checkpoint {path} exists and is not a rollouts file; nothing of yours is "
                              "overwritten: pass another path, or delete it")
     return path
@@ -73,14 +67,9 @@ class RolloutLog:
         check_file_target(self.path, "checkpoint")
         if not self.path.exists():
             return {}
-        try:
-            with safe_open(str(self.path), framework="pt") as f:
-                meta = f.metadata() or {}
-                names = list(f.keys())
-                tensors = {name: f.get_tensor(name) for name in names}
-        except Exception as e:  # noqa: BLE001 - not a safetensors file: perhaps the user's, never overwritten
-            raise ValueError(f"checkpoint {self.path} exists and is not a rollouts file ({e}); nothing of yours "
-                             "is overwritten: pass another path, or delete it") from None
+        meta = checkpoint_metadata(self.path, "rollouts file")
+        with safe_open(str(self.path), framework="pt") as f:
+            tensors = {name: f.get_tensor(name) for name in f.keys()}  # noqa: SIM118 - not a mapping
         if meta.get("format") != FORMAT or meta.get("fingerprint") != self.key:
             raise ValueError(f"{self.path} holds rollouts of another verification (other states, settings or "
                              f"policy); pass another checkpoint file or delete it")

@@ -29,7 +29,7 @@ from safetensors.torch import load_file, save_file
 from tqdm.auto import tqdm
 
 from reach._digest import tensor_digest
-from reach._files import check_file_target, replace_atomically
+from reach._files import check_file_target, checkpoint_metadata, replace_atomically
 from reach.grid.grid import Grid
 from reach.grid.upwind import BOUNDARIES, SCHEMES
 from reach.grid.value import GridValue
@@ -232,14 +232,8 @@ def _load_checkpoint(path, fingerprint, device):
     path = check_file_target(path, "checkpoint")
     if not path.exists():
         return None
-    from safetensors import safe_open
 
-    try:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
-    except Exception as e:  # noqa: BLE001 - not a safetensors file: perhaps the user's, never overwritten
-        raise ValueError(f"checkpoint {path} exists and is not a solver checkpoint ({e}); nothing of yours is "
-                         "overwritten: pass another path, or delete it") from None
+    meta = checkpoint_metadata(path, "solver checkpoint")
     if meta.get("fingerprint") != fingerprint:
         raise ValueError(f"checkpoint {path} belongs to another solve (grid, settings, horizon, l or the "
                          f"Hamiltonian differ); delete it or pass another path")
