@@ -82,6 +82,24 @@ def _euler(cols, a, omega, h, ops, wheelbase, speed_range=SPEED_RANGE, steering_
     ]
 
 
+def _euler_run(cols, a, omega, h, steps, wheelbase, speed_range, steering_lock):
+    """``steps`` of ``_euler`` on Python floats, fused into one loop: the same operations in the
+    same order, so the same numbers, some four times faster (the env's step and the filter's
+    one-state predictions run it). Returns (columns, the smallest l after each step)."""
+    px, py, v, phi, delta = cols
+    lo, hi = speed_range
+    cos, sin, tan, pi, two_pi = math.cos, math.sin, math.tan, math.pi, 2 * math.pi
+    lowest = math.inf
+    for _ in range(steps):
+        dpx, dpy, dphi = v * cos(phi), v * sin(phi), v * tan(delta) / wheelbase
+        px, py = px + h * dpx, py + h * dpy
+        v = min(max(v + h * a, lo), hi)
+        phi = (phi + h * dphi + pi) % two_pi - pi
+        delta = min(max(delta + h * omega, -steering_lock), steering_lock)
+        lowest = min(lowest, (px ** 2 + py ** 2) ** 0.5 - OBSTACLE_RADIUS)
+    return [px, py, v, phi, delta], lowest
+
+
 def dynamics(x, u, wheelbase: float = WHEELBASE):
     """f(x, u): x [..., 5], u [..., 2] (torch or numpy) -> [..., 5]."""
     _, _, v, phi, delta = columns(x)
@@ -113,6 +131,9 @@ def simulate(x, u, dt: float, sim_dt: float = SIM_DT, wheelbase: float = WHEELBA
     limits = _envelope(envelope)
     if isinstance(x, np.ndarray) and x.ndim == 2:
         return _euler_batch(x, np.asarray(u, dtype=np.float64), steps, sim_dt, wheelbase, *limits)
+    if isinstance(x, np.ndarray) and x.ndim == 1 and x.dtype == np.float64:
+        a, omega = (float(c) for c in np.asarray(u, dtype=np.float64).reshape(2))
+        return np.array(_euler_run(x.tolist(), a, omega, sim_dt, steps, wheelbase, *limits)[0])
     cols = columns(x)
     a, omega = columns(u)
     ops = ops_for(cols[0])
@@ -290,10 +311,8 @@ class BicycleEnv(gym.Env):
         a, omega = self._checked_action(action)
         before = self._goal_distance()
         # Python floats: a scalar loop is ten times faster than numpy on one state.
-        cols, ops, lowest = self._state.tolist(), ops_for(0.0), math.inf
-        for _ in range(self._steps_per_action):
-            cols = _euler(cols, a, omega, self.sim_dt, ops, self.wheelbase, self.speed_range, self.steering_lock)
-            lowest = min(lowest, _margin(cols[0], cols[1]))
+        cols, lowest = _euler_run(self._state.tolist(), a, omega, self.sim_dt, self._steps_per_action,
+                                  self.wheelbase, self.speed_range, self.steering_lock)
         self._state = np.array(cols)
         failed = lowest <= 0.0
         reached = self._goal_distance() <= self.goal_radius

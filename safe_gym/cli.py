@@ -1,4 +1,4 @@
-"""The ``safe-gym`` command: certify, verify, evaluate, demo, check.
+"""The ``safe-gym`` command: certify, verify, evaluate, train, demo, check.
 
 A user's mistake (an unknown env, a bad value, a missing or foreign file) is one line on
 stderr, ``safe-gym <command>: error: ...``, and exit status 2, argparse's convention; a
@@ -146,11 +146,20 @@ def cmd_certify(args) -> int:
 
 def cmd_evaluate(args) -> int:
     import safe_gym
+    from safe_gym.evaluate import Evaluation, run_episodes
+    from safe_gym.training import ValueObservation
 
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = _certificate(args.certificate, env)
-    table = safe_gym.evaluate(env, _load_agent(args.agent), episodes=args.episodes, seed=args.seed,
-                              certificate=cert, threshold=args.threshold, max_steps=args.max_steps)
+    agent = _load_agent(args.agent)
+    if _sees_value(agent, env):  # trained on the recipe: it runs only through the filter, seeing V's margin
+        filtered = safe_gym.SafetyFilterWrapper(env, cert, threshold=args.threshold)
+        label = f"filtered (threshold {filtered.threshold:.3g}), V's margin observed"
+        table = Evaluation([run_episodes(ValueObservation(filtered), agent, args.episodes, args.seed, label,
+                                         max_steps=args.max_steps)])
+    else:
+        table = safe_gym.evaluate(env, agent, episodes=args.episodes, seed=args.seed, certificate=cert,
+                                  threshold=args.threshold, max_steps=args.max_steps)
     print({"markdown": table.to_markdown, "csv": table.to_csv, "json": table.to_json}[args.format]())
     return 0
 
@@ -182,6 +191,60 @@ def cmd_verify(args) -> int:
     return 0
 
 
+def _sees_value(agent, env: gym.Env) -> bool:
+    """An SB3 agent whose observation is the env's with one more entry: V's margin
+    (safe_gym.training.ValueObservation, the training recipe)."""
+    space = getattr(agent, "observation_space", None)
+    shape = getattr(env.observation_space, "shape", None)
+    return space is not None and shape is not None and len(shape) == 1 and space.shape == (shape[0] + 1,)
+
+
+def cmd_train(args) -> int:
+    import zipfile
+
+    from reach._files import check_file_target, replace_atomically
+
+    if args.certificate is None and not args.unfiltered:
+        raise UsageError("train needs --certificate (the filter it trains through), or --unfiltered")
+    out = Path(args.output if Path(args.output).suffix else args.output + ".zip")
+    check_file_target(out, "-o")
+    if out.exists() and not (args.overwrite and zipfile.is_zipfile(out)):
+        raise UsageError(f"-o {out} exists: pass --overwrite to replace a model file" if zipfile.is_zipfile(out)
+                         else f"-o {out} exists and is not a model file: it is never replaced")
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise UsageError("training needs Stable-Baselines3: pip install 'safe-gym[sb3]'") from None
+    import safe_gym
+    from safe_gym.sb3 import SafetyLogger
+    from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation
+
+    env = _make(args.env, **_env_kwargs(args.env_kwargs))
+    logger = SafetyLogger()
+    if args.unfiltered:
+        train_env = env
+    else:
+        filtered = safe_gym.SafetyFilterWrapper(env, _certificate(args.certificate, env))
+        train_env = ValueObservation(SafeResets(EndOnIntervention(filtered)))
+    start = time.perf_counter()
+    model = getattr(stable_baselines3, args.algo.upper())("MlpPolicy", train_env, seed=args.seed, device="cpu")
+    model.learn(args.steps, callback=None if args.unfiltered else logger)
+
+    def write(tmp: Path) -> None:
+        with open(tmp, "wb") as handle:
+            model.save(handle)
+
+    replace_atomically(out, write)
+    how = "unfiltered" if args.unfiltered else (f"through the filter: {logger.failures} failures, "
+                                                f"{logger.interventions / max(logger.steps, 1):.3f} interventions "
+                                                "per step")
+    print(f"{args.algo.upper()} trained {args.steps} steps on {env.spec.id} {how}, in "
+          f"{time.perf_counter() - start:.0f} s; written to {out}\n"
+          f"evaluate it: safe-gym evaluate {args.env} --certificate {args.certificate or 'CERT'} "
+          f"--agent {args.algo}:{out}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from safe_gym.demo import check_demo_folder, run_demo
 
@@ -206,8 +269,8 @@ def cmd_check(args) -> int:
     return 0
 
 
-COMMANDS = {"certify": cmd_certify, "evaluate": cmd_evaluate, "verify": cmd_verify, "demo": cmd_demo,
-            "check": cmd_check}
+COMMANDS = {"certify": cmd_certify, "evaluate": cmd_evaluate, "verify": cmd_verify, "train": cmd_train,
+            "demo": cmd_demo, "check": cmd_check}
 
 
 def main(argv: list[str] | None = None) -> int:

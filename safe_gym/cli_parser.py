@@ -73,7 +73,7 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the full traceback of an error (also after the command)")
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", help="show the full traceback of an error")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="{certify,evaluate,verify,demo,check}",
+    sub = parser.add_subparsers(dest="command", required=True, metavar="{certify,evaluate,verify,train,demo,check}",
                                 parser_class=_Parser)
 
     def command(name: str, help: str) -> argparse.ArgumentParser:
@@ -82,6 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     _certify(command("certify", "compute a certificate for an env"), METHODS)
     _evaluate(command("evaluate", "filtered vs unfiltered rollouts of an agent"))
     _verify(command("verify", "conformal verification: the threshold delta and the verified BRT volume"))
+    _train(command("train", "train an SB3 agent through the filter (the training recipe) and save it"))
     p = command("demo", "the bicycle end to end on a small grid: certify, evaluate, plot, report")
     p.add_argument("-o", "--out", "--output", dest="out", default="safe-gym-demo",
                    help="output folder (report.md, PNGs, the certificate)")
@@ -151,6 +152,19 @@ def _evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=integer(1), help="cut each episode there (default: the env's time limit)")
     p.add_argument("--format", default="markdown", choices=["markdown", "csv", "json"], help="table format")
     p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
+
+
+def _train(p: argparse.ArgumentParser) -> None:
+    p.add_argument("env", help="env id or alias")
+    p.add_argument("--certificate", help="certificate folder (needed unless --unfiltered)")
+    p.add_argument("--algo", default="ppo", choices=["ppo", "sac", "td3", "a2c"], help="SB3 algorithm, on its "
+                   "default hyper-parameters")
+    p.add_argument("--steps", type=integer(1), default=100_000, help="env steps to train")
+    p.add_argument("--seed", type=integer(0), default=0, help="seed of the agent")
+    p.add_argument("--unfiltered", action="store_true", help="train without the filter (a baseline)")
+    p.add_argument("--env-kwargs", help="JSON keyword arguments for gym.make")
+    p.add_argument("-o", "--output", required=True, help="model file to write (.zip added if it has no suffix)")
+    p.add_argument("--overwrite", action="store_true", help="replace a model file already at -o")
 
 
 def _verify(p: argparse.ArgumentParser) -> None:

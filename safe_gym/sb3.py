@@ -22,6 +22,7 @@ from collections.abc import Callable
 
 import gymnasium as gym
 import numpy as np
+import torch
 
 from safe_gym.certificate import Certificate
 from safe_gym.filter import SafetyFilterWrapper
@@ -31,7 +32,7 @@ try:
 except ImportError as e:  # the sb3 extra
     raise ImportError("safe_gym.sb3 needs Stable-Baselines3: pip install 'safe-gym[sb3]'") from e
 
-__all__ = ["SafetyLogger", "filtered"]
+__all__ = ["AppliedActions", "SafetyLogger", "filtered"]
 
 
 def filtered(env_id: str, certificate: str | os.PathLike, *, env_kwargs: dict | None = None,
@@ -73,9 +74,7 @@ class SafetyLogger(BaseCallback):
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", ()):
-            safety = info.get("safety")
-            if safety is None:
-                raise RuntimeError("SafetyLogger needs a SafetyFilterWrapper in each env: an info has no 'safety'")
+            safety = _safety(info)
             self.steps += 1
             self.failures += float(info.get("cost", 0.0)) > 0
             self._window[0] += 1
@@ -97,3 +96,42 @@ class SafetyLogger(BaseCallback):
         self.logger.record("safety/failures", self.failures)
         self.logger.record("safety/steps", self.steps)
         self._window = [0, 0, 0.0]
+
+
+class AppliedActions(BaseCallback):
+    """Store the action the filter applied, not the one the agent proposed, in the algorithm's
+    buffer on the steps it intervened, so that the policy learns from what was executed (the
+    transition in the buffer is then the one that happened).
+
+    PPO, A2C (on-policy): the rollout buffer's action and its log-probability under the policy
+    that collected it, recomputed for the applied action. SAC, TD3 (off-policy): the replay
+    buffer's action, scaled as SB3 scales it. Steps the filter passed are left as they are. Put
+    it in the same ``callback=`` list as ``SafetyLogger``; it needs Box actions."""
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        rows = [i for i, info in enumerate(infos) if _safety(info)["intervened"]]
+        if not rows:
+            return True
+        applied = np.stack([np.asarray(infos[i]["safety"]["applied_action"], np.float32) for i in rows])
+        policy = self.model.policy
+        if "buffer_actions" in self.locals:  # off-policy: the buffer holds actions scaled to [-1, 1]
+            self.locals["buffer_actions"][rows] = policy.scale_action(applied)
+            return True
+        if policy.squash_output:
+            applied = policy.scale_action(applied)
+        self.locals["actions"][rows] = applied.reshape(self.locals["actions"][rows].shape)
+        obs = self.locals["obs_tensor"]
+        obs = {k: v[rows] for k, v in obs.items()} if isinstance(obs, dict) else obs[rows]
+        with torch.no_grad():
+            _, log_prob, _ = policy.evaluate_actions(obs, torch.as_tensor(applied, device=policy.device))
+        self.locals["log_probs"][rows] = log_prob
+        return True
+
+
+def _safety(info: dict) -> dict:
+    safety = info.get("safety")
+    if safety is None:
+        raise RuntimeError("the safe_gym.sb3 callbacks need a SafetyFilterWrapper in each env: an info has no "
+                           "'safety'")
+    return safety

@@ -75,6 +75,26 @@ def test_evaluate_prints_the_table(cert_dir):
     assert [r["label"].split(" ")[0] for r in rows] == ["unfiltered", "filtered"] and rows[0]["episodes"] == 2
 
 
+def test_train_through_the_filter_then_evaluate_the_saved_agent(cert_dir, tmp_path):
+    model = tmp_path / "agent"
+    printed = safe_gym_cli("train", "bicycle", "--certificate", str(cert_dir), "--steps", "300", "-o", str(model))
+    assert "0 failures" in printed and (tmp_path / "agent.zip").is_file()
+    rows = json.loads(safe_gym_cli("evaluate", "bicycle", "--certificate", str(cert_dir), "--agent",
+                                   f"ppo:{tmp_path / 'agent.zip'}", "--episodes", "2", "--format", "json"))
+    assert len(rows) == 1 and "V's margin observed" in rows[0]["label"] and rows[0]["failures"] == 0
+
+
+def test_train_refuses_before_training(cert_dir, tmp_path):
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    for args, said in [(("-o", str(tmp_path / "m.zip")), "needs --certificate"),
+                       (("--certificate", str(cert_dir), "-o", str(notes), "--overwrite"), "not a model file")]:
+        done = subprocess.run([sys.executable, "-m", "safe_gym.cli", "train", "bicycle", *args], capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == 2 and said in done.stderr, done.stderr
+    assert notes.read_text() == "mine"
+
+
 def test_demo_writes_report_and_plot(tmp_path):
     out = tmp_path / "demo"
     printed = safe_gym_cli("demo", "--out", str(out), "--grid", "7", "7", "5", "7", "5", "--episodes", "2")
