@@ -1,9 +1,10 @@
 """What sets the bicycle's verified delta: the grid or the control period?
 
-    python bench/delta_grid.py                     # three grids at the env's 50 ms control period
-    python bench/delta_grid.py --grids 21x21x11x21x7 --control-dt 0.05 0.025
+    python bench/delta_grid.py     # three grids at the env's 50 ms, the first also at 25 ms
+    python bench/delta_grid.py --grids 21x21x11x21x7 --shorter-dt
 
-For each grid and control period: ``compute_certificate`` on its defaults (Ham-CA, the grid
+For each grid at the env's control period, and the first grid at the shorter periods:
+``compute_certificate`` on its defaults (Ham-CA, the grid
 solver, verified with 30,000 rollouts that hold the certificate's action for one control
 period, as the filter holds it) and the delta(1e-3) it arrives with, and its seconds.
 """
@@ -44,9 +45,11 @@ def markdown(rows: list[dict], meta: dict) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grids", nargs="+", default=["21x21x11x21x7", "25x25x11x25x7", "31x31x15x31x9"])
-    ap.add_argument("--control-dt", nargs="+", type=float, default=[0.05])
+    ap.add_argument("--shorter-dt", nargs="*", type=float, default=[0.025],
+                    help="control periods [s] for the first grid besides the env's 0.05")
     args = ap.parse_args()
-    rows = [one(tuple(int(n) for n in g.split("x")), dt) for dt in args.control_dt for g in args.grids]
+    grids = [tuple(int(n) for n in g.split("x")) for g in args.grids]
+    rows = [one(g, 0.05) for g in grids] + [one(grids[0], dt) for dt in args.shorter_dt]
     meta = dict(command=_report.command(), machine=_report.machine())
     _report.write("delta_grid", dict(meta, rows=rows), markdown(rows, meta))
     print(markdown(rows, meta))

@@ -146,17 +146,15 @@ def cmd_certify(args) -> int:
 
 def cmd_evaluate(args) -> int:
     import safe_gym
-    from safe_gym.evaluate import Evaluation, run_episodes
     from safe_gym.training import ValueObservation
 
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     cert = _certificate(args.certificate, env)
     agent = _load_agent(args.agent)
     if _sees_value(agent, env):  # trained on the recipe: it runs only through the filter, seeing V's margin
-        filtered = safe_gym.SafetyFilterWrapper(env, cert, threshold=args.threshold)
-        label = f"filtered (threshold {filtered.threshold:.3g}), V's margin observed"
-        table = Evaluation([run_episodes(ValueObservation(filtered), agent, args.episodes, args.seed, label,
-                                         max_steps=args.max_steps)])
+        deployed = ValueObservation(safe_gym.SafetyFilterWrapper(env, cert, threshold=args.threshold))
+        table = safe_gym.evaluate(deployed, agent, episodes=args.episodes, seed=args.seed, max_steps=args.max_steps,
+                                  label="V's margin observed,")
     else:
         table = safe_gym.evaluate(env, agent, episodes=args.episodes, seed=args.seed, certificate=cert,
                                   threshold=args.threshold, max_steps=args.max_steps)

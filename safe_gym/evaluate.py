@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 
 from safe_gym.certificate import Certificate
-from safe_gym.filter import SafetyFilterWrapper
+from safe_gym.filter import SafetyFilterWrapper, filter_inside
 from safe_gym.validate import env_instance, integer
 
 __all__ = ["Evaluation", "RunStats", "as_policy", "evaluate"]
@@ -124,17 +124,25 @@ def evaluate(env: gym.Env, agent, episodes: int = 100, seed: int = 0, *,
     """Failures, interventions, return and length, unfiltered and filtered, from the same seeds.
 
     env:   a plain env (then pass ``certificate``) or a ``SafetyFilterWrapper`` (its inner env is
-           the unfiltered run). agent: see ``as_policy``. initial_states: optional [episodes, n]
-           states to start from (``reset(options={"state": ...})``). max_steps: cut each episode
-           there (besides the env's own time limit). filter_options: SafetyFilterWrapper's
-           (``admit=``, ``intervene=``, ``threshold=``, ...), for a plain env.
+           the unfiltered run); wrappers around a filter (``ValueObservation``, the training recipe's
+           deployment) run as they are, as the filtered row alone. agent: see ``as_policy``.
+           initial_states: optional [episodes, n] states to start from
+           (``reset(options={"state": ...})``). max_steps: cut each episode there (besides the
+           env's own time limit). filter_options: SafetyFilterWrapper's (``admit=``,
+           ``intervene=``, ``threshold=``, ...), for a plain env.
     A step fails where the env says so (``info["failure"]``, or a ``cost`` above 0).
     """
     env_instance("env", env)
     if certificate is not None and not isinstance(certificate, Certificate):
         raise TypeError(f"certificate must be a safe_gym.Certificate or None, got {type(certificate).__name__}")
+    wrapped = filter_inside(env)
     if isinstance(env, SafetyFilterWrapper):
         filtered, plain = env, env.env
+    elif wrapped is not None:  # the agent sees the env through wrappers over the filter: only filtered
+        if certificate is not None or filter_options:
+            raise ValueError("env already has a SafetyFilterWrapper inside: pass no certificate or filter options")
+        row = f"{label + ' ' if label else ''}filtered (threshold {wrapped.threshold:.3g})"
+        return Evaluation([run_episodes(env, agent, episodes, seed, row, initial_states, max_steps)])
     elif certificate is not None:
         filtered, plain = SafetyFilterWrapper(env, certificate, **filter_options), env
     else:

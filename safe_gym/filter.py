@@ -17,7 +17,7 @@ from safe_gym.filters.outside import OutsideBox
 from safe_gym.guard import candidate_controls
 from safe_gym.validate import number
 
-__all__ = ["SafetyFilterWrapper", "UnverifiedCertificateWarning"]
+__all__ = ["SafetyFilterWrapper", "UnverifiedCertificateWarning", "filter_inside"]
 
 
 class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
@@ -150,6 +150,15 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             raise ValueError(f"the agent's action {a.tolist()} is outside the action space {space}; clip it first "
                              "(gymnasium.wrappers.ClipAction around the filter)")
         return a
+
+
+def filter_inside(env: gym.Env) -> SafetyFilterWrapper | None:
+    """The SafetyFilterWrapper among ``env``'s wrappers (``env`` itself included), else None."""
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, SafetyFilterWrapper):
+            return env
+        env = env.env
+    return None
 
 
 def _finite(threshold) -> float:

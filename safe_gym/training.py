@@ -21,7 +21,7 @@ from __future__ import annotations
 import gymnasium as gym
 import numpy as np
 
-from safe_gym.filter import SafetyFilterWrapper
+from safe_gym.filter import SafetyFilterWrapper, filter_inside
 from safe_gym.validate import integer, number
 
 __all__ = ["EndOnIntervention", "SafeResets", "ValueObservation", "inner_filter"]
@@ -29,11 +29,10 @@ __all__ = ["EndOnIntervention", "SafeResets", "ValueObservation", "inner_filter"
 
 def inner_filter(env: gym.Env) -> SafetyFilterWrapper:
     """The SafetyFilterWrapper inside ``env``'s wrappers; RuntimeError when there is none."""
-    while isinstance(env, gym.Wrapper):
-        if isinstance(env, SafetyFilterWrapper):
-            return env
-        env = env.env
-    raise RuntimeError("this wrapper goes outside a safe_gym.SafetyFilterWrapper; the env it wraps has none")
+    found = filter_inside(env)
+    if found is None:
+        raise RuntimeError("this wrapper goes outside a safe_gym.SafetyFilterWrapper; the env it wraps has none")
+    return found
 
 
 class EndOnIntervention(gym.Wrapper, gym.utils.RecordConstructorArgs):

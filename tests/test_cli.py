@@ -81,7 +81,8 @@ def test_train_through_the_filter_then_evaluate_the_saved_agent(cert_dir, tmp_pa
     assert "0 failures" in printed and (tmp_path / "agent.zip").is_file()
     rows = json.loads(safe_gym_cli("evaluate", "bicycle", "--certificate", str(cert_dir), "--agent",
                                    f"ppo:{tmp_path / 'agent.zip'}", "--episodes", "2", "--format", "json"))
-    assert len(rows) == 1 and "V's margin observed" in rows[0]["label"] and rows[0]["failures"] == 0
+    assert len(rows) == 1 and rows[0]["label"].startswith("V's margin observed, filtered")
+    assert rows[0]["failures"] == 0
 
 
 def test_train_refuses_before_training(cert_dir, tmp_path):

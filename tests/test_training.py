@@ -159,3 +159,11 @@ def test_a_short_training_on_the_recipe_records_no_failure(small_certificate):
     PPO("MlpPolicy", env, n_steps=512, batch_size=64, n_epochs=1, seed=1, device="cpu").learn(
         2048, callback=[AppliedActions(), logger])
     assert logger.steps >= 2048 and logger.failures == 0 and logger.interventions > 0
+
+
+def test_evaluate_runs_a_recipe_deployment_as_the_filtered_row(small_certificate):
+    deployed = ValueObservation(filtered(small_certificate))
+    table = safe_gym.evaluate(deployed, lambda obs: np.zeros(2, np.float32), episodes=2)
+    assert [r.label.split(" ")[0] for r in table.rows] == ["filtered"] and table.rows[0].failures == 0
+    with pytest.raises(ValueError, match="already has a SafetyFilterWrapper"):
+        safe_gym.evaluate(deployed, "random", episodes=2, certificate=small_certificate)
