@@ -186,3 +186,18 @@ def test_a_numpy_batch_takes_every_step_at_once_and_agrees_with_the_loop():
         assert np.abs(diff).max() < 1e-12
     assert (batch[:4, 2] == 5.0).all() and np.allclose(batch[4:8, 4], math.pi / 6)
     assert -math.pi <= batch[8, 3] < 0  # crossed pi, wrapped
+
+
+def test_the_fused_one_state_loop_gives_the_generic_loops_numbers():
+    b = bicycle
+    rng = np.random.default_rng(3)
+    ops = b.ops_for(0.0)
+    for _ in range(200):
+        x, (a, w) = rng.uniform(b.STATE_LOW, b.STATE_HIGH), rng.uniform(-2, 2, 2)
+        cols, lowest = x.tolist(), math.inf
+        for _ in range(50):
+            cols = b._euler(cols, a, w, 0.001, ops, 1.0)
+            lowest = min(lowest, b._margin(cols[0], cols[1]))
+        fused, fused_lowest = b._euler_run(x.tolist(), a, w, 0.001, 50, 1.0, b.SPEED_RANGE, b.STEERING_LOCK)
+        assert fused == cols and fused_lowest == lowest  # bit for bit
+        assert b.simulate(x, np.array([a, w]), 0.05).tolist() == cols
