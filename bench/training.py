@@ -211,11 +211,12 @@ def plot(results: list[dict], path: Path) -> None:
     for r in (r for r in results if r["recipe"] in RECIPES):  # the pieces' runs only in the table
         pts = r["curve"]
         steps = [p["steps"] for p in pts]
-        ax_f.plot(steps, [p["failures"] for p in pts], color=colours[r["recipe"]], alpha=0.7,
+        style = dict(color=colours[r["recipe"]], alpha=0.7, linestyle="-" if r["algo"] == "ppo" else "--")
+        ax_f.plot(steps, [p["failures"] for p in pts], **style,
                   label=f"{r['algo']} {r['recipe']}" if r["seed"] == r["seeds_first"] else None)
         goals = [(b["goals"] - a["goals"]) / max(b["episodes"] - a["episodes"], 1)
                  for a, b in zip([dict(goals=0, episodes=0)] + pts[:-1], pts)]
-        ax_g.plot(steps, goals, color=colours[r["recipe"]], alpha=0.7)
+        ax_g.plot(steps, goals, **style)
     ax_f.set(xlabel="training steps", ylabel="failures so far", title="failures during training")
     ax_g.set(xlabel="training steps", ylabel="goal rate of the window's episodes", title="goal rate while training")
     ax_f.legend()
