@@ -229,7 +229,9 @@ def markdown(rows: list[dict], meta: dict) -> str:
     lines = ["## Training under the filter", "", f"`{meta['command']}` ({meta['machine']['cpu']}, "
              f"{meta['workers']} workers of one thread; SB3 defaults, {meta['steps']:,} steps a run, "
              f"evaluation {meta['episodes']} episodes from the env's own starts). Curves: "
-             "`bench/results/training.png`.", "",
+             "`bench/results/training.png`. The table holds every finished run of this budget, whichever "
+             "command made it: `python bench/training.py` gives the unfiltered, filter and recipe rows of PPO, "
+             "`--recipes filter+...` a piece's row, `--algos sac` SAC's.", "",
              "| system | algo | recipe | seeds | failures in training | goal rate (each seed) | mean | "
              "interventions per step | train s | x unfiltered |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
