@@ -106,7 +106,12 @@ class AppliedActions(BaseCallback):
     PPO, A2C (on-policy): the rollout buffer's action and its log-probability under the policy
     that collected it, recomputed for the applied action. SAC, TD3 (off-policy): the replay
     buffer's action, scaled as SB3 scales it. Steps the filter passed are left as they are. Put
-    it in the same ``callback=`` list as ``SafetyLogger``; it needs Box actions."""
+    it in the same ``callback=`` list as ``SafetyLogger``; other than Box actions: TypeError."""
+
+    def _on_training_start(self) -> None:
+        space = self.training_env.action_space
+        if not isinstance(space, gym.spaces.Box):
+            raise TypeError(f"AppliedActions writes Box actions into SB3's buffers, got an action space {space}")
 
     def _on_step(self) -> bool:
         infos = self.locals["infos"]

@@ -167,3 +167,9 @@ def test_evaluate_runs_a_recipe_deployment_as_the_filtered_row(small_certificate
     assert [r.label.split(" ")[0] for r in table.rows] == ["filtered"] and table.rows[0].failures == 0
     with pytest.raises(ValueError, match="already has a SafetyFilterWrapper"):
         safe_gym.evaluate(deployed, "random", episodes=2, certificate=small_certificate)
+
+
+def test_applied_actions_refuses_what_is_not_a_box():
+    model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=64, batch_size=32, device="cpu")
+    with pytest.raises(TypeError, match="Box actions"):
+        model.learn(64, callback=AppliedActions())
