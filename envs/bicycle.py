@@ -83,21 +83,35 @@ def _euler(cols, a, omega, h, ops, wheelbase, speed_range=SPEED_RANGE, steering_
 
 
 def _euler_run(cols, a, omega, h, steps, wheelbase, speed_range, steering_lock):
-    """``steps`` of ``_euler`` on Python floats, fused into one loop: the same operations in the
-    same order, so the same numbers, some four times faster (the env's step and the filter's
-    one-state predictions run it). Returns (columns, the smallest l after each step)."""
+    """``steps`` of ``_euler`` on Python floats, fused into one loop: the same numbers, some ten
+    times faster (the env's step and the filter's one-state predictions run it). Clamps are
+    comparisons and l's square root is taken once, of the smallest squared distance (the root
+    is monotone), because builtin calls dominate a loop this short. Returns (columns, the
+    smallest l after each step)."""
     px, py, v, phi, delta = cols
     lo, hi = speed_range
     cos, sin, tan, pi, two_pi = math.cos, math.sin, math.tan, math.pi, 2 * math.pi
-    lowest = math.inf
+    dv, ddelta, right = h * a, h * omega, -steering_lock
+    nearest = math.inf  # the smallest px^2 + py^2
     for _ in range(steps):
         dpx, dpy, dphi = v * cos(phi), v * sin(phi), v * tan(delta) / wheelbase
-        px, py = px + h * dpx, py + h * dpy
-        v = min(max(v + h * a, lo), hi)
+        px += h * dpx
+        py += h * dpy
+        v += dv
+        if v < lo:
+            v = lo
+        elif v > hi:
+            v = hi
         phi = (phi + h * dphi + pi) % two_pi - pi
-        delta = min(max(delta + h * omega, -steering_lock), steering_lock)
-        lowest = min(lowest, (px ** 2 + py ** 2) ** 0.5 - OBSTACLE_RADIUS)
-    return [px, py, v, phi, delta], lowest
+        delta += ddelta
+        if delta < right:
+            delta = right
+        elif delta > steering_lock:
+            delta = steering_lock
+        square = px * px + py * py
+        if square < nearest:
+            nearest = square
+    return [px, py, v, phi, delta], nearest ** 0.5 - OBSTACLE_RADIUS
 
 
 def dynamics(x, u, wheelbase: float = WHEELBASE):

@@ -77,6 +77,7 @@ class Certificate:
         self._estimator = self._box = self._candidates = None
         self._bound_to = self._bound_env = None
         self._margin_one = self._own_margin = None
+        self._recent = {}  # state bytes -> value_at, the last few (see value_at)
 
     # -- binding to an env -----------------------------------------------------------
 
@@ -99,6 +100,7 @@ class Certificate:
         self._own_margin = own if own is not None and "failure_margin" not in problem_overrides else None
         self._margin_one = self._own_margin or (lambda s: float(problem.margin(torch.as_tensor(s[None]))[0]))
         self.problem = problem
+        self._recent = {}
         if isinstance(self.value_function, NeuralValue):  # V = l + tau c O needs this problem's l
             self.value_function.failure_margin = problem.margin
         self.policy = ValueGradientPolicy(self.value_function, self._estimator)
@@ -201,15 +203,26 @@ class Certificate:
         return self.policy(_batch(x))
 
     def value_at(self, state) -> float:
-        """V at one state, n floats (fast path for per-step filtering); min(V, l) once bound."""
+        """V at one state, n floats (fast path for per-step filtering); min(V, l) once bound.
+
+        The last few answers are kept by the state's bytes: a filter asks V of the state it
+        predicted one period ahead, then of the same state read back from a deterministic env,
+        and an observation wrapper asks again."""
         state = self._one(state)
+        key = state.tobytes()
+        if key in self._recent:
+            return self._recent[key]
         fast = getattr(self.value_function, "value_one", None)
         if fast is None:
-            return float(self.value(torch.as_tensor(state))[0])
-        v = fast(state)
-        if self.problem is None:
-            return v
-        return min(v, float(self._margin_one(state)))
+            v = float(self.value(torch.as_tensor(state))[0])
+        else:
+            v = fast(state)
+            if self.problem is not None:
+                v = min(v, float(self._margin_one(state)))
+        if len(self._recent) >= 8:
+            del self._recent[next(iter(self._recent))]
+        self._recent[key] = v
+        return v
 
     def values_at(self, states) -> np.ndarray:
         """V at a small batch of states [B, n] (numpy) -> [B] float64; min(V, l) once bound.

@@ -158,3 +158,14 @@ def test_values_at_a_batch_are_value_at_each(small_certificate):
     for bad in (x[0], np.full((2, 5), np.nan), np.zeros((2, 4))):
         with pytest.raises(ValueError, match="finite numbers"):
             cert.values_at(bad)
+
+
+def test_value_at_remembers_recent_states_and_forgets_them_on_binding(small_certificate, tmp_path):
+    cert = Certificate.load(small_certificate.save(tmp_path / "c.cert"), env=gym.make("safe_gym/Bicycle-v0"))
+    x = np.array([-2.9, 0.1, 1.0, 0.2, 0.0])
+    first = cert.value_at(x)
+    assert cert.value_at(x.copy()) == first  # the remembered answer, by the state's bytes
+    nearby = [cert.value_at(x + [0.01 * k, 0, 0, 0, 0]) for k in range(1, 12)]  # more states than it keeps
+    assert cert.value_at(x) == first and nearby[0] == cert.value_at(x + [0.01, 0, 0, 0, 0])
+    cert.bind(gym.make("safe_gym/Bicycle-v0"), failure_margin=lambda s: s[..., 0] * 0 - 1.0)
+    assert cert.value_at(x) == -1.0  # the new problem's l, not the remembered value
