@@ -15,7 +15,7 @@
      reverse, so from a start whose both full-lock turning circles come nearer than that, no
      control gets round the obstacle without crossing the filter's edge: the share of the
      env's starts (200,000 draws) with one circle clear estimates the most goals any safe
-     filter can reach.
+     filter can reach; and the same test where the default filter first refuses the pursuer.
 2. Slip-wheel car (its default grid certificate, verified) and Gymnasium's Pendulum-v1
    (through the state hooks): a random agent on the defaults from 1,000 states called safe.
 
@@ -85,24 +85,53 @@ def pursue(env, agent, episodes, label):
             "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps}
 
 
-def feasible_share(clearance: float, draws: int = 200_000, seed: int = 0) -> float:
-    """The share of the env's starts from which one of the two full-lock turning circles keeps
-    2.5 m + ``clearance`` from the obstacle's centre (an upper bound: the steering's ramp from 0
-    is left out)."""
-    rng = np.random.default_rng(seed)  # the env's start distribution (BicycleEnv.reset)
-    x, y = rng.uniform(-4.5, -3.5, draws), rng.uniform(-1.5, 1.5, draws)
-    heading = rng.uniform(-np.pi / 8, np.pi / 8, draws)
+def circle_clear(x, y, heading, clearance: float) -> np.ndarray:
+    """Whether one of the two full-lock turning circles through (x, y) at ``heading`` keeps
+    2.5 m + ``clearance`` from the obstacle's centre (arrays; the steering's ramp is left out)."""
     radius = WHEELBASE / np.tan(np.pi / 6)
-    clear = np.zeros(draws, dtype=bool)
+    clear = np.zeros(np.shape(x), dtype=bool)
     for side in (1.0, -1.0):
         cx, cy = x - side * radius * np.sin(heading), y + side * radius * np.cos(heading)
         clear |= np.hypot(cx, cy) - radius >= OBSTACLE_RADIUS + clearance
-    return float(clear.mean())
+    return clear
 
 
-def feasible(thresholds: dict) -> dict:
+def feasible_share(clearance: float, draws: int = 200_000, seed: int = 0) -> float:
+    """The share of the env's starts from which a full-lock turning circle keeps 2.5 m +
+    ``clearance`` from the obstacle's centre (an upper bound on the goals of any safe filter)."""
+    rng = np.random.default_rng(seed)  # the env's start distribution (BicycleEnv.reset)
+    x, y = rng.uniform(-4.5, -3.5, draws), rng.uniform(-1.5, 1.5, draws)
+    heading = rng.uniform(-np.pi / 8, np.pi / 8, draws)
+    return float(circle_clear(x, y, heading, clearance).mean())
+
+
+def first_refusals(episodes: int) -> dict:
+    """The same circle test where the default filter first refuses the 2 m/s pursuer: a
+    least-restrictive filter lets the agent through until then, so a start with no clear circle
+    there has no way round left for any filter that acts no earlier (a later refusal, of a less
+    cautious admission rule, leaves less)."""
+    env = gym.make("safe_gym/Bicycle-v0")
+    cert = safe_gym.compute_certificate(env, progress=False)
+    filtered = safe_gym.SafetyFilterWrapper(env, cert)
+    states = []
+    for i in range(episodes):
+        filtered.reset(seed=i)
+        for _ in range(600):
+            before = env.unwrapped.state.copy()
+            *_, terminated, truncated, info = filtered.step(goal_seeking_action(before, env.unwrapped.goal))
+            if info["safety"]["intervened"] or terminated or truncated:
+                break
+        if info["safety"]["intervened"]:
+            states.append(before)
+    x = np.array(states).reshape(-1, 5)
+    clear = circle_clear(x[:, 0], x[:, 1], x[:, 3], filtered.threshold)
+    return {"episodes": episodes, "refused": len(x), "clear": int(clear.sum()), "threshold": filtered.threshold,
+            "grid": list(cert.provenance["grid_shape"])}
+
+
+def feasible(thresholds: dict, episodes: int) -> dict:
     rows = [{"clearance": c, "source": source, "share": feasible_share(c)} for source, c in thresholds.items()]
-    return {"rows": rows, "command": command(), "date": machine()["date"]}
+    return {"rows": rows, "first_refusals": first_refusals(episodes), "command": command(), "date": machine()["date"]}
 
 
 def overhead(steps=400, rounds=7):
@@ -254,6 +283,15 @@ def markdown(result) -> str:
                   "reach (a turning-circle argument: the steering's ramp from 0, which lowers it, is left out):", "",
                   "| clearance kept | from | starts that can get round at all |", "|---|---|---|"]
         lines += [f"| {r['clearance']:.3g} m | {r['source']} | {r['share']:.1%} |" for r in f["rows"]]
+        r = f.get("first_refusals")
+        if r:
+            lines += ["", f"The same test where the default filter ({'x'.join(map(str, r['grid']))}, delta "
+                      f"{r['threshold']:.3g}) first refuses the 2 m/s pursuer, the state before that step: "
+                      f"{r['refused']} of {r['episodes']} episodes are refused, and from **{r['clear']}** of those "
+                      "states a full-lock circle still clears the obstacle by delta (an upper bound). A "
+                      "least-restrictive filter lets an obstacle-blind agent through until then, and from the others "
+                      "no filter can take it round: a pursuer's goals need a filter that steers before safety "
+                      "requires it, which a least-restrictive one does not."]
     o = result.get("overhead")
     if o:
         lines += ["", f"`{o['command']}`, {o['date']}. Overhead per filtered step on the bicycle (filtered minus "
@@ -300,7 +338,7 @@ def main() -> None:
             measured[f"delta(1e-3) of the default certificate ({'x'.join(map(str, result['bicycle']['grid']))})"] = \
                 result["bicycle"]["threshold"]
         measured.update({f"delta(1e-3) on {k}": v for k, v in args.delta.items()})
-        result["feasible"] = feasible(measured)
+        result["feasible"] = feasible(measured, args.pursuit_episodes)
     if "overhead" in args.systems:
         result["overhead"] = overhead()
     result.update(other_systems(args.episodes, args.systems))
