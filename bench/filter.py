@@ -16,8 +16,9 @@
      control gets round the obstacle without crossing the filter's edge: the share of the
      env's starts (200,000 draws) with one circle clear estimates the most goals any safe
      filter can reach; and the same test where the default filter first refuses the pursuer.
-2. Slip-wheel car (its default grid certificate, verified) and Gymnasium's Pendulum-v1
-   (through the state hooks): a random agent on the defaults from 1,000 states called safe.
+2. Slip-wheel car (its default grid certificate, verified), and Gymnasium's Pendulum-v1 and
+   MountainCarContinuous-v0 through ``safe_gym.adapt`` alone (the docs' ``examples/``): a random
+   agent on the defaults from 1,000 states called safe.
 
     python bench/filter.py                     # all of it (about 40 minutes here)
     python bench/filter.py --systems overhead  # one part; the others keep their figures
@@ -27,7 +28,9 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
+import sys
 import time
 
 import gymnasium as gym
@@ -35,12 +38,14 @@ import numpy as np
 import torch
 from _report import BENCH, command, machine, write
 
+sys.path.insert(0, str(BENCH.parent))  # the repository root: examples/
+
 import safe_gym
 from envs.bicycle import OBSTACLE_RADIUS, WHEELBASE, goal_seeking_action
 from safe_gym.evaluate import run_episodes
 from safe_gym.filters import CertificateAction, Lookahead, NearestAdmissible, ValueCheck
 
-PARTS = ("bicycle", "feasible", "overhead", "car", "pendulum")
+PARTS = ("bicycle", "feasible", "overhead", "car", "pendulum", "mountain_car")
 FILTERS = {"defaults": {}, "value check": {"admit": ValueCheck(), "intervene": CertificateAction()},
            "look-ahead, 1 period": {"admit": Lookahead(depth=1), "intervene": NearestAdmissible()}}
 
@@ -191,11 +196,8 @@ def bicycle(episodes, pursuit_episodes):
             "command": command(), "date": machine()["date"]}
 
 
-def pendulum_hooks():
-    def set_state(e, x):
-        e.reset()
-        e.state = np.array(x, dtype=np.float64)
-    return set_state, lambda e: np.asarray(e.state, dtype=np.float64)
+# Third-party envs through safe_gym.adapt alone: the docs' examples (examples/), at their grids.
+ADAPTED = {"pendulum": ("examples.pendulum", (61, 61)), "mountain_car": ("examples.mountain_car", (91, 71))}
 
 
 def other_systems(episodes, names):
@@ -206,44 +208,23 @@ def other_systems(episodes, names):
         start = time.perf_counter()
         cert = safe_gym.compute_certificate(env, progress=False)
         out["car"] = _random_rows(env, cert, episodes, time.perf_counter() - start)
-    if "pendulum" in names:
-        env = gym.make("Pendulum-v1")
-        set_state, get_state = pendulum_hooks()
-        start = time.perf_counter()
-        # Failure: the pole more than 2 rad from upright; the box: every angle, |speed| <= 8.
-        cert = safe_gym.compute_certificate(env, set_state=set_state, get_state=get_state, verify=True,
-                                            grid_shape=(61, 61), state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0],
-                                            periodic_dims=[0], horizon=2.0, progress=False,
-                                            failure_margin=lambda x: 2.0 - torch.abs(x[:, 0]))
-        out["pendulum"] = _random_rows(env, cert, episodes, time.perf_counter() - start, set_state, get_state)
+    for name, (module, grid) in ADAPTED.items():
+        if name in names:
+            env = importlib.import_module(module).make_env()
+            start = time.perf_counter()
+            cert = safe_gym.compute_certificate(env, grid_shape=grid, verify=True, progress=False)
+            out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start)
     return out
 
 
-def _random_rows(env, cert, episodes, seconds, set_state=None, get_state=None):
-    starts = safe_starts(cert, episodes, cert.threshold, seed=1)
-    filtered = safe_gym.SafetyFilterWrapper(env, cert, set_state=set_state, get_state=get_state)
+def _random_rows(env, cert, episodes, seconds):
+    starts = cert.safe_states(episodes, seed=1)
+    filtered = safe_gym.SafetyFilterWrapper(env, cert)
     rules = f"{filtered.admit!r}, {filtered.intervene!r}"
-    if set_state is not None:  # the env takes no reset(options={"state": ...}): put each start in by the hook
-        filtered = _HookedStarts(filtered, set_state)
     rows = [run_episodes(filtered, "random", episodes, 0, "random, filtered (defaults)", starts, max_steps=200)]
     print(rows[-1], flush=True)
     return {"certify_seconds": seconds, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
             "rows": [r.__dict__ for r in rows], "rules": rules, "command": command(), "date": machine()["date"]}
-
-
-class _HookedStarts(gym.Wrapper):
-    """reset(options={"state": x}) through a set_state hook, for envs that take no such option."""
-
-    def __init__(self, env, set_state):
-        super().__init__(env)
-        self._set = set_state
-
-    def reset(self, *, seed=None, options=None):
-        obs, info = self.env.reset(seed=seed)
-        if options and options.get("state") is not None:
-            self._set(self.env.unwrapped, options["state"])
-            obs = self.env.unwrapped._get_obs()
-        return obs, info
 
 
 def markdown(result) -> str:
@@ -300,7 +281,10 @@ def markdown(result) -> str:
                   f"**{o['intervening']['us']:.0f} us** (on {o['intervening']['intervened_share']:.0%} of its steps); "
                   f"the value check alone, passing through, **{o['value_check']['us']:.0f} us**."]
     for name, label in (("car", "Slip-wheel car (its default 11^6 grid, Ham-CA, verified)"),
-                        ("pendulum", "Pendulum-v1 through set_state/get_state hooks (61x61 grid, |theta| <= 2 rad)")):
+                        ("pendulum", "Pendulum-v1 through `safe_gym.adapt` alone (`examples/pendulum.py`: 61x61 "
+                         "grid, |theta| < 2 rad)"),
+                        ("mountain_car", "MountainCarContinuous-v0 through `safe_gym.adapt` alone "
+                         "(`examples/mountain_car.py`: 91x71 grid, position > -1.1, |velocity| < 0.05)")):
         if name in result:
             r = result[name]
             row = r["rows"][0]

@@ -168,12 +168,14 @@ def run_one(job: dict) -> dict:
 
 
 def jobs(args) -> list[dict]:
+    """Seed by seed, each seed's recipes side by side: with 2 workers an unfiltered run and a
+    filtered one share the machine, so their times see the same load."""
     out = []
     for system in args.systems:
         cert = str(certificate_path(system))
         for algo in args.algos:
-            for recipe in args.recipes:
-                for seed in args.seeds:
+            for seed in args.seeds:
+                for recipe in args.recipes:
                     name = f"{system}_{algo}_{recipe}_{seed}_{args.steps}"
                     out.append(dict(name=name, system=system, algo=algo, recipe=recipe, seed=seed,
                                     steps=args.steps, episodes=args.episodes, certificate=cert))

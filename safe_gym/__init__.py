@@ -4,6 +4,7 @@
 """
 
 from safe_gym._version import __version__
+from safe_gym.adapter import AdaptedEnv, adapt
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate
 from safe_gym.evaluate import evaluate
@@ -16,10 +17,12 @@ from safe_gym.verification import verify_certificate
 register_envs()
 
 __all__ = [
+    "AdaptedEnv",
     "Certificate",
     "EnvBlackBox",
     "SafetyFilterWrapper",
     "__version__",
+    "adapt",
     "compute_certificate",
     "evaluate",
     "problem_from_env",

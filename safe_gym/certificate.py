@@ -31,6 +31,7 @@ from safe_gym import certificate_files as files_
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
 from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.problem import problem_from_env
+from safe_gym.validate import integer
 
 __all__ = ["Certificate"]
 
@@ -84,7 +85,8 @@ class Certificate:
     def bind(self, env: gym.Env, set_state: SetState | None = None, get_state: GetState | None = None,
              **problem_overrides) -> Certificate:
         """Attach env's black box for the safe policy; raises ValueError if env's problem differs."""
-        problem = problem_from_env(env, **problem_overrides)
+        problem = problem_from_env(env, called="binding a certificate to an env (the filter, Certificate.load, "
+                                   "evaluate)", **problem_overrides)
         self._check_matches(env, problem)
         box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
         if self.policy_spec is not None:
@@ -245,6 +247,21 @@ class Certificate:
         inside = (states >= low) & (states <= high)
         inside[:, list(self.problem_data["periodic_dims"])] = True
         return inside.all(axis=1)
+
+    def safe_states(self, n: int, seed: int = 0, margin: float = 0.0) -> np.ndarray:
+        """n states drawn uniformly in the certificate's box with V >= threshold + margin, [n, d]
+        float64: starts the filter calls safe (to evaluate or train from). Raises if 100 n
+        draws hold fewer."""
+        n = integer("n (states)", n, low=1)
+        rng = np.random.default_rng(seed)
+        low, high = np.array(self.problem_data["state_low"]), np.array(self.problem_data["state_high"])
+        bar, found = self.threshold + float(margin), []
+        for _ in range(100):
+            x = rng.uniform(low, high, size=(max(n, 256), len(low)))
+            found.extend(x[self.values_at(x) >= bar])
+            if len(found) >= n:
+                return np.array(found[:n])
+        raise RuntimeError(f"fewer than {n} of {100 * max(n, 256)} states drawn in the box have V >= {bar:g}")
 
     def contains_at(self, state) -> bool:
         """One state (n floats) inside the certified box."""

@@ -109,7 +109,7 @@ def run_episodes(env: gym.Env, agent, episodes: int, seed: int, label: str,
             if terminated or truncated or (max_steps and length >= max_steps):
                 break
         failures += failed
-        goals += bool(info.get("goal_reached", False))
+        goals += bool(info.get("goal_reached", info.get("is_success", False)))  # ours, or highway-env's
         steps += length
         returns.append(total)
         lengths.append(length)

@@ -78,7 +78,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     started = time.perf_counter()
     if horizon is not None and getattr(env.unwrapped, "horizon", None) is None:
         problem_overrides["horizon"] = horizon  # an env that states none: the problem's, for every binding too
-    problem = problem_from_env(env, **problem_overrides)
+    problem = problem_from_env(env, called="compute_certificate", **problem_overrides)
     horizon = float(horizon if horizon is not None else problem.horizon)
     shape = tuple(int(n) for n in grid_shape) if grid_shape is not None else tuple(
         getattr(env.unwrapped, "grid_shape", None) or (DEFAULT_NODES,) * problem.state_dim)

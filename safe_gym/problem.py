@@ -10,6 +10,7 @@ import torch
 
 from reach import Box, ReachProblem
 from reach.hamiltonian import ControlAffineHamiltonian
+from safe_gym.contract import require_problem
 
 __all__ = ["problem_from_env", "reference_hamiltonian"]
 
@@ -29,23 +30,21 @@ def problem_from_env(env: gym.Env, *, state_low: Sequence[float] | None = None,
                      state_high: Sequence[float] | None = None,
                      periodic_dims: Sequence[int] | None = None,
                      failure_margin: Callable | None = None, horizon: float | None = None,
-                     state_names: Sequence[str] | None = None) -> ReachProblem:
+                     state_names: Sequence[str] | None = None, called: str = "problem_from_env") -> ReachProblem:
     """Read the env's plain-data safety description; arguments fill in or override it.
 
     The env (its ``unwrapped``) may define ``state_low``, ``state_high``,
     ``periodic_dims``, ``failure_margin(x)``, ``horizon`` and ``state_names``;
     the control box is its action space. An env nobody here wrote defines none
-    of them: pass them as arguments. ``failure_margin`` maps a [B, n] torch
-    tensor to [B] (<= 0 inside the failure set).
+    of them: give it them with ``safe_gym.adapt`` (``safe_gym.contract``), or pass them as
+    arguments here. ``failure_margin`` maps a [B, n] batch to [B] (<= 0 inside the failure
+    set). ``called``: the function the user called, for the error that names what is missing.
     """
     base = env.unwrapped
     given = dict(state_low=state_low, state_high=state_high, periodic_dims=periodic_dims,
                  failure_margin=failure_margin, horizon=horizon, state_names=state_names)
     data = {k: v if v is not None else getattr(base, k, None) for k, v in given.items()}
-    missing = [k for k in ("state_low", "state_high", "failure_margin", "horizon") if data[k] is None]
-    if missing:
-        raise ValueError(f"{type(base).__name__} does not describe {', '.join(missing)}; "
-                         f"pass {', '.join(k + '=' for k in missing)} to problem_from_env")
+    require_problem(env, called, data)
     space = env.action_space
     bounded = isinstance(space, gym.spaces.Box) and np.all(np.isfinite(space.low)) and np.all(np.isfinite(space.high))
     if not bounded:

@@ -13,6 +13,8 @@ ENVS = {
     "safe_gym/Bicycle-v0": dict(entry_point="envs.bicycle:BicycleEnv", max_episode_steps=200),
     "safe_gym/SlipCar-v0": dict(entry_point="envs.slip_car:SlipCarEnv", max_episode_steps=200),
     "safe_gym/Quadruped-v0": dict(entry_point="envs.quadruped.env:QuadrupedEnv", max_episode_steps=300),
+    # highway-env's parking lot through safe_gym.adapt (needs highway-env; its own time limit applies).
+    "safe_gym/Parking-v0": dict(entry_point="safe_gym.parking:make"),
 }
 
 

@@ -1,0 +1,33 @@
+"""Gymnasium's Pendulum-v1 kept out of a band of angles (|theta| >= 2 rad), certified and filtered.
+
+    python examples/pendulum.py      # certify (about 3 minutes here), then filter a random agent
+"""
+
+import gymnasium as gym
+import numpy as np
+
+import safe_gym
+
+
+def set_state(pendulum, x):
+    """Put the pendulum in x = (theta, theta dot); return what it would observe there."""
+    pendulum.state = x
+    return np.array([np.cos(x[0]), np.sin(x[0]), x[1]], dtype=np.float32)
+
+
+def make_env(**kwargs):
+    return safe_gym.adapt(
+        gym.make("Pendulum-v1", **kwargs),
+        state=lambda pendulum: pendulum.state,
+        set_state=set_state,
+        failure_margin=lambda x: 2.0 - np.abs(x[:, 0]),  # l > 0 while |theta| < 2 rad
+        state_low=[-3.0, -8.0], state_high=[3.0, 8.0],  # theta [rad], theta dot [rad/s]
+        horizon=3.0,  # seconds, long enough for V to settle; the step is Pendulum's own dt (0.05 s)
+    )
+
+
+if __name__ == "__main__":
+    env = make_env()
+    cert = safe_gym.compute_certificate(env, grid_shape=(61, 61), verify=True)
+    starts = cert.safe_states(100)  # where the filter's guarantee holds
+    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))
