@@ -54,3 +54,17 @@ def test_a_goal_env_keeps_its_reward_function_through_adapter_and_filter(parking
     assert callable(parking.unwrapped.compute_reward)
     obs, _ = parking.reset(seed=1)
     assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+
+
+def test_sac_with_her_trains_through_the_filter(parking):
+    from stable_baselines3 import SAC, HerReplayBuffer
+
+    cert = safe_gym.compute_certificate(parking, grid_shape=(11, 7, 8, 3), progress=False, verify=False)
+    with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
+        filtered = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Parking-v0", config={"duration": 4}), cert)
+    obs, _ = filtered.reset(seed=0)
+    assert filtered.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}) < 0  # the goal env's own
+    model = SAC("MultiInputPolicy", filtered, replay_buffer_class=HerReplayBuffer, learning_starts=64,
+                batch_size=32, seed=0, device="cpu")
+    model.learn(120)
+    assert model.replay_buffer.size() > 0
