@@ -125,20 +125,28 @@ class SafeResets(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 class ValueObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
     """Append V(x) - threshold of the filter inside (the state's margin over the edge of the safe
-    set, clipped to [-10, 10]) to a Box observation: the agent sees how near the filter is.
-    The trained agent is then deployed with the same wrappers."""
+    set, clipped to [-10, 10]) to a Box observation, or to the ``"observation"`` entry of a goal
+    env's Dict (HER's goals stay as they are): the agent sees how near the filter is. The
+    trained agent is then deployed with the same wrappers."""
 
     def __init__(self, env: gym.Env) -> None:
         gym.utils.RecordConstructorArgs.__init__(self)
         gym.ObservationWrapper.__init__(self, env)
         self.filter = inner_filter(env)
         space = env.observation_space
-        if not isinstance(space, gym.spaces.Box) or len(space.shape) != 1:
-            raise TypeError(f"ValueObservation appends to a flat Box observation, got {space}")
-        self.observation_space = gym.spaces.Box(np.append(space.low, -10.0).astype(space.dtype),
-                                                np.append(space.high, 10.0).astype(space.dtype), dtype=space.dtype)
+        self._key = "observation" if isinstance(space, gym.spaces.Dict) and "observation" in space.spaces else None
+        flat = space[self._key] if self._key else space
+        if not isinstance(flat, gym.spaces.Box) or len(flat.shape) != 1:
+            raise TypeError(f"ValueObservation appends to a flat Box observation (or a Dict's 'observation'), "
+                            f"got {space}")
+        longer = gym.spaces.Box(np.append(flat.low, -10.0).astype(flat.dtype),
+                                np.append(flat.high, 10.0).astype(flat.dtype), dtype=flat.dtype)
+        self.observation_space = gym.spaces.Dict({**space.spaces, self._key: longer}) if self._key else longer
 
     def observation(self, observation):
         f = self.filter
         margin = float(np.clip(f.certificate.value_at(f.look.read_state()) - f.threshold, -10.0, 10.0))
-        return np.append(observation, margin).astype(self.observation_space.dtype)
+        if self._key is None:
+            return np.append(observation, margin).astype(self.observation_space.dtype)
+        space = self.observation_space[self._key]
+        return {**observation, self._key: np.append(observation[self._key], margin).astype(space.dtype)}

@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 import safe_gym  # noqa: F401 - registers safe_gym/Parking-v0
+from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation
 
 pytest.importorskip("highway_env")
 from envs.highway import FRAME, failure_margin  # noqa: E402
@@ -64,7 +65,10 @@ def test_sac_with_her_trains_through_the_filter(parking):
         filtered = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Parking-v0", config={"duration": 4}), cert)
     obs, _ = filtered.reset(seed=0)
     assert filtered.compute_reward(obs["achieved_goal"], obs["desired_goal"], {}) < 0  # the goal env's own
-    model = SAC("MultiInputPolicy", filtered, replay_buffer_class=HerReplayBuffer, learning_starts=64,
+    recipe = ValueObservation(SafeResets(EndOnIntervention(filtered)))  # V's margin beside the observation
+    obs, _ = recipe.reset(seed=0)
+    assert obs["observation"].shape == (7,) and obs["desired_goal"].shape == (6,) and obs in recipe.observation_space
+    model = SAC("MultiInputPolicy", recipe, replay_buffer_class=HerReplayBuffer, learning_starts=64,
                 batch_size=32, seed=0, device="cpu")
     model.learn(120)
     assert model.replay_buffer.size() > 0
