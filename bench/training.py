@@ -3,6 +3,7 @@ unfiltered against filtered, seed by seed.
 
     python bench/training.py                       # bicycle, PPO, 3 seeds, 100k steps, 2 workers
     python bench/training.py --algos ppo sac --seeds 0 --steps 30000
+    python bench/training.py --systems parking --algos sac --recipes unfiltered recipe --seeds 0 --steps 50000
 
 Recipes (the env an agent trains in; every agent is evaluated from the env's own starts):
   unfiltered  gym.make(id): failures end episodes; evaluated unfiltered, as it was trained.
@@ -16,8 +17,10 @@ The filtered agents are evaluated through the filter (how they are deployed), 10
 
 Each run is written to bench/.work/training/<run>.json when it ends, so a run that was cut
 short restarts only the runs it had not finished; the table holds every finished run of the
-same --steps (so `--algos sac` adds SAC's rows beside PPO's). The certificate is the quickstart's
-(21x21x11x21x7, verified), computed once into bench/.work/training/.
+same --steps (so `--algos sac` adds SAC's rows beside PPO's). The certificate is computed once
+into bench/.work/training/: the bicycle's is the quickstart's (21x21x11x21x7, verified); the
+parking lot's (highway-env, safe_gym/Parking-v0) is bench/parking.py's grid. A goal env (the parking
+lot) trains SB3's MultiInputPolicy, with HER under SAC; its goal is highway-env's is_success.
 """
 
 from __future__ import annotations
@@ -33,7 +36,10 @@ import _report
 import numpy as np
 
 WORK = Path(__file__).resolve().parent / ".work" / "training"
-SYSTEMS = {"bicycle": ("safe_gym/Bicycle-v0", (21, 21, 11, 21, 7))}
+# name -> (env id, the certificate's grid, gym.make keywords). The parking lot's episodes are
+# cut to 20 s (highway-env's default is 100 s), the same for every recipe.
+SYSTEMS = {"bicycle": ("safe_gym/Bicycle-v0", (21, 21, 11, 21, 7), {}),
+           "parking": ("safe_gym/Parking-v0", (51, 31, 24, 11), {"config": {"duration": 20}})}
 RECIPE = "filter+end+resets+value"
 PIECES = ("end", "resets", "applied", "value")
 RECIPES = ("unfiltered", "filter", "recipe")
@@ -47,18 +53,23 @@ def certificate_path(system: str) -> Path:
 
         import safe_gym
 
-        env_id, grid = SYSTEMS[system]
-        safe_gym.compute_certificate(gym.make(env_id), grid_shape=grid, progress=False).save(path)
+        env_id, grid, kwargs = SYSTEMS[system]
+        safe_gym.compute_certificate(gym.make(env_id, **kwargs), grid_shape=grid, progress=False).save(path)
     return path
 
 
-def train_env(env_id: str, recipe: str, cert_path: Path):
+def make(env_id: str):
     import gymnasium as gym
+
+    return gym.make(env_id, **next(kw for i, _, kw in SYSTEMS.values() if i == env_id))
+
+
+def train_env(env_id: str, recipe: str, cert_path: Path):
 
     import safe_gym
     from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation
 
-    env = gym.make(env_id)
+    env = make(env_id)
     if recipe == "unfiltered":
         return env, None
     cert = safe_gym.Certificate.load(cert_path, env=env)
@@ -77,12 +88,11 @@ def train_env(env_id: str, recipe: str, cert_path: Path):
 def deploy_env(env_id: str, recipe: str, cert_path: Path):
     """The env a trained agent is evaluated in: unfiltered as it trained, else the filter on its
     defaults (with the value observation where it trained with one), from the env's own starts."""
-    import gymnasium as gym
 
     import safe_gym
     from safe_gym.training import ValueObservation
 
-    env = gym.make(env_id)
+    env = make(env_id)
     if recipe == "unfiltered":
         return env
     env = safe_gym.SafetyFilterWrapper(env, safe_gym.Certificate.load(cert_path, env=env))
@@ -131,7 +141,7 @@ class Tally:
         self.interventions += bool(info.get("safety", {}).get("intervened", False))
         if done:
             self.episodes += 1
-            self.goals += bool(info.get("goal_reached", False))
+            self.goals += bool(info.get("goal_reached", info.get("is_success", False)))
         if self.steps % WINDOW == 0:
             self.points.append(dict(steps=self.steps, failures=self.failures, interventions=self.interventions,
                                     episodes=self.episodes, goals=self.goals))
@@ -142,7 +152,8 @@ def run_one(job: dict) -> dict:
     import torch
 
     torch.set_num_threads(1)
-    from stable_baselines3 import PPO, SAC
+    import gymnasium as gym
+    from stable_baselines3 import PPO, SAC, HerReplayBuffer
 
     from safe_gym.evaluate import run_episodes
     from safe_gym.sb3 import AppliedActions
@@ -151,8 +162,12 @@ def run_one(job: dict) -> dict:
     env, cert = train_env(env_id, job["recipe"], Path(job["certificate"]))
     tally = Tally()
     algo = {"ppo": PPO, "sac": SAC}[job["algo"]]
+    # A goal env (a Dict observation): SB3's multi-input policy, and HER for the off-policy algorithms.
+    goals = isinstance(env.observation_space, gym.spaces.Dict)
+    her = dict(replay_buffer_class=HerReplayBuffer) if goals and job["algo"] == "sac" else {}
     start = time.perf_counter()
-    model = algo("MlpPolicy", tally.wrap(env), seed=job["seed"], device="cpu", verbose=0)
+    model = algo("MultiInputPolicy" if goals else "MlpPolicy", tally.wrap(env), seed=job["seed"], device="cpu",
+                 verbose=0, **her)
     model.learn(job["steps"], callback=[AppliedActions()] if "applied" in pieces(job["recipe"]) else None)
     seconds = time.perf_counter() - start
     deployed = run_episodes(deploy_env(env_id, job["recipe"], Path(job["certificate"])), model, job["episodes"],
