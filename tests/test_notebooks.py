@@ -11,6 +11,8 @@ NOTEBOOKS = sorted((Path(__file__).resolve().parents[1] / "notebooks").glob("*.i
 def test_notebook_executes(path, tmp_path, monkeypatch):
     nbformat = pytest.importorskip("nbformat")
     nbclient = pytest.importorskip("nbclient")
+    if path.name.startswith("04"):  # highway-env's parking lot
+        pytest.importorskip("highway_env")
     monkeypatch.chdir(tmp_path)  # the notebook writes its certificate next to itself
     nb = nbformat.read(path, as_version=4)
     client = nbclient.NotebookClient(nb, timeout=600, kernel_name="python3",
