@@ -11,7 +11,8 @@ Recipes (the env an agent trains in; every agent is evaluated from the env's own
   filter+...  the filter with pieces of safe_gym.training and safe_gym.sb3 around it: end
               (EndOnIntervention; endN: after N interventions in a row), resets (SafeResets;
               resetsN: N % of the starts spread over the safe set),
-              applied (the AppliedActions callback), value (ValueObservation); "recipe" is
+              applied (the AppliedActions callback), value (ValueObservation), shape
+              (ValueShaping: V's margin as a potential); "recipe" is
               the package's recipe (RECIPE below, docs/training.md).
 The filtered agents are evaluated through the filter (how they are deployed), 100 episodes.
 
@@ -41,7 +42,7 @@ WORK = Path(__file__).resolve().parent / ".work" / "training"
 SYSTEMS = {"bicycle": ("safe_gym/Bicycle-v0", (21, 21, 11, 21, 7), {}),
            "parking": ("safe_gym/Parking-v0", (51, 31, 24, 11), {"config": {"duration": 20}})}
 RECIPE = "filter+end+resets+value"
-PIECES = ("end", "resets", "applied", "value")
+PIECES = ("end", "resets", "applied", "value", "shape")
 RECIPES = ("unfiltered", "filter", "recipe")
 WINDOW = 10_000  # steps per point of the curves
 
@@ -67,7 +68,7 @@ def make(env_id: str):
 def train_env(env_id: str, recipe: str, cert_path: Path):
 
     import safe_gym
-    from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation
+    from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation, ValueShaping
 
     env = make(env_id)
     if recipe == "unfiltered":
@@ -80,6 +81,8 @@ def train_env(env_id: str, recipe: str, cert_path: Path):
     resets = [p for p in pieces(recipe) if p.startswith("resets")]
     if resets:
         env = SafeResets(env, spread=int(resets[0][6:] or 0) / 100)
+    if "shape" in pieces(recipe):
+        env = ValueShaping(env)
     if "value" in pieces(recipe):
         env = ValueObservation(env)
     return env, cert

@@ -14,6 +14,10 @@ guarantee is for those), and, if asked, a share of them anywhere in the certific
 
 ``ValueObservation`` shows the agent V's margin over the filter's threshold: where the edge
 that now ends its episodes is, which the state alone tells it only after much learning.
+
+``ValueShaping`` adds potential-based shaping with V's margin as the potential: a dense
+signal to turn away from the edge before the filter acts, which leaves the optimal policies
+of the task as they were (Ng, Harada and Russell 1999).
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from safe_gym.filter import SafetyFilterWrapper, filter_inside
 from safe_gym.validate import integer, number
 
-__all__ = ["EndOnIntervention", "SafeResets", "ValueObservation", "inner_filter"]
+__all__ = ["EndOnIntervention", "SafeResets", "ValueObservation", "ValueShaping", "inner_filter"]
 
 
 def inner_filter(env: gym.Env) -> SafetyFilterWrapper:
@@ -150,3 +154,35 @@ class ValueObservation(gym.ObservationWrapper, gym.utils.RecordConstructorArgs):
             return np.append(observation, margin).astype(self.observation_space.dtype)
         space = self.observation_space[self._key]
         return {**observation, self._key: np.append(observation[self._key], margin).astype(space.dtype)}
+
+
+class ValueShaping(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Add gamma Phi(x') - Phi(x) to each reward, Phi(x) = scale min(V(x) - threshold, cap): steps
+    that approach the edge of the filter's safe set cost, steps away from it earn, and the
+    sum over an episode telescopes, so the task's optimal policies stay optimal (potential-based
+    shaping). ``gamma``: the agent's discount (SB3's default 0.99); ``cap`` [V's units]: how far
+    from the edge the potential stops growing; ``scale``: reward per unit of V."""
+
+    def __init__(self, env: gym.Env, scale: float = 1.0, cap: float = 1.0, gamma: float = 0.99) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, scale=scale, cap=cap, gamma=gamma)
+        gym.Wrapper.__init__(self, env)
+        self.filter = inner_filter(env)
+        self.scale, self.cap = number("scale", scale, low=0), number("cap", cap, low=0)
+        self.gamma = number("gamma", gamma, low=0)
+        if self.gamma > 1:
+            raise ValueError(f"gamma must be in [0, 1], got {gamma}")
+        self._potential = 0.0
+
+    def potential(self) -> float:
+        f = self.filter
+        return self.scale * min(f.certificate.value_at(f.look.read_state()) - f.threshold, self.cap)
+
+    def reset(self, **kwargs):
+        out = self.env.reset(**kwargs)
+        self._potential = self.potential()
+        return out
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        before, self._potential = self._potential, self.potential()
+        return obs, float(reward) + self.gamma * self._potential - before, terminated, truncated, info

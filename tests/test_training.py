@@ -173,3 +173,22 @@ def test_applied_actions_refuses_what_is_not_a_box():
     model = PPO("MlpPolicy", gym.make("CartPole-v1"), n_steps=64, batch_size=32, device="cpu")
     with pytest.raises(TypeError, match="Box actions"):
         model.learn(64, callback=AppliedActions())
+
+
+def test_value_shaping_adds_the_discounted_change_of_vs_margin(small_certificate):
+    from safe_gym.training import ValueShaping
+
+    plain = filtered(small_certificate)
+    env = ValueShaping(plain, scale=2.0, cap=1.0, gamma=0.9)
+    start = [-3.6, 0.0, 2.0, 0.0, 0.0]  # heading at the obstacle: V falls step by step
+    env.reset(seed=0, options={"state": start})
+    cert, thr = plain.certificate, plain.threshold
+    before = 2.0 * min(cert.value_at(plain.unwrapped.state) - thr, 1.0)
+    _, shaped, *_ = env.step(np.array([1.0, 0.0], dtype=np.float32))
+    after = 2.0 * min(cert.value_at(plain.unwrapped.state) - thr, 1.0)
+    plain.reset(seed=0, options={"state": start})
+    _, reward, *_ = plain.step(np.array([1.0, 0.0], dtype=np.float32))
+    assert shaped == pytest.approx(reward + 0.9 * after - before)
+    assert after < before  # approaching the edge costs
+    with pytest.raises(ValueError, match="gamma"):
+        ValueShaping(plain, gamma=1.5)
