@@ -72,3 +72,10 @@ def test_sac_with_her_trains_through_the_filter(parking):
                 batch_size=32, seed=0, device="cpu")
     model.learn(120)
     assert model.replay_buffer.size() > 0
+
+
+def test_the_parking_lot_filter_looks_three_periods_ahead(parking):
+    cert = safe_gym.compute_certificate(parking, grid_shape=(11, 7, 8, 3), progress=False, verify=False)
+    with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
+        filtered = safe_gym.SafetyFilterWrapper(parking, cert)
+    assert filtered.admit.depth == 3 and type(filtered.intervene).__name__ == "NearestAdmissible"

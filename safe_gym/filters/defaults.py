@@ -45,8 +45,16 @@ def _quadruped() -> dict:
             "outside": "clip"}
 
 
+def _parking() -> dict:
+    """highway-env's parking lot: a 3-period look-ahead. Its control period is 0.2 s, in which
+    full throttle changes the speed by 1 m/s; two periods notice too late that a car reversing
+    slowly towards a parked one cannot stop short of it (5 crashes in 200 random episodes at
+    depth 2, none at depth 3: bench/parking.py)."""
+    return {"admit": Lookahead(depth=3)}
+
+
 # env id -> a function returning its rules {"admit", "intervene", "outside"}.
-PRESETS = {"safe_gym/Quadruped-v0": _quadruped}
+PRESETS = {"safe_gym/Quadruped-v0": _quadruped, "safe_gym/Parking-v0": _parking}
 
 
 def preset(env) -> dict:
