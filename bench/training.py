@@ -12,7 +12,7 @@ Recipes (the env an agent trains in; every agent is evaluated from the env's own
               (EndOnIntervention; endN: after N interventions in a row), resets (SafeResets;
               resetsN: N % of the starts spread over the safe set),
               applied (the AppliedActions callback), value (ValueObservation), shape
-              (ValueShaping: V's margin as a potential); "recipe" is
+              (ValueShaping: V's margin as a potential; shapeN: N times as strong); "recipe" is
               the package's recipe (RECIPE below, docs/training.md).
 The filtered agents are evaluated through the filter (how they are deployed), 100 episodes.
 
@@ -81,8 +81,9 @@ def train_env(env_id: str, recipe: str, cert_path: Path):
     resets = [p for p in pieces(recipe) if p.startswith("resets")]
     if resets:
         env = SafeResets(env, spread=int(resets[0][6:] or 0) / 100)
-    if "shape" in pieces(recipe):
-        env = ValueShaping(env)
+    shapes = [p for p in pieces(recipe) if p.startswith("shape")]
+    if shapes:
+        env = ValueShaping(env, scale=int(shapes[0][5:] or 1))
     if "value" in pieces(recipe):
         env = ValueObservation(env)
     return env, cert
@@ -245,13 +246,22 @@ def plot(results: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def report_name(steps: int) -> str:
+    """Each budget its own section, table, JSON and plot: "training" for the default 100k steps,
+    "training_300k" and so on for others."""
+    if steps == 100_000:
+        return "training"
+    return f"training_{steps // 1000}k" if steps % 1000 == 0 else f"training_{steps}"
+
+
 def markdown(rows: list[dict], meta: dict) -> str:
-    lines = ["## Training under the filter", "", f"`{meta['command']}` ({meta['machine']['cpu']}, "
+    budget = "" if meta["steps"] == 100_000 else f", {meta['steps']:,} steps"
+    lines = [f"## Training under the filter{budget}", "", f"`{meta['command']}` ({meta['machine']['cpu']}, "
              f"{meta['workers']} workers of one thread; SB3 defaults, {meta['steps']:,} steps a run, "
              f"evaluation {meta['episodes']} episodes from the env's own starts). Curves: "
-             "`bench/results/training.png`. The table holds every finished run of this budget, whichever "
-             "command made it: `python bench/training.py` gives the unfiltered, filter and recipe rows of PPO, "
-             "`--recipes filter+...` a piece's row, `--algos sac` SAC's.", "",
+             f"`bench/results/{meta.get('name', 'training')}.png`. The table holds every finished run of this "
+             "budget, whichever command made it: `python bench/training.py` gives the unfiltered, filter and "
+             "recipe rows of PPO, `--recipes filter+...` a piece's row, `--algos sac` SAC's.", "",
              "| system | algo | recipe | seeds | failures in training | goal rate (each seed) | mean | "
              "interventions per step | train s | x unfiltered |", "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
@@ -291,11 +301,12 @@ def main() -> None:
     firsts = {}
     for r in results:
         r["seeds_first"] = firsts.setdefault((r["algo"], r["recipe"]), r["seed"])
-    plot(results, _report.BENCH / "results" / "training.png")
+    name = report_name(args.steps)
+    plot(results, _report.BENCH / "results" / f"{name}.png")
     meta = dict(command=_report.command(), machine=_report.machine(), workers=args.workers, steps=args.steps,
-                episodes=args.episodes)
+                episodes=args.episodes, name=name)
     rows = summary(results)
-    _report.write("training", dict(meta, rows=rows, runs=results), markdown(rows, meta))
+    _report.write(name, dict(meta, rows=rows, runs=results), markdown(rows, meta))
     print(markdown(rows, meta))
 
 
