@@ -38,7 +38,7 @@ import gymnasium as gym
 import numpy as np
 
 __all__ = ["PROBLEM_FIELDS", "FullState", "ReadableState", "SafetyProblem", "Simulator", "VisitedTransitions",
-           "missing_problem", "require_problem"]
+           "has_full_state", "missing_problem", "require_problem", "visited_transitions"]
 
 # The fields a safety problem cannot do without (``periodic_dims``, ``state_names`` are optional).
 PROBLEM_FIELDS = ("state_low", "state_high", "failure_margin", "horizon")
@@ -90,6 +90,19 @@ class VisitedTransitions(Protocol):
     """An env whose states cannot be drawn at will: it collects transitions along its own runs."""
 
     def visited_transitions(self, path, seed: int = 0, progress: bool = True) -> dict: ...
+
+
+def has_full_state(env: gym.Env) -> bool:
+    """Whether the env offers the full-state capability (``partial_state`` true, a ``full_state``):
+    then its ``state`` does not determine it, and predictions and rollouts start from full states."""
+    base = env.unwrapped
+    return bool(getattr(base, "partial_state", False)) and hasattr(base, "full_state")
+
+
+def visited_transitions(env: gym.Env):
+    """The env's ``visited_transitions`` method where it offers one (states it cannot be put in at
+    will: learn from the transitions of its own runs), else None."""
+    return getattr(env.unwrapped, "visited_transitions", None)
 
 
 def missing_problem(env: gym.Env, given: dict | None = None) -> list[str]:

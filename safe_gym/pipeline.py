@@ -21,6 +21,7 @@ from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, env_parameters, problem_data
+from safe_gym.contract import visited_transitions
 from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.ham_nn import (
     HamNNSettings,
@@ -99,7 +100,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                      checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
 
     learned, learned_info = None, None
-    visited = getattr(env.unwrapped, "visited_transitions", None)
+    visited = visited_transitions(env)
     if visited is not None and method in ("ham-nn", "ham-ca"):
         # States that cannot be drawn (the quadruped's): learn from visited ones.
         if checkpoint is not None:

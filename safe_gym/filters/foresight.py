@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 
 from safe_gym.blackbox import EnvBlackBox, _copy_env
+from safe_gym.contract import has_full_state
 
 __all__ = ["Foresight", "Moment"]
 
@@ -46,7 +47,7 @@ class Foresight:
         base = env.unwrapped
         self.env, self.cert, self.threshold, self.outside = env, certificate, float(threshold), outside
         self.candidates = candidates
-        self.full = bool(getattr(base, "partial_state", False)) and hasattr(base, "full_state")
+        self.full = has_full_state(env)
         self._get_state = get_state or (lambda e: e.state)
         self.hint, self.reward = 0, float("nan")
         self._sim = self._box = None
