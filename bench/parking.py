@@ -74,8 +74,9 @@ def main() -> None:
     result.update(threshold=cert.threshold, epsilon=cert.epsilon, certify_seconds=seconds,
                   certified=cert.provenance.get("created"))
     rows = []
-    for label, run_env in (("random, unfiltered", env), ("random, filtered (defaults)",
-                                                        safe_gym.SafetyFilterWrapper(env, cert))):
+    filtered = ("random, filtered (defaults: the env's preset, a 3-period look-ahead)",
+                safe_gym.SafetyFilterWrapper(env, cert))
+    for label, run_env in (("random, unfiltered", env), filtered):
         start = time.perf_counter()
         row = run_episodes(run_env, "random", episodes, 0, label, max_steps=100).__dict__
         rows.append(dict(row, seconds=time.perf_counter() - start))
@@ -89,7 +90,8 @@ def main() -> None:
 
 def markdown(r) -> str:
     t, m = r["throughput"], r["machine"]
-    made = "" if r["certify_seconds"] is None else f", {r['certify_seconds']:.0f} s to certify"
+    made = f", {r['certify_seconds']:.0f} s to certify" if r["certify_seconds"] is not None else \
+        f" (kept in bench/.work/parking/ from {r['certified']})"
     lines = ["## highway-env's parking lot through the adapter", "",
              f"`{r['command']}` on {m['cpu']}, {m['cores']} cores, torch {m['torch']}, {m['date']}. "
              "`safe_gym/Parking-v0`: highway-env's parking-v0 with six parked cars and its walls, the ego car's "
@@ -102,7 +104,9 @@ def markdown(r) -> str:
              f"Certificate: `compute_certificate(env, grid_shape={tuple(r['grid'])})` on its defaults (Ham-CA, "
              f"verified with 30,000 rollouts): delta(1e-3) = {r['threshold']:.3g} m{made}.", "",
              "A random agent, episodes from the env's own starts, 20 s (100 steps) at most; a crash is "
-             "highway-env's `crashed`:", "",
+             "highway-env's `crashed`. The filter on its defaults takes `safe_gym/Parking-v0`'s preset, a 3-period "
+             "look-ahead: at the 2 periods of other envs, 5 of 200 filtered episodes crashed (a slow car reversing "
+             "towards a parked one, seen too late to stop).", "",
              "| agent | episodes | crashes | interventions / step | mean return | s |", "|---|---|---|---|---|---|"]
     lines += [f"| {row['label']} | {row['episodes']} | {row['failures']} | {row['interventions_per_step']:.3f} | "
               f"{row['mean_return']:.1f} | {row['seconds']:.0f} |" for row in r["rows"]]
