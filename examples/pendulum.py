@@ -21,8 +21,9 @@ def make_env(**kwargs):
         state=lambda pendulum: pendulum.state,
         set_state=set_state,
         failure_margin=lambda x: 2.0 - np.abs(x[:, 0]),  # l > 0 while |theta| < 2 rad
-        state_low=[-3.0, -8.0], state_high=[3.0, 8.0],  # theta [rad], theta dot [rad/s]
-        horizon=3.0,  # seconds, long enough for V to settle; the step is Pendulum's own dt (0.05 s)
+        state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0],  # theta [rad], theta dot [rad/s]
+        periodic_dims=(0,),  # theta is an angle
+        horizon=2.0,  # seconds; the step length is Pendulum's own dt (0.05 s)
     )
 
 
