@@ -210,18 +210,21 @@ def other_systems(episodes, names):
         out["car"] = _random_rows(env, cert, episodes, time.perf_counter() - start)
     for name, (module, grid) in ADAPTED.items():
         if name in names:
-            env = importlib.import_module(module).make_env()
+            example = importlib.import_module(module)
+            env = example.make_env()
             start = time.perf_counter()
             cert = safe_gym.compute_certificate(env, grid_shape=grid, verify=True, progress=False)
-            out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start)
+            out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start, getattr(example, "FILTER", {}))
     return out
 
 
-def _random_rows(env, cert, episodes, seconds):
+def _random_rows(env, cert, episodes, seconds, rules=None):
+    """A random agent through the filter on its defaults, or with the example's own ``rules``."""
     starts = cert.safe_states(episodes, seed=1)
-    filtered = safe_gym.SafetyFilterWrapper(env, cert)
+    filtered = safe_gym.SafetyFilterWrapper(env, cert, **(rules or {}))
+    label = f"random, filtered ({'the example' + chr(39) + 's rules' if rules else 'defaults'})"
     rules = f"{filtered.admit!r}, {filtered.intervene!r}"
-    rows = [run_episodes(filtered, "random", episodes, 0, "random, filtered (defaults)", starts, max_steps=200)]
+    rows = [run_episodes(filtered, "random", episodes, 0, label, starts, max_steps=200)]
     print(rows[-1], flush=True)
     return {"certify_seconds": seconds, "threshold": cert.threshold, "grid": cert.provenance["grid_shape"],
             "rows": [r.__dict__ for r in rows], "rules": rules, "command": command(), "date": machine()["date"]}
@@ -289,7 +292,7 @@ def markdown(result) -> str:
             r = result[name]
             row = r["rows"][0]
             lines += ["", f"`{r['command']}`, {r['date']}. {label}: threshold {r['threshold']:.3g}; a random "
-                      "agent on the defaults from "
+                      f"agent through `{r['rules']}` from "
                       f"{row['episodes']:,} starts with V >= delta, 200 steps: **{row['failures']} failures**, "
                       f"{row['interventions_per_step']:.3f} interventions per step ({r['certify_seconds']:.0f} s to "
                       "certify)."]

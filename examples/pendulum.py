@@ -7,6 +7,12 @@ import gymnasium as gym
 import numpy as np
 
 import safe_gym
+from safe_gym.filters import Lookahead
+
+# The filter looks 10 control periods (0.5 s) ahead, not its default 2: the pendulum's viable band
+# round the upright is thin, and 0.1 s ahead sees too late that a swing cannot be stopped inside it
+# (from 100 starts called safe, a random agent failed 28 times at depth 2, 3 at 5, none at 10).
+FILTER = {"admit": Lookahead(depth=10)}
 
 
 def set_state(pendulum, x):
@@ -31,4 +37,4 @@ if __name__ == "__main__":
     env = make_env()
     cert = safe_gym.compute_certificate(env, grid_shape=(61, 61), verify=True)
     starts = cert.safe_states(100)  # where the filter's guarantee holds
-    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))
+    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100, **FILTER))
