@@ -169,3 +169,16 @@ def test_value_at_remembers_recent_states_and_forgets_them_on_binding(small_cert
     assert cert.value_at(x) == first and nearby[0] == cert.value_at(x + [0.01, 0, 0, 0, 0])
     cert.bind(gym.make("safe_gym/Bicycle-v0"), failure_margin=lambda s: s[..., 0] * 0 - 1.0)
     assert cert.value_at(x) == -1.0  # the new problem's l, not the remembered value
+
+
+def test_safe_states_clear_the_threshold_by_the_margin_and_follow_the_seed(small_certificate):
+    cert = small_certificate
+    states = cert.safe_states(50, seed=4, margin=0.2)
+    assert states.shape == (50, 5) and (cert.values_at(states) >= cert.threshold + 0.2).all()
+    assert np.array_equal(states, cert.safe_states(50, seed=4, margin=0.2))
+    low, high = np.array(cert.problem_data["state_low"]), np.array(cert.problem_data["state_high"])
+    assert ((states >= low) & (states <= high)).all()
+    with pytest.raises(ValueError, match="n"):
+        cert.safe_states(0)
+    with pytest.raises(RuntimeError, match="fewer than 3"):
+        cert.safe_states(3, margin=1e6)  # no state is that safe: an error, not a loop
