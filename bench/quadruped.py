@@ -52,7 +52,7 @@ EPSILONS = (1e-2, 1e-3)
 # x_c = (p_x, p_y, yaw, v_x, v_y, yaw rate, z_1, z_2). Under the six commands the learned flows point both
 # ways along v_y, the yaw rate and z at most states (they swing with the gait), and without a penalty
 # DeepReach's value came out as V = l, a spurious solution carried by steep gradients there
-# (reach.deepreach.DeepReachSettings.gradient_penalty; the README's quadruped section).
+# (reach.deepreach.DeepReachSettings.gradient_penalty; docs/quadruped.md).
 FAST_PENALTY = (0.0, 0.0, 0.0, 0.0, 1.0, 1.0, 1.0, 1.0)
 # --outside positions-pass: x_c's positions pass where they leave the box (more than 1.5 m from the
 # obstacle's surface), the rest (yaw wraps; the speeds and z, which the walking overshoots) clip.

@@ -8,7 +8,13 @@ import gymnasium as gym
 import numpy as np
 
 import safe_gym
+from safe_gym.filters import Lookahead
 
+# The filter looks 5 steps ahead, not its default 2: at the left limit gravity pushes the car back
+# only slowly, and 2 steps ahead see too late that a slow drift left cannot be stopped short of it
+# (random agents from 1,000 starts called safe, three draws of starts: 7-11 failures at depth 2,
+# 1 at depth 3, none at 5; every failure crossed -1.1 by less than 2 mm).
+FILTER = {"admit": Lookahead(depth=5)}
 
 def set_state(car, x):
     """Put the car in x = (position, velocity); it observes its state as it is."""
@@ -37,4 +43,4 @@ if __name__ == "__main__":
     env = make_env()
     cert = safe_gym.compute_certificate(env, grid_shape=(91, 71), verify=True)
     starts = cert.safe_states(100)
-    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))
+    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100, **FILTER))

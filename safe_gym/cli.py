@@ -73,7 +73,8 @@ def _load_agent(spec: str):
     try:
         import stable_baselines3
     except ImportError:
-        raise UsageError(f"--agent {spec}: agent files need Stable-Baselines3: pip install 'safe-gym[sb3]'") from None
+        raise UsageError(f"--agent {spec}: agent files need Stable-Baselines3: "
+                         "pip install 'safe-gym-reach[sb3]'") from None
 
     cls = getattr(stable_baselines3, algo.upper(), None)
     if cls is None or not isinstance(cls, type) or not hasattr(cls, "load"):
@@ -212,7 +213,7 @@ def cmd_train(args) -> int:
     try:
         import stable_baselines3
     except ImportError:
-        raise UsageError("training needs Stable-Baselines3: pip install 'safe-gym[sb3]'") from None
+        raise UsageError("training needs Stable-Baselines3: pip install 'safe-gym-reach[sb3]'") from None
     import safe_gym
     from safe_gym.sb3 import SafetyLogger
     from safe_gym.training import EndOnIntervention, SafeResets, ValueObservation

@@ -1,7 +1,7 @@
 """``safe_gym/Parking-v0``: highway-env's parking lot through ``safe_gym.adapt`` (``envs.highway``).
 
     >>> import gymnasium as gym, safe_gym                       # doctest: +SKIP
-    >>> env = gym.make("safe_gym/Parking-v0")                   # needs pip install safe-gym[highway]
+    >>> env = gym.make("safe_gym/Parking-v0")                   # needs pip install safe-gym-reach[highway]
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ def make(render_mode: str | None = None, config: dict | None = None) -> AdaptedE
     try:
         import highway_env  # noqa: F401 - registers parking-v0
     except ImportError as e:
-        raise ImportError("safe_gym/Parking-v0 needs highway-env: pip install 'safe-gym[highway]'") from e
+        raise ImportError("safe_gym/Parking-v0 needs highway-env: pip install 'safe-gym-reach[highway]'") from e
     from envs.highway import (
         FRAME,
         STATE_HIGH,

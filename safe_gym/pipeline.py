@@ -7,6 +7,7 @@ import math
 import os
 import tempfile
 import time
+import warnings
 from dataclasses import replace
 from datetime import datetime, timezone
 from pathlib import Path
@@ -21,7 +22,7 @@ from reach.grid import Grid, SolverSettings, solve
 from safe_gym._version import __version__
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate, _jsonable, env_parameters, problem_data
-from safe_gym.contract import visited_transitions
+from safe_gym.contract import missing_problem, visited_transitions
 from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.ham_nn import (
     HamNNSettings,
@@ -71,11 +72,14 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                  cheap (an env with its own batched ``simulate``: seconds on the bicycle), so
                  that the certificate carries a verified threshold; True: verify whatever the
                  env; False: leave it unverified (threshold 0; the filter then warns).
-    Remaining keywords (``state_low=``, ``failure_margin=``, ...) and the
-    ``set_state``/``get_state`` hooks are for envs that do not describe their
-    problem (see ``problem_from_env`` and ``EnvBlackBox``).
+    An env that does not describe its problem goes through ``safe_gym.adapt`` (docs/envs.md). The
+    remaining keywords (``state_low=``, ``failure_margin=``, ...) and the ``set_state``/``get_state``
+    hooks, the older way to describe it, still work and warn (``DeprecationWarning``): they
+    describe the problem to this call only. On an env that describes its problem, the keywords
+    replace its fields for this analysis (another box, another l) without a warning.
     """
     _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls, augment_rounds, verify)
+    _warn_hooks(env, set_state, get_state, problem_overrides)
     started = time.perf_counter()
     if horizon is not None and getattr(env.unwrapped, "horizon", None) is None:
         problem_overrides["horizon"] = horizon  # an env that states none: the problem's, for every binding too
@@ -232,6 +236,18 @@ def _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls,
     integer("n_controls", n_controls, low=1)
     if augment_rounds is not None:
         integer("augment_rounds", augment_rounds, low=0)
+
+
+def _warn_hooks(env, set_state, get_state, overrides) -> None:
+    """The keyword hooks describe the env to one call; the adapted env describes it to all."""
+    used = [k for k, v in (("set_state", set_state), ("get_state", get_state)) if v is not None]
+    if missing_problem(env):  # the keywords stand in for a problem the env does not state
+        used += sorted(overrides)
+    if used:
+        warnings.warn(f"compute_certificate({', '.join(k + '=' for k in used)}) is deprecated: describe the env "
+                      "once with safe_gym.adapt(env, state=..., set_state=..., failure_margin=..., state_low=..., "
+                      "state_high=..., horizon=...) and pass the adapted env here, to the filter and to evaluate "
+                      "(docs/envs.md)", DeprecationWarning, stacklevel=3)
 
 
 def _check_memory(shape, dtype) -> None:

@@ -5,14 +5,13 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-import matplotlib
+# The backend is the user's (a notebook's inline one, a window, Agg where there is no display):
+# a library does not choose it.
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
 
-matplotlib.use("Agg")  # files, not windows: works headless
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-from safe_gym.certificate import Certificate  # noqa: E402
+from safe_gym.certificate import Certificate
 
 __all__ = ["brt_slice", "rollout"]
 

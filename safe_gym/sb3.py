@@ -30,7 +30,7 @@ from safe_gym.filter import SafetyFilterWrapper
 try:
     from stable_baselines3.common.callbacks import BaseCallback
 except ImportError as e:  # the sb3 extra
-    raise ImportError("safe_gym.sb3 needs Stable-Baselines3: pip install 'safe-gym[sb3]'") from e
+    raise ImportError("safe_gym.sb3 needs Stable-Baselines3: pip install 'safe-gym-reach[sb3]'") from e
 
 __all__ = ["AppliedActions", "SafetyLogger", "filtered"]
 

@@ -182,3 +182,13 @@ def test_safe_states_clear_the_threshold_by_the_margin_and_follow_the_seed(small
         cert.safe_states(0)
     with pytest.raises(RuntimeError, match="fewer than 3"):
         cert.safe_states(3, margin=1e6)  # no state is that safe: an error, not a loop
+
+
+def test_plots_leave_the_backend_to_the_user():
+    """A notebook's inline backend shows the BRT slice only if importing the plots keeps it."""
+    import subprocess
+    import sys
+
+    code = "import matplotlib; matplotlib.use('svg'); import safe_gym.plots; print(matplotlib.get_backend())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "svg"

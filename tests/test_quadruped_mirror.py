@@ -101,7 +101,7 @@ def test_the_turns_command_mix():
 def test_policy_training_resumes_checks_its_settings_and_warm_starts(tmp_path):
     import torch
 
-    from envs.quadruped.train_policy import actor, train
+    from research.quadruped.train_policy import actor, train
 
     kwargs = dict(mirror=True, commands="turns", yaw_weight=1.0)
     model, info = train(512, tmp_path / "a", n_envs=2, progress=False, env_kwargs=kwargs)
@@ -110,7 +110,7 @@ def test_policy_training_resumes_checks_its_settings_and_warm_starts(tmp_path):
     assert info["steps"] == 1024  # resumed from the checkpoint at 512
     with pytest.raises(ValueError, match="other settings"):
         train(1536, tmp_path / "a", n_envs=2, progress=False, env_kwargs=dict(kwargs, yaw_weight=0.5))
-    from envs.quadruped.train_policy import ENV_DEFAULTS, _header_of
+    from research.quadruped.train_policy import ENV_DEFAULTS, _header_of
 
     train(512, tmp_path / "c", n_envs=2, progress=False)
     assert "env" not in _header_of(tmp_path / "c" / "checkpoint.safetensors")  # as before the options existed
@@ -133,8 +133,8 @@ class Constant:
 
 
 def test_the_gated_teacher_routes_by_the_command_and_distillation_fits_it(tmp_path):
-    from envs.quadruped.distill import GatedTeacher, collect, distill
-    from envs.quadruped.train_policy import actor, train
+    from research.quadruped.distill import GatedTeacher, collect, distill
+    from research.quadruped.train_policy import actor, train
 
     walker, turner = Constant(np.linspace(-0.8, 0.8, ACTION_DIM)), Constant(np.full(ACTION_DIM, 0.6))
     teacher = GatedTeacher(walker, turner)
@@ -170,7 +170,7 @@ def test_the_gated_teacher_routes_by_the_command_and_distillation_fits_it(tmp_pa
 
 
 def test_a_mirrored_model_acts_as_the_mirror_image_of_the_original(tmp_path):
-    from envs.quadruped.train_policy import actor, train
+    from research.quadruped.train_policy import actor, train
 
     model, _ = train(512, tmp_path / "a", n_envs=2, progress=False)
     ckpt = tmp_path / "a" / "checkpoint.safetensors"
@@ -181,8 +181,8 @@ def test_a_mirrored_model_acts_as_the_mirror_image_of_the_original(tmp_path):
 
 
 def test_bad_options_and_files_get_clear_errors(tmp_path):
-    from envs.quadruped.distill import distill
-    from envs.quadruped.train_policy import train
+    from research.quadruped.distill import distill
+    from research.quadruped.train_policy import train
 
     with pytest.raises(ValueError, match="joint torques"):
         mirror.action(np.zeros(ACTION_DIM + 1))

@@ -140,7 +140,7 @@ def test_the_quarter_turn_env_shows_headings_within_45_degrees_and_moves_the_rea
 def test_a_quarter_turn_run_records_the_option(tmp_path):
     import json
 
-    from envs.quadruped.train_policy import _header_of, train
+    from research.quadruped.train_policy import _header_of, train
 
     train(256, tmp_path / "q", n_envs=2, progress=False, env_kwargs=dict(frame="travel", quarter_turns=True))
     header = _header_of(tmp_path / "q" / "checkpoint.safetensors")

@@ -104,7 +104,7 @@ def test_a_travel_policy_is_measured_along_and_across_its_heading_from_headings_
 def test_a_travel_run_trains_records_its_frame_and_refuses_the_mirror(tmp_path):
     import json
 
-    from envs.quadruped.train_policy import _header_of, train
+    from research.quadruped.train_policy import _header_of, train
 
     model, info = train(512, tmp_path / "a", n_envs=2, progress=False, env_kwargs=dict(frame="travel"))
     assert info["steps"] >= 512 and model.observation_space.shape == (PROPRIO_DIM + 5,)
@@ -153,7 +153,7 @@ def test_a_travel_run_starts_from_the_walker_and_fits_its_critic_first(tmp_path)
     import torch
 
     from envs.quadruped.policy import POLICY_FILE
-    from envs.quadruped.train_policy import _header_of, actor, make_model, train, walker_start
+    from research.quadruped.train_policy import _header_of, actor, make_model, train, walker_start
 
     walker = LowLevelPolicy.load()
     model = make_model(2, 0, "dummy", dict(frame="travel"))
@@ -246,7 +246,7 @@ def along_across_of(full, travel):
 
 def test_a_shipped_policy_can_be_fine_tuned_from_its_file(tmp_path):
     from envs.quadruped.policy import POLICY_FILE, TRAVEL_POLICY_FILE
-    from envs.quadruped.train_policy import _header_of, actor, train
+    from research.quadruped.train_policy import _header_of, actor, train
 
     shipped = LowLevelPolicy.load(TRAVEL_POLICY_FILE)
     kwargs = dict(n_envs=2, progress=False, env_kwargs=dict(frame="travel", quarter_turns=True))

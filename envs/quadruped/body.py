@@ -49,7 +49,7 @@ def model_path() -> Path:
 
     path = Path(gymnasium.__file__).parent / "envs" / "mujoco" / "assets" / "ant.xml"
     if not path.exists():
-        raise FileNotFoundError(f"{path} is missing: install gymnasium[mujoco] (safe-gym[mujoco])")
+        raise FileNotFoundError(f"{path} is missing: install gymnasium[mujoco] (safe-gym-reach[mujoco])")
     return path
 
 

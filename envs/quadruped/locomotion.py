@@ -42,7 +42,7 @@ and the body only has to bend its path after it, which is the lateral
 acceleration a robot that turns must make too. Every PPO run that tracked the
 torso's own yaw rate walked without turning or turned without walking. Nine travel
 runs (up to 3.9M steps, from scratch or warm-started from the walker,
-``across_weight`` 1 or 0) ended without tracking (README, the quadruped): with the
+``across_weight`` 1 or 0) ended without tracking (CHANGELOG.md, the quadruped as it was built): with the
 heading anywhere round the torso, walking straight ahead costs more than standing
 on average (v^c (1 + 2/pi) against v^c), so PPO unlearnt the walker's gait.
 

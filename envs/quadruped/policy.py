@@ -1,6 +1,6 @@
 """The shipped low-level policy: proprioception + command -> joint torques.
 
-A PPO policy trained by ``envs.quadruped.train_policy`` and exported as one
+A PPO policy trained by ``research.quadruped.train_policy`` and exported as one
 safetensors file (no pickle): the observation normaliser's mean and variance,
 the actor's layers, and a JSON header (activation, clip, command box, how it was
 trained, its measured tracking error). It runs in numpy: one observation costs
@@ -94,7 +94,7 @@ class LowLevelPolicy:
         path = Path(path or POLICY_FILE)
         if not path.exists():
             raise FileNotFoundError(f"no low-level policy at {path}: train one with "
-                                    "python -m envs.quadruped.train_policy")
+                                    "python -m research.quadruped.train_policy")
         t, header = load_arrays(path, "low-level policy", ("obs_mean", "obs_var", "layer0.weight"))
         n = header.pop("layers")
         return cls(t["obs_mean"], t["obs_var"], [t[f"layer{i}.weight"] for i in range(n)],

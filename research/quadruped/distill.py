@@ -1,9 +1,9 @@
 """Distil two command-gated experts into one low-level policy (DAgger), for PPO to fine-tune.
 
-    python -m envs.quadruped.distill --walker envs/quadruped/data/policy.safetensors \\
+    python -m research.quadruped.distill --walker envs/quadruped/data/policy.safetensors \\
         --turner runs/turner.safetensors --base runs/qp_turner/checkpoint.safetensors \\
         --out runs/distilled.safetensors
-    python -m envs.quadruped.train_policy --init runs/distilled.safetensors --mirror --commands turns ...
+    python -m research.quadruped.train_policy --init runs/distilled.safetensors --mirror --commands turns ...
 
 Why: on these 2 cores PPO learns one skill at a time. The walker (uniform commands)
 walks forward and does not turn; the turner (``--commands in_place --mirror``) turns
@@ -98,7 +98,7 @@ def distill(teacher, base: Path, rounds: int = 4, steps: int = 50_000, epochs: i
             progress: bool = True, mirror: bool = True):
     """The student as an SB3 PPO model (critic from ``base``) and a report per round.
     ``mirror``: the student sees the world through the mirror (r^c >= 0 only)."""
-    from envs.quadruped.train_policy import actor, load_checkpoint, make_model
+    from research.quadruped.train_policy import actor, load_checkpoint, make_model
 
     if min(rounds, steps, epochs) < 1:
         raise ValueError(f"rounds, steps and epochs must be >= 1, got {rounds}, {steps}, {epochs}")
@@ -121,7 +121,7 @@ def distill(teacher, base: Path, rounds: int = 4, steps: int = 50_000, epochs: i
 
 
 def main() -> None:
-    from envs.quadruped.train_policy import save_checkpoint
+    from research.quadruped.train_policy import save_checkpoint
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--walker", required=True, help="LowLevelPolicy file of the walking expert")

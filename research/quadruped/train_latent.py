@@ -1,6 +1,6 @@
 """Collect visited states under the shipped policy and train the autoencoder of x_c.
 
-    python -m envs.quadruped.train_latent --visits runs/quadruped_visits \\
+    python -m research.quadruped.train_latent --visits runs/quadruped_visits \\
         --export envs/quadruped/data/latent.safetensors
 
 The collection (``envs.quadruped.visits``) resumes from ``--visits``; the

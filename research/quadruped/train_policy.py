@@ -1,7 +1,7 @@
 """Train the quadruped's low-level policy with Stable-Baselines3 PPO, and ship it.
 
-    python -m envs.quadruped.train_policy --steps 3000000 --work-dir runs/quadruped_policy
-    python -m envs.quadruped.train_policy --work-dir runs/quadruped_policy \
+    python -m research.quadruped.train_policy --steps 3000000 --work-dir runs/quadruped_policy
+    python -m research.quadruped.train_policy --work-dir runs/quadruped_policy \
         --export envs/quadruped/data/policy.safetensors
 
 Seeded; checkpointed atomically every ``--checkpoint-every`` rollouts into the
@@ -24,16 +24,16 @@ and ``--learning-rate`` / ``--fixed-normaliser`` make the fine-tuning gentler.
 (``envs.quadruped.lift``). The shipped travel policy, in two stages (the first from
 the walker, the second from the first's export, on drawn starts too):
 
-    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+    python -m research.quadruped.train_policy --frame travel --quarter-turns \
         --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
         --learning-rate 5e-5 --steps 8212480 --work-dir runs/travel_policy
-    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+    python -m research.quadruped.train_policy --frame travel --quarter-turns \
         --init-walker envs/quadruped/data/policy.safetensors --critic-warmup 150000 \
         --learning-rate 5e-5 --work-dir runs/travel_policy --export runs/travel_stage1.safetensors
-    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+    python -m research.quadruped.train_policy --frame travel --quarter-turns \
         --init-policy runs/travel_stage1.safetensors --critic-warmup 100000 --learning-rate 5e-5 \
         --drawn-starts 0.3 --steps 2334720 --work-dir runs/travel_drawn
-    python -m envs.quadruped.train_policy --frame travel --quarter-turns \
+    python -m research.quadruped.train_policy --frame travel --quarter-turns \
         --init-policy runs/travel_stage1.safetensors --critic-warmup 100000 --learning-rate 5e-5 \
         --drawn-starts 0.3 --work-dir runs/travel_drawn --export envs/quadruped/data/travel_policy.safetensors
 """
