@@ -1,6 +1,6 @@
 """Shared by the benchmarks: machine facts, and writing results where people
-(bench/RESULTS.md, one section per benchmark) and machines
-(bench/results/<name>.json) read them."""
+(bench/results/<name>.md, one page per benchmark, indexed by bench/RESULTS.md) and
+machines (bench/results/<name>.json) read them."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ import sys
 from datetime import datetime, timezone
 from pathlib import Path
 
+import _index  # bench/ is on a bench script's path
 import torch
 
 BENCH = Path(__file__).resolve().parent
@@ -42,15 +43,20 @@ def command() -> str:
 
 
 def write(name: str, data: dict, markdown: str) -> None:
-    """Write results/<name>.json and replace this benchmark's section of RESULTS.md."""
-    (BENCH / "results").mkdir(exist_ok=True)
-    (BENCH / "results" / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
-    path = BENCH / "RESULTS.md"
-    text = path.read_text() if path.exists() else "# Benchmark results\n\nEach section is written by its benchmark.\n"
-    begin, end = f"<!-- begin {name} -->", f"<!-- end {name} -->"
-    section = f"{begin}\n{markdown.strip()}\n{end}"
-    if begin in text:
-        text = re.sub(re.escape(begin) + r".*?" + re.escape(end), lambda _: section, text, flags=re.S)
-    else:
-        text = text.rstrip() + "\n\n" + section + "\n"
-    path.write_text(text)
+    """Write results/<name>.json and the page results/<name>.md (the markdown, its plots
+    <name>.png and <name>_filter.png where the benchmark drew them), then the index RESULTS.md."""
+    out = BENCH / "results"
+    out.mkdir(exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    page(name, markdown)
+    _index.rebuild()
+
+
+def page(name: str, markdown: str) -> Path:
+    """results/<name>.md: a page of its own, its first heading the page's title."""
+    text = re.sub(r"^#+ ", "# ", markdown.strip(), count=1)
+    plots = [p for p in (f"{name}.png", f"{name}_filter.png") if (BENCH / "results" / p).exists()]
+    text += "".join(f"\n\n![{p}]({p})" for p in plots)
+    path = BENCH / "results" / f"{name}.md"
+    path.write_text(f"{text}\n\n[All benchmarks](../RESULTS.md)\n")
+    return path
