@@ -27,14 +27,14 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
-from envs._render import check_mode, course
-from envs._task import safety_info, substeps
+from envs._course import CourseEnv
+from envs._render import check_mode
+from envs._task import substeps
 
 __all__ = ["BicycleEnv", "dynamics", "drift", "goal_seeking_action", "input_matrix", "simulate", "failure_margin"]
 
@@ -211,7 +211,7 @@ def _envelope(name: str):
     return ENVELOPES[name]
 
 
-class BicycleEnv(gym.Env):
+class BicycleEnv(CourseEnv):
     """Drive a kinematic bicycle past a disc obstacle to a goal.
 
     Observation: the state (px, py, v, phi, delta) as float32. Action: (a, omega)
@@ -241,8 +241,6 @@ class BicycleEnv(gym.Env):
     (-3.948, 1.1, 0.0)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-
     # The safety problem, as plain data (see DESIGN.md).
     state_names = STATE_NAMES
     control_names = CONTROL_NAMES
@@ -250,6 +248,11 @@ class BicycleEnv(gym.Env):
     state_high = np.array(STATE_HIGH)
     periodic_dims = (3,)
     horizon = HORIZON
+    # The course (envs._course.CourseEnv).
+    OBSTACLE_RADIUS, ARENA, HEADING = OBSTACLE_RADIUS, ARENA, 3
+    STATE_TEXT, ACTION_TEXT = "(px, py, v, phi, delta)", "(a, omega)"
+    control_low, control_high = np.full(2, -CONTROL_LIMIT), np.full(2, CONTROL_LIMIT)
+    _margin, _seek = staticmethod(failure_margin), staticmethod(goal_seeking_action)
 
     def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, wheelbase: float = WHEELBASE,
                  goal: tuple[float, float] = (4.0, 0.0), goal_radius: float = 0.5,
@@ -262,7 +265,7 @@ class BicycleEnv(gym.Env):
         self.speed_range, self.steering_lock = _envelope(envelope)
         self.dt = float(control_dt)
         self.sim_dt = float(sim_dt)
-        self.wheelbase = float(wheelbase)
+        self.wheelbase = self.body_length = float(wheelbase)
         self.goal = (float(goal[0]), float(goal[1]))
         self.goal_radius = float(goal_radius)
         self.terminate_on_failure = bool(terminate_on_failure)
@@ -277,22 +280,9 @@ class BicycleEnv(gym.Env):
 
     # -- the black-box interface -------------------------------------------------
 
-    @property
-    def state(self) -> np.ndarray:
-        """The current state, a float64 copy."""
-        return self._state.copy()
-
-    def failure_margin(self, x):
-        """l(x) for x [..., 5], numpy or torch."""
-        return failure_margin(x)
-
     def simulate(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
         """Batched transitions: x [B, 5], u [B, 2] -> x after dt seconds."""
         return simulate(x, u, dt, self.sim_dt, self.wheelbase, self.envelope)
-
-    def goal_seeking_action(self) -> np.ndarray:
-        """The obstacle-blind task policy at the current state (see ``goal_seeking_action``)."""
-        return goal_seeking_action(self._state, self.goal)
 
     def drift(self, x: torch.Tensor) -> torch.Tensor:
         """White-box f0(x), for reference solutions only."""
@@ -304,23 +294,6 @@ class BicycleEnv(gym.Env):
 
     # -- gymnasium ---------------------------------------------------------------
 
-    def render(self):
-        """render_mode="rgb_array": the course from above as [256, 256, 3] uint8; else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        x = self._state
-        return course(ARENA, OBSTACLE_RADIUS, self.goal, self.goal_radius, x[0], x[1], x[3], self.wheelbase)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if options and options.get("state") is not None:
-            self._state = self._checked_state(options["state"])
-        else:
-            r = self.np_random
-            self._state = np.array([r.uniform(-4.5, -3.5), r.uniform(-1.5, 1.5), r.uniform(0.5, 1.5),
-                                    r.uniform(-math.pi / 8, math.pi / 8), 0.0])
-        return self._obs(), safety_info(float(failure_margin(self._state)), False)
-
     def step(self, action):
         a, omega = self._checked_action(action)
         before = self._goal_distance()
@@ -328,38 +301,20 @@ class BicycleEnv(gym.Env):
         cols, lowest = _euler_run(self._state.tolist(), a, omega, self.sim_dt, self._steps_per_action,
                                   self.wheelbase, self.speed_range, self.steering_lock)
         self._state = np.array(cols)
-        failed = lowest <= 0.0
-        reached = self._goal_distance() <= self.goal_radius
-        out = max(abs(cols[0]), abs(cols[1])) > ARENA
-        reward = before - self._goal_distance() - 0.01 + (10.0 if reached else 0.0)
-        terminated = reached or out or (failed and self.terminate_on_failure)
-        info = safety_info(lowest, failed)
-        info.update(goal_reached=reached, out_of_arena=out)
-        return self._obs(), float(reward), bool(terminated), False, info
+        return self._outcome(before, lowest)
 
     # -- helpers -----------------------------------------------------------------
 
     def _obs(self) -> np.ndarray:
         return self._state.astype(np.float32)
 
-    def _goal_distance(self) -> float:
-        return math.hypot(self._state[0] - self.goal[0], self._state[1] - self.goal[1])
-
-    def _checked_state(self, x) -> np.ndarray:
-        x = np.array(x, dtype=np.float64).reshape(-1)
-        if x.shape != (5,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"state must be 5 finite numbers (px, py, v, phi, delta), got {x!r}")
+    def _check_range(self, x: np.ndarray) -> None:
         speeds, lock = self.speed_range, self.steering_lock
         inside = max(abs(x[0]), abs(x[1])) <= POSITION_LIMIT and speeds[0] <= x[2] <= speeds[1] and abs(x[4]) <= lock
         if not inside:
             raise ValueError(f"state {x.tolist()} is outside the vehicle's range: |px|, |py| <= {POSITION_LIMIT} m, "
                              f"speed in {speeds} m/s, |steering| <= {lock:.4f} rad (envelope {self.envelope!r})")
-        x[3] = (x[3] + math.pi) % (2 * math.pi) - math.pi
-        return x
 
-    def _checked_action(self, action) -> tuple[float, float]:
-        u = np.asarray(action, dtype=np.float64).reshape(-1)
-        if u.shape != (2,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"action must be 2 finite numbers (a, omega), got {action!r}")
-        u = np.clip(u, -CONTROL_LIMIT, CONTROL_LIMIT)
-        return float(u[0]), float(u[1])
+    def _random_start(self, r) -> np.ndarray:
+        return np.array([r.uniform(-4.5, -3.5), r.uniform(-1.5, 1.5), r.uniform(0.5, 1.5),
+                         r.uniform(-math.pi / 8, math.pi / 8), 0.0])

@@ -41,14 +41,14 @@ from __future__ import annotations
 
 import math
 
-import gymnasium as gym
 import numpy as np
 import torch
 from gymnasium import spaces
 
 from envs._array import columns, ops_for, stack_last
-from envs._render import check_mode, course
-from envs._task import safety_info, substeps
+from envs._course import CourseEnv
+from envs._render import check_mode
+from envs._task import substeps
 
 __all__ = ["SlipCarEnv", "dynamics", "failure_margin", "goal_seeking_action", "simulate", "sliding"]
 
@@ -184,7 +184,7 @@ def goal_seeking_action(state, goal=(10.0, 0.0), cruise_speed: float = 8.0) -> n
     return np.array([delta, fx], dtype=np.float32)
 
 
-class SlipCarEnv(gym.Env):
+class SlipCarEnv(CourseEnv):
     """Drive the slip-wheel car past a disc obstacle to a goal.
 
     Observation: the state (px, py, phi, Ux, Uy, r) as float32. Action:
@@ -208,14 +208,18 @@ class SlipCarEnv(gym.Env):
     (-9.697, 6.133)
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
-
     state_names = STATE_NAMES
     control_names = CONTROL_NAMES
     state_low = np.array(STATE_LOW)
     state_high = np.array(STATE_HIGH)
     periodic_dims = (2,)
     horizon = HORIZON
+    # The course (envs._course.CourseEnv).
+    OBSTACLE_RADIUS, ARENA, HEADING = OBSTACLE_RADIUS, ARENA, 2
+    STATE_TEXT, ACTION_TEXT = "(px, py, phi, Ux, Uy, r)", "(delta, Fx)"
+    control_low, control_high = np.array(CONTROL_LOW), np.array(CONTROL_HIGH)
+    body_length = 2.0
+    _margin, _seek = staticmethod(failure_margin), staticmethod(goal_seeking_action)
 
     def __init__(self, control_dt: float = 0.05, sim_dt: float = SIM_DT, goal: tuple[float, float] = (10.0, 0.0),
                  goal_radius: float = 1.5, terminate_on_failure: bool = True, render_mode: str | None = None) -> None:
@@ -234,39 +238,9 @@ class SlipCarEnv(gym.Env):
             high=np.array([2 * ARENA, 2 * ARENA, math.pi, UX_MAX, big, big], dtype=np.float32), dtype=np.float32)
         self._state = np.zeros(6)
 
-    @property
-    def state(self) -> np.ndarray:
-        """The current state, a float64 copy."""
-        return self._state.copy()
-
-    def failure_margin(self, x):
-        """l(x) for x [..., 6], numpy or torch."""
-        return failure_margin(x)
-
     def simulate(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
         """Batched transitions: x [B, 6], u [B, 2] -> x after dt seconds."""
         return simulate(x, u, dt, self.sim_dt)
-
-    def goal_seeking_action(self) -> np.ndarray:
-        """The obstacle-blind task policy at the current state (see ``goal_seeking_action``)."""
-        return goal_seeking_action(self._state, self.goal)
-
-    def render(self):
-        """render_mode="rgb_array": the course from above as [256, 256, 3] uint8; else None."""
-        if self.render_mode != "rgb_array":
-            return None
-        x = self._state
-        return course(ARENA, OBSTACLE_RADIUS, self.goal, self.goal_radius, x[0], x[1], x[2], 2.0)
-
-    def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
-        if options and options.get("state") is not None:
-            self._state = self._checked_state(options["state"])
-        else:
-            r = self.np_random
-            self._state = np.array([r.uniform(-12.0, -9.0), r.uniform(-2.0, 2.0), r.uniform(-0.2, 0.2),
-                                    r.uniform(4.0, 8.0), 0.0, 0.0])
-        return self._obs(), safety_info(float(failure_margin(self._state)), False)
 
     def step(self, action):
         delta, fx = self._checked_action(action)
@@ -276,35 +250,17 @@ class SlipCarEnv(gym.Env):
             cols = _euler(cols, delta, fx, self.sim_dt, ops)
             lowest = min(lowest, math.hypot(cols[0], cols[1]) - OBSTACLE_RADIUS)
         self._state = np.array(cols)
-        failed = lowest <= 0.0
-        reached = self._goal_distance() <= self.goal_radius
-        out = max(abs(cols[0]), abs(cols[1])) > ARENA
-        reward = before - self._goal_distance() - 0.01 + (10.0 if reached else 0.0)
-        terminated = reached or out or (failed and self.terminate_on_failure)
-        info = safety_info(lowest, failed)
-        info.update(goal_reached=reached, out_of_arena=out)
-        return self._obs(), float(reward), bool(terminated), False, info
+        return self._outcome(before, lowest)
 
     def _obs(self) -> np.ndarray:
         obs = self._state.astype(np.float32)
         return np.clip(obs, self.observation_space.low, self.observation_space.high)
 
-    def _goal_distance(self) -> float:
-        return math.hypot(self._state[0] - self.goal[0], self._state[1] - self.goal[1])
-
-    def _checked_state(self, x) -> np.ndarray:
-        x = np.array(x, dtype=np.float64).reshape(-1)
-        if x.shape != (6,) or not np.all(np.isfinite(x)):
-            raise ValueError(f"state must be 6 finite numbers (px, py, phi, Ux, Uy, r), got {x!r}")
+    def _check_range(self, x: np.ndarray) -> None:
         if not (0.0 <= x[3] <= UX_MAX) or max(abs(x[0]), abs(x[1])) > 2 * ARENA:
             raise ValueError(f"state {x.tolist()} is outside the car's range: |px|, |py| <= {2 * ARENA} m, "
                              f"Ux in [0, {UX_MAX}] m/s")
-        x[2] = (x[2] + math.pi) % (2 * math.pi) - math.pi
-        return x
 
-    def _checked_action(self, action) -> tuple[float, float]:
-        u = np.asarray(action, dtype=np.float64).reshape(-1)
-        if u.shape != (2,) or not np.all(np.isfinite(u)):
-            raise ValueError(f"action must be 2 finite numbers (delta, Fx), got {action!r}")
-        u = np.clip(u, CONTROL_LOW, CONTROL_HIGH)
-        return float(u[0]), float(u[1])
+    def _random_start(self, r) -> np.ndarray:
+        return np.array([r.uniform(-12.0, -9.0), r.uniform(-2.0, 2.0), r.uniform(-0.2, 0.2),
+                         r.uniform(4.0, 8.0), 0.0, 0.0])
