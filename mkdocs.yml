@@ -1,4 +1,4 @@
-# The reference pages in docs/, as a site: mkdocs build --strict (tests/test_docs.py builds it).
+# The reference pages in docs/ and the notebooks (docs/notebooks links ../notebooks), as a site: mkdocs build --strict (tests/test_docs.py builds it).
 site_name: safe-gym
 docs_dir: docs
 site_dir: site
@@ -17,6 +17,15 @@ nav:
   - The safe-gym command: cli.md
   - Benchmarks: benchmarks.md
   - Layout: layout.md
+  - Notebooks:
+      - The bicycle's safety filter: notebooks/01_bicycle_safety_filter.ipynb
+      - The quadruped: notebooks/03_quadruped.ipynb
+      - Your own env: notebooks/04_your_own_env.ipynb
+plugins:
+  - search
+  - mkdocs-jupyter:
+      execute: false          # rendered as stored, with their outputs (notebooks/execute.py)
+      include: ["notebooks/*.ipynb"]
 validation:
   links:
     not_found: warn

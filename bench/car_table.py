@@ -188,7 +188,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--hold", default="control_period", choices=["control_period", "step", "paper"],
                     help="the verification rollouts' safe action: held for the env's control period, "
-                         "recomputed every black-box step, or the paper's (see safe_gym.verify_certificate)")
+                         "recomputed every black-box step, or the paper's (see safe_gym.VerifySettings)")
     ap.add_argument("--policies", nargs="+", default=["learned"], choices=["learned", "grid"],
                     help="verify each certificate with its own policy (learned: u_psi, Ham-CA's corners) and/or "
                          "the black-box argmax over the --control-grid grid (Certificate.with_policy('grid'))")

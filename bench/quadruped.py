@@ -44,7 +44,7 @@ from reach.training import FitSettings
 from safe_gym.filters import CertificateAction, Lookahead, PreferredHold, SafestHold, ValueCheck
 from safe_gym.ham_nn import HamNNSettings
 from safe_gym.rollout_log import seconds_in
-from safe_gym.verification import FALLS, rollout_samples, verify_certificate
+from safe_gym.verification import FALLS, VerifySettings, rollout_samples, verify
 
 PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
          "ham-ca": {"mu_1e-2": 16.96, "mu_1e-3": 34.01, "hours": 2.0}}
@@ -82,10 +82,12 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
         values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS, guard=guard, checkpoint=kept)
         seconds = seconds_in(kept)  # every run's time on them
         by_l = safe_gym.Certificate.load(made, env=env)
+        verified = []
         for c, rule, where in ((cert, "violation", path), (by_l, "margin", by_l_path)):
-            verify_certificate(c, env, samples, EPSILONS, beta, falls=rule, samples=(values, costs[rule], hold),
-                               rollout_seconds=seconds, guard=guard)
-            c.save(where, overwrite=True)
+            settings = VerifySettings(samples, EPSILONS, beta, falls=rule, guard=guard)
+            verified.append(verify(c, env, settings, samples=(values, costs[rule], hold), rollout_seconds=seconds))
+            verified[-1].save(where, overwrite=True)
+        cert, by_l = verified
     row = row_of(cert)
     row.update({f"by_l_{k}": v for k, v in row_of(by_l).items() if k.startswith(("mu_", "delta_"))})
     row["by_l_verification_seconds"] = by_l.provenance["verification"]["seconds"]

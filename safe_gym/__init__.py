@@ -12,7 +12,7 @@ from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 from safe_gym.registration import register_envs
-from safe_gym.verification import verify_certificate
+from safe_gym.verification import VerifySettings, verify, verify_certificate
 
 register_envs()
 
@@ -21,11 +21,13 @@ __all__ = [
     "Certificate",
     "EnvBlackBox",
     "SafetyFilterWrapper",
+    "VerifySettings",
     "__version__",
     "adapt",
     "compute_certificate",
     "evaluate",
     "problem_from_env",
     "reference_hamiltonian",
+    "verify",
     "verify_certificate",
 ]

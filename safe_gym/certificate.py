@@ -9,6 +9,7 @@ is pickled.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -27,6 +28,7 @@ from reach.deepreach import NeuralValue
 from reach.grid import GridValue
 from reach.hamiltonian.neural import NeuralHamiltonian
 from reach.policy import ValueGradientPolicy
+from reach.verify import Verification
 from safe_gym import certificate_files as files_
 from safe_gym.blackbox import EnvBlackBox, GetState, SetState
 from safe_gym.estimators import METHODS, make_estimator
@@ -134,6 +136,25 @@ class Certificate:
             set_state, get_state, overrides = self._bind_args
             cert.bind(self._bound_env, set_state, get_state, **overrides)
         return cert
+
+    def with_verification(self, threshold: float, epsilon: float, beta: float, record: dict) -> Certificate:
+        """This certificate verified: a copy with the verified threshold, its epsilon and beta, and
+        the verification's ``record`` in its provenance (``safe_gym.verify`` makes it)."""
+        provenance = dict(self.provenance, verification=record)
+        cert = Certificate(self.value_function, self.method, self.problem_data, threshold, epsilon, beta,
+                           provenance, self.method_options, self.learned, self.policy_spec)
+        if self._bound_to is not None:
+            set_state, get_state, overrides = self._bind_args
+            cert.bind(self._bound_env, set_state, get_state, **overrides)
+        return cert
+
+    @property
+    def verification(self) -> list:
+        """The results of the verification behind the threshold (``reach.verify.Verification``
+        per epsilon), as the provenance records them; [] for an unverified certificate."""
+        record = self.provenance.get("verification") or {}
+        names = {f.name for f in dataclasses.fields(Verification)}
+        return [Verification(**{k: v for k, v in r.items() if k in names}) for r in record.get("results", [])]
 
     def _check_matches(self, env, problem) -> None:
         mine = self.problem_data

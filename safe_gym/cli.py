@@ -164,7 +164,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from safe_gym.verification import verify_certificate
+    from safe_gym.verification import VerifySettings, verify
 
     if args.grid_policy is not None:  # refused before any loading or rollout
         if args.output is None:
@@ -177,9 +177,10 @@ def cmd_verify(args) -> int:
     cert = _certificate(args.certificate, env)
     if args.grid_policy is not None:
         cert = cert.with_policy("grid", nodes=args.grid_policy)
-    results = verify_certificate(cert, env, args.samples, tuple(args.epsilon), args.beta, rule=args.rule,
-                                 seed=args.seed, hold=args.hold, falls=args.falls, guard=args.guard,
-                                 checkpoint=args.checkpoint)
+    settings = VerifySettings(args.samples, tuple(args.epsilon), args.beta, rule=args.rule, seed=args.seed,
+                              hold=args.hold, falls=args.falls, guard=args.guard)
+    cert = verify(cert, env, settings, checkpoint=args.checkpoint)
+    results = cert.verification
     print("| epsilon | delta | violations kept | samples counted | bound reached | mu (% of the box) |")
     print("|---|---|---|---|---|---|")
     for r in results:

@@ -6,7 +6,7 @@ from another. What does see it is the env itself, run from its full state. The
 guard holds the safe policy's command for a few control periods through a copy
 of the env; if the env reports a failure (a fall, or a collision) within them,
 it applies instead the candidate command nearest to it whose hold does not fail.
-The verification rolls out the guarded policy (``verify_certificate(..., guard=)``)
+The verification rolls out the guarded policy (``verify(..., VerifySettings(guard=))``)
 and the filter applies the same one where it applies the certificate's action
 (``SafetyFilterWrapper(..., guard=)``: value mode's interventions, a look-ahead's
 fallback), so in value mode the delta it filters with is the delta of what it does.

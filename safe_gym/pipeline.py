@@ -34,7 +34,8 @@ from safe_gym.ham_nn import (
 )
 from safe_gym.problem import problem_from_env
 from safe_gym.validate import env_instance, integer, number
-from safe_gym.verification import verify_certificate
+from safe_gym.verification import VerifySettings
+from safe_gym.verification import verify as verified_copy
 
 __all__ = ["VERIFY_SAMPLES", "compute_certificate"]
 
@@ -167,7 +168,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     cert.bind(env, set_state=set_state, get_state=get_state, **problem_overrides)
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
     if verify is True or (verify == "auto" and cheap):
-        verify_certificate(cert, env, VERIFY_SAMPLES, progress=progress)
+        cert = verified_copy(cert, env, VerifySettings(n_samples=VERIFY_SAMPLES), progress=progress)
     return cert
 
 

@@ -1,6 +1,6 @@
 """Checks at the package's boundary: each names the argument, its value and what is allowed.
 
-Public entry points (the filter and its rules, ``compute_certificate``, ``verify_certificate``,
+Public entry points (the filter and its rules, ``compute_certificate``, ``verify``,
 ``evaluate``, the CLI, ``Certificate.load``) call these once, before any work, so that a wrong
 number is refused in one line instead of failing, or silently doing nothing, later.
 """

@@ -8,7 +8,9 @@ import copy
 import math
 import pickle
 import time
+import warnings
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from multiprocessing import get_context
 
 import gymnasium as gym
@@ -22,7 +24,7 @@ from safe_gym.guard import candidate_controls, check_guard, guarded_action
 from safe_gym.rollout_log import RolloutLog, check_checkpoint, fingerprint, seconds_in
 from safe_gym.validate import env_instance, integer, number
 
-__all__ = ["FALLS", "env_rollouts", "rollout_samples", "verify_certificate"]
+__all__ = ["FALLS", "VerifySettings", "env_rollouts", "rollout_samples", "verify", "verify_certificate"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
 HOLDS = ("control_period", "step", "paper")  # see verify_certificate
@@ -241,40 +243,64 @@ def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return start, cost, fell
 
 
-def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
-                       epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
-                       seed: int = 0, hold: str = "control_period", progress: bool = True,
-                       falls: str = "violation", samples: tuple | None = None,
-                       rollout_seconds: float | None = None, guard: int = 0,
-                       checkpoint=None) -> list[Verification]:
-    """Verify ``cert`` on ``env`` at each epsilon; the certificate keeps the strictest.
+@dataclass(frozen=True)
+class VerifySettings:
+    """How a certificate is verified (METHOD.md 6.3).
 
-    n_samples states are drawn uniformly in the certificate's box; from each,
-    the safe policy runs for the horizon through the env's black box. ``hold``:
-    "control_period" holds each safe action for the env's control period (what
-    the filter does; ``env.unwrapped.dt``), "step" recomputes it every black-box
-    step, "paper" every 2.5 ms (rounded to black-box steps) from V at the
-    rollout's time-to-go, T - t (the paper's verification, METHOD.md 6.2; envs
-    with a closed-form black box and values with time, DeepReach's, only).
-    The certificate's threshold becomes delta at the smallest epsilon (0 where no rollout
-    fails above any V, delta = -inf), its epsilon and beta are set, and every result is
-    kept in its provenance. Too few samples to certify an epsilon raise ValueError before
-    any rollout (or after them, under the conditional rule), the certificate unchanged.
-    ``falls`` (envs that report ``info["fell"]``, rolled out through env copies):
-    "violation" counts a fall as unsafe whatever V (the env's failure);
-    "margin" judges the rollout by l alone (the paper's failure set).
-    ``samples``: (V, J, hold_steps) from ``rollout_samples`` with these settings, to
-    verify from rollouts already run (both fall rules from one set of rollouts:
-    ``rollout_samples(..., falls=FALLS)``, then each rule's J here); ``rollout_seconds``:
-    what they took, recorded as the verification's time.
-    ``guard`` (envs rolled out through env copies): the safe policy is the certificate's,
-    overruled where its command, held ``guard`` periods from the copy's full state, fails
-    (``safe_gym.guard``); the filter applies the same policy with ``SafetyFilterWrapper(...,
-    guard=)``. Recorded in the provenance.
-    ``checkpoint``: a file keeping the rollouts as they finish (``safe_gym.rollout_log``): a
-    stopped verification resumes from it, a finished one reads its rollouts back; a file
-    from other states, settings or another policy is refused.
+    n_samples states are drawn uniformly in the certificate's box (``seed``); from each, the safe
+    policy runs for the horizon through the env's black box. ``epsilons``: the violation rates to
+    certify, each at confidence 1 - ``beta``; the threshold is delta at the smallest. ``rule``:
+    "joint" (the paper's code: P(V > delta and unsafe) <= epsilon) or "conditional" (only the
+    samples with V > delta counted, the paper's statement). ``hold``: "control_period" holds each
+    safe action for the env's control period (what the filter does), "step" recomputes it every
+    black-box step, "paper" every 2.5 ms from V at the rollout's time-to-go (envs with a
+    closed-form black box and values with time, DeepReach's, only). ``falls`` (envs that report
+    ``info["fell"]``, rolled out through env copies): "violation" counts a fall as unsafe whatever
+    V, "margin" judges the rollout by l alone (the paper's failure set). ``guard`` (envs rolled
+    out through env copies): the safe policy is overruled where its command, held ``guard``
+    periods from the copy's full state, fails (``safe_gym.guard``), as the filter's
+    ``CertificateAction(guard=)`` does.
     """
+
+    n_samples: int = 300_000
+    epsilons: tuple[float, ...] = (1e-2, 1e-3)
+    beta: float = 1e-10
+    rule: str = "joint"
+    seed: int = 0
+    hold: str = "control_period"
+    falls: str = "violation"
+    guard: int = 0
+
+
+def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = None, *, checkpoint=None,
+           samples: tuple | None = None, rollout_seconds: float | None = None,
+           progress: bool = True) -> Certificate:
+    """A verified copy of ``cert``: its threshold delta at the smallest epsilon (0 where no rollout
+    fails above any V), its epsilon and beta set, the results in ``.verification`` and its
+    provenance. ``cert`` itself is left as it was.
+
+    Too few samples to certify an epsilon raise ValueError before any rollout (or after them,
+    under the conditional rule). ``checkpoint``: a file keeping the rollouts as they finish
+    (``safe_gym.rollout_log``): a stopped verification resumes from it, a finished one reads its
+    rollouts back; a file from other states, settings or another policy is refused.
+    ``samples``: (V, J, hold_steps) from ``rollout_samples`` with these settings, to verify from
+    rollouts already run (both fall rules from one set of rollouts: ``rollout_samples(...,
+    falls=FALLS)``, then each rule's J here); ``rollout_seconds``: what they took.
+
+    >>> import gymnasium as gym, safe_gym
+    >>> env = gym.make("safe_gym/Bicycle-v0")
+    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), verify=False, progress=False)
+    >>> settings = safe_gym.VerifySettings(n_samples=20_000, epsilons=(1e-2,))
+    >>> checked = safe_gym.verify(cert, env, settings, progress=False)
+    >>> cert.epsilon is None, checked.epsilon, checked.threshold == checked.verification[0].delta
+    (True, 0.01, True)
+    """
+    settings = settings or VerifySettings()
+    if not isinstance(settings, VerifySettings):
+        raise TypeError(f"settings must be a VerifySettings, got {type(settings).__name__}")
+    n_samples, epsilons, beta, rule, seed, hold, falls, guard = (
+        settings.n_samples, settings.epsilons, settings.beta, settings.rule, settings.seed, settings.hold,
+        settings.falls, settings.guard)
     if not isinstance(cert, Certificate):
         raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
     env_instance("env", env)
@@ -321,9 +347,30 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     # No violation above any V (delta = -inf): every sampled state is certified; the filter keeps
     # the value's own safe set, V >= 0, rather than a threshold that would never intervene.
     threshold = 0.0 if strictest.delta == -math.inf else float(strictest.delta)
-    cert.threshold, cert.epsilon, cert.beta = threshold, strictest.epsilon, beta
-    cert.provenance["verification"] = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps,
-                                       "falls": falls, "guard": int(guard),
-                                       "seconds": time.perf_counter() - started,
-                                       "results": [r.to_json() for r in results]}
-    return results
+    record = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps, "falls": falls,
+              "guard": int(guard), "seconds": time.perf_counter() - started, "results": [r.to_json() for r in results]}
+    return cert.with_verification(threshold, strictest.epsilon, beta, record)
+
+
+def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
+                       epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
+                       seed: int = 0, hold: str = "control_period", progress: bool = True,
+                       falls: str = "violation", samples: tuple | None = None,
+                       rollout_seconds: float | None = None, guard: int = 0,
+                       checkpoint=None) -> list[Verification]:
+    """The older form of ``verify``: verifies ``cert`` in place (its threshold, epsilon, beta and
+    provenance) and returns the results. Deprecated: ``cert = safe_gym.verify(cert, env,
+    VerifySettings(...))`` returns a verified copy instead."""
+    warnings.warn("verify_certificate(cert, env, ...) changes cert in place and is deprecated: "
+                  "cert = safe_gym.verify(cert, env, VerifySettings(n_samples=...)) returns a verified copy",
+                  DeprecationWarning, stacklevel=2)
+    if not isinstance(cert, Certificate):
+        raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
+    if np.ndim(epsilons) != 1 or len(epsilons) == 0:
+        raise ValueError(f"epsilons must be a non-empty sequence of rates in (0, 1), got {epsilons!r}")
+    settings = VerifySettings(n_samples, tuple(epsilons), beta, rule, seed, hold, falls, guard)
+    verified = verify(cert, env, settings, checkpoint=checkpoint, samples=samples, rollout_seconds=rollout_seconds,
+                      progress=progress)
+    cert.threshold, cert.epsilon, cert.beta = verified.threshold, verified.epsilon, verified.beta
+    cert.provenance["verification"] = verified.provenance["verification"]
+    return verified.verification

@@ -86,13 +86,13 @@ def test_check_guard_refuses_what_it_cannot_run():
 def test_a_verification_refuses_a_bad_guard_before_anything_runs(small_certificate):
     import torch
 
-    from safe_gym.verification import verify_certificate
+    from safe_gym.verification import VerifySettings, verify
 
     env = gym.make("safe_gym/Bicycle-v0")
     samples = (torch.zeros(10, dtype=torch.float64), torch.ones(10, dtype=torch.float64), 1)
     for bad in (-2, True, "5"):  # refused even when the rollouts were run already
         with pytest.raises((ValueError, TypeError), match="guard"):
-            verify_certificate(small_certificate, env, 10, (0.5,), 0.5, samples=samples, guard=bad)
+            verify(small_certificate, env, VerifySettings(10, (0.5,), 0.5, guard=bad), samples=samples)
     with pytest.raises(ValueError, match="full_state"):
-        verify_certificate(small_certificate, env, 10, (0.5,), 0.5, guard=2)
+        verify(small_certificate, env, VerifySettings(10, (0.5,), 0.5, guard=2))
 

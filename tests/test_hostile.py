@@ -152,13 +152,13 @@ def test_verify_refuses_before_any_rollout(saved, kwargs, error, match):
     cert = Certificate.load(saved, env=bike())
     before = cert.threshold
     with pytest.raises(error, match=match):
-        safe_gym.verify_certificate(cert, bike(), **{"n_samples": 100, "progress": False, **kwargs})
+        safe_gym.verify(cert, bike(), safe_gym.VerifySettings(**{"n_samples": 100, **kwargs}), progress=False)
     assert cert.threshold == before  # nothing changed
 
 
 def test_verify_refuses_what_is_not_a_certificate():
     with pytest.raises(TypeError, match="cert must be"):
-        safe_gym.verify_certificate(None, bike(), 100)
+        safe_gym.verify(None, bike(), safe_gym.VerifySettings(100))
 
 
 EVALUATE_CASES = {
@@ -312,7 +312,7 @@ def test_too_few_samples_are_refused_before_any_rollout(saved, capsys):
     cert = Certificate.load(saved, env=bike())
     before = (cert.threshold, cert.epsilon)
     with pytest.raises(ValueError, match="cannot certify epsilon=0.01 at beta=1e-10"):
-        safe_gym.verify_certificate(cert, bike(), 1000, progress=False)
+        safe_gym.verify(cert, bike(), safe_gym.VerifySettings(1000), progress=False)
     assert (cert.threshold, cert.epsilon) == before
     assert "even 0 violations need 2,292 samples" in one_line_error(
         capsys, ["verify", "bicycle", "--certificate", str(saved), "--samples", "1000"], "verify")
@@ -395,4 +395,4 @@ def test_what_a_review_found_is_one_line_or_accepted(small_certificate, tmp_path
     for threshold in (np.array(0.6), torch.tensor(0.6), np.float32(0.6)):  # numbers in numpy's and torch's clothes
         assert SafetyFilterWrapper(bike(), small_certificate, threshold=threshold).threshold == pytest.approx(0.6)
     with pytest.raises(ValueError, match="epsilons"):
-        safe_gym.verify_certificate(small_certificate, bike(), 3000, epsilons=np.array([]))
+        safe_gym.verify(small_certificate, bike(), safe_gym.VerifySettings(3000, epsilons=np.array([])))

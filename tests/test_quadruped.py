@@ -408,7 +408,7 @@ def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_p
     from reach.deepreach import DeepReachSettings
     from reach.training import FitSettings
     from safe_gym.ham_nn import HamNNSettings
-    from safe_gym.verification import verify_certificate
+    from safe_gym.verification import VerifySettings, verify
 
     fit = FitSettings(epochs=2, batch_size=64)
     hs = HamNNSettings(hidden=(16,), fit=fit, control_hidden=(16,), control_fit=fit, control_data=control_data)
@@ -425,8 +425,8 @@ def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_p
     assert np.isfinite(cert.value_at(x))
     action = cert.safe_action_at(x).tolist()
     assert action in [list(map(float, c)) for c in info["controls"]]
-    results = verify_certificate(cert, small_env, n_samples=40, epsilons=(0.2,), beta=0.01, progress=False)
-    assert results[0].samples == 40 and cert.provenance["verification"]["hold_steps"] == 1
+    cert = verify(cert, small_env, VerifySettings(n_samples=40, epsilons=(0.2,), beta=0.01), progress=False)
+    assert cert.verification[0].samples == 40 and cert.provenance["verification"]["hold_steps"] == 1
     cert.save(tmp_path / "c")
     loaded = safe_gym.Certificate.load(tmp_path / "c", env=small_env)
     assert loaded.value_at(x) == pytest.approx(cert.value_at(x))

@@ -37,10 +37,16 @@ class Stopped(Exception):
     """A run stopped from outside (Ctrl-C, a killed job)."""
 
 
+def _verify(cert, env, seed=0, **options):
+    """verify's results for 3,000 samples at epsilon 1e-2, and the verified copy."""
+    verified = safe_gym.verify(cert, env, safe_gym.VerifySettings(3000, (1e-2,), seed=seed), **options)
+    return verified.verification, verified
+
+
 def test_a_stopped_verification_resumes_where_it_stopped(small_certificate, tmp_path, monkeypatch):
     env = gym.make("safe_gym/Bicycle-v0")
     cert = small_certificate.bind(env)
-    (plain,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False)
+    (plain,), _ = _verify(cert, env, progress=False)
     monkeypatch.setattr(verification, "CHUNK", 500)  # six parts
     real, calls, stop_at = verification.rollout_costs, [], [3]
 
@@ -54,29 +60,29 @@ def test_a_stopped_verification_resumes_where_it_stopped(small_certificate, tmp_
     path = tmp_path / "rollouts.safetensors"
     monkeypatch.setattr(verification, "rollout_costs", stopping)
     with pytest.raises(Stopped):
-        safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False, checkpoint=path)
+        _verify(cert, env, progress=False, checkpoint=path)
     assert sorted(RolloutLog(path, _key(path), 6).parts) == [0, 1]
     calls.clear()
-    (resumed,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False, checkpoint=path)
+    (resumed,), _ = _verify(cert, env, progress=False, checkpoint=path)
     assert len(calls) == 4  # the four parts left, not six
     assert resumed.delta == pytest.approx(plain.delta, abs=1e-12) and resumed.k == plain.k
     assert resumed.unsafe_samples == plain.unsafe_samples
     calls.clear()
-    (read_back,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False, checkpoint=path)
+    (read_back,), verified = _verify(cert, env, progress=False, checkpoint=path)
     assert calls == [] and read_back.delta == resumed.delta
-    assert cert.provenance["verification"]["seconds"] >= seconds_in(path) > 0
+    assert verified.provenance["verification"]["seconds"] >= seconds_in(path) > 0
     with pytest.raises(ValueError, match="another verification"):  # other states
-        safe_gym.verify_certificate(cert, env, 3000, (1e-2,), seed=1, progress=False, checkpoint=path)
+        _verify(cert, env, seed=1, progress=False, checkpoint=path)
     from safe_gym.verification import rollout_samples
 
     values, costs, hold = rollout_samples(cert, env, 3000, progress=False, checkpoint=path)  # read back too
     assert calls == [] and len(costs) == 3000
     with pytest.raises(ValueError, match="pass one"):
-        safe_gym.verify_certificate(cert, env, 3000, (1e-2,), samples=(values, costs, hold), checkpoint=path)
+        _verify(cert, env, samples=(values, costs, hold), checkpoint=path)
     grid = cert.with_policy("grid", nodes=3)  # another policy over the same value
     assert grid.policy_digest() != cert.policy_digest()
     with pytest.raises(ValueError, match="another verification"):
-        safe_gym.verify_certificate(grid, env, 3000, (1e-2,), progress=False, checkpoint=path)
+        _verify(grid, env, progress=False, checkpoint=path)
 
 
 def test_the_policy_digest_survives_saving(small_certificate, tmp_path):

@@ -91,37 +91,56 @@ def test_too_few_samples_certify_nothing_and_bad_input_raises():
         max_violations(100, 0.0, 1e-10)
 
 
-def test_verify_certificate_sets_the_threshold(small_certificate, tmp_path):
+def test_verify_returns_a_verified_copy(small_certificate, tmp_path):
     import gymnasium as gym
 
     import safe_gym
+    from safe_gym import VerifySettings
 
     env = gym.make("safe_gym/Bicycle-v0")
     cert = safe_gym.Certificate.load(small_certificate.save(tmp_path / "c"), env=env)
-    results = safe_gym.verify_certificate(cert, env, n_samples=3000, epsilons=(1e-2,), progress=False)
-    (r,) = results
+    before = (cert.threshold, cert.epsilon, cert.provenance["verification"])
+    verified = safe_gym.verify(cert, env, VerifySettings(n_samples=3000, epsilons=(1e-2,)), progress=False)
+    (r,) = verified.verification
+    assert (cert.threshold, cert.epsilon, cert.provenance["verification"]) == before  # untouched
     assert r.n == 3000 and r.k == max_violations(3000, 1e-2, 1e-10) and r.unsafe_samples > r.k
-    assert cert.threshold == r.delta and cert.epsilon == 1e-2 and cert.beta == 1e-10
+    assert verified.threshold == r.delta and verified.epsilon == 1e-2 and verified.beta == 1e-10
     assert math.isfinite(r.delta) and 0 < r.mu < 100
     # Rollouts from states the grid calls safe mostly stay safe: delta sits near 0.
     assert -0.5 < r.delta < 1.0
-    cert.save(tmp_path / "verified")
+    assert verified.value_at(env.unwrapped.state) == cert.value_at(env.unwrapped.state)  # bound like cert
+    verified.save(tmp_path / "verified")
     loaded = safe_gym.Certificate.load(tmp_path / "verified", env=env)
-    assert loaded.threshold == r.delta and loaded.provenance["verification"]["results"][0]["k"] == r.k
+    assert loaded.threshold == r.delta and loaded.verification == verified.verification
     assert safe_gym.SafetyFilterWrapper(env, loaded).threshold == r.delta  # the filter's default
     for bad in (dict(rule="both"), dict(epsilons=(0.0,)), dict(hold="never")):  # refused before any rollout
         with pytest.raises(ValueError):
-            safe_gym.verify_certificate(cert, env, n_samples=10, progress=False, **bad)
+            safe_gym.verify(cert, env, VerifySettings(n_samples=10, **bad), progress=False)
+    with pytest.raises(TypeError, match="VerifySettings"):
+        safe_gym.verify(cert, env, {"n_samples": 10})
     # verified again from the same rollouts: the same delta, the rollouts' time recorded
     from safe_gym.verification import FALLS, rollout_samples
 
     values, costs, hold_steps = rollout_samples(cert, env, 3000, progress=False, falls=FALLS)
     assert torch.equal(costs["violation"], costs["margin"])  # no falls in a closed-form black box
-    (again,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), samples=(values, costs["margin"], hold_steps),
-                                           rollout_seconds=12.5)
-    assert again.delta == r.delta and again.k == r.k and cert.provenance["verification"]["seconds"] >= 12.5
+    settings = VerifySettings(3000, (1e-2,))
+    again = safe_gym.verify(cert, env, settings, samples=(values, costs["margin"], hold_steps), rollout_seconds=12.5)
+    assert again.verification == verified.verification
+    assert again.provenance["verification"]["seconds"] >= 12.5
     with pytest.raises(ValueError, match="n_samples"):
-        safe_gym.verify_certificate(cert, env, 2000, (1e-2,), samples=(values, costs["margin"], hold_steps))
+        safe_gym.verify(cert, env, VerifySettings(2000, (1e-2,)), samples=(values, costs["margin"], hold_steps))
+
+
+def test_verify_certificate_the_older_form_verifies_in_place_and_warns(small_certificate):
+    import gymnasium as gym
+
+    import safe_gym
+
+    env = gym.make("safe_gym/Bicycle-v0")
+    cert = small_certificate.bind(env)
+    with pytest.warns(DeprecationWarning, match="safe_gym.verify"):
+        (r,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False)
+    assert cert.threshold == r.delta and cert.epsilon == 1e-2 and cert.verification == [r]
 
 
 def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch):

@@ -28,7 +28,7 @@ def default_threshold(cert) -> float:
         return float(cert.threshold)
     warnings.warn(f"this certificate is not verified: the filter keeps V >= {UNVERIFIED_MARGIN:g} "
                   "(UNVERIFIED_MARGIN) in place of a verified threshold, with no guarantee. Verify it "
-                  "(safe_gym.verify_certificate, or safe-gym verify) for a threshold with one.",
+                  "(safe_gym.verify, or safe-gym verify) for a threshold with one.",
                   UnverifiedCertificateWarning, stacklevel=3)
     return UNVERIFIED_MARGIN
 
