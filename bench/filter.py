@@ -214,15 +214,16 @@ def other_systems(episodes, names):
             env = example.make_env()
             start = time.perf_counter()
             cert = safe_gym.compute_certificate(env, grid_shape=grid, verify=True, progress=False)
-            out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start, getattr(example, "FILTER", {}))
+            out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start)
     return out
 
 
-def _random_rows(env, cert, episodes, seconds, rules=None):
-    """A random agent through the filter on its defaults, or with the example's own ``rules``."""
+def _random_rows(env, cert, episodes, seconds):
+    """A random agent through the filter on its defaults (an adapted env's own preset included)."""
     starts = cert.safe_states(episodes, seed=1)
-    filtered = safe_gym.SafetyFilterWrapper(env, cert, **(rules or {}))
-    label = f"random, filtered ({'the example' + chr(39) + 's rules' if rules else 'defaults'})"
+    filtered = safe_gym.SafetyFilterWrapper(env, cert)
+    own = getattr(env.unwrapped, "filter_preset", None)
+    label = f"random, filtered ({'defaults: the env' + chr(39) + 's preset' if own else 'defaults'})"
     rules = f"{filtered.admit!r}, {filtered.intervene!r}"
     rows = [run_episodes(filtered, "random", episodes, 0, label, starts, max_steps=200)]
     print(rows[-1], flush=True)

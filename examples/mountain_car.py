@@ -10,7 +10,7 @@ import numpy as np
 import safe_gym
 from safe_gym.filters import Lookahead
 
-# The filter looks 5 steps ahead, not its default 2: at the left limit gravity pushes the car back
+# The env's filter preset: look 5 steps ahead, not the default 2: at the left limit gravity pushes the car back
 # only slowly, and 2 steps ahead see too late that a slow drift left cannot be stopped short of it
 # (random agents from 1,000 starts called safe, three draws of starts: 7-11 failures at depth 2,
 # 1 at depth 3, none at 5; every failure crossed -1.1 by less than 2 mm).
@@ -36,6 +36,7 @@ def make_env(**kwargs):
         state_low=[-1.2, -0.07], state_high=[0.6, 0.07],  # the env's own limits
         horizon=60.0,
         dt=1.0,  # the env has no clock: one step is one unit of time
+        filter_preset=FILTER,  # SafetyFilterWrapper(env, cert) applies it
     )
 
 
@@ -43,4 +44,4 @@ if __name__ == "__main__":
     env = make_env()
     cert = safe_gym.compute_certificate(env, grid_shape=(91, 71), verify=True)
     starts = cert.safe_states(100)
-    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100, **FILTER))
+    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))

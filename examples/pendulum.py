@@ -9,9 +9,10 @@ import numpy as np
 import safe_gym
 from safe_gym.filters import Lookahead
 
-# The filter looks 10 control periods (0.5 s) ahead, not its default 2: the pendulum's viable band
-# round the upright is thin, and 0.1 s ahead sees too late that a swing cannot be stopped inside it
-# (from 100 starts called safe, a random agent failed 28 times at depth 2, 3 at 5, none at 10).
+# The env's filter preset: look 10 control periods (0.5 s) ahead, not the default 2. The pendulum's
+# viable band round the upright is thin, and 0.1 s ahead sees too late that a swing cannot be
+# stopped inside it (from 100 starts called safe, a random agent failed 28 times at depth 2, 3 at 5,
+# none at 10).
 FILTER = {"admit": Lookahead(depth=10)}
 
 
@@ -30,6 +31,7 @@ def make_env(**kwargs):
         state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0],  # theta [rad], theta dot [rad/s]
         periodic_dims=(0,),  # theta is an angle
         horizon=2.0,  # seconds; the step length is Pendulum's own dt (0.05 s)
+        filter_preset=FILTER,  # SafetyFilterWrapper(env, cert) applies it
     )
 
 
@@ -37,4 +39,4 @@ if __name__ == "__main__":
     env = make_env()
     cert = safe_gym.compute_certificate(env, grid_shape=(61, 61), verify=True)
     starts = cert.safe_states(100)  # where the filter's guarantee holds
-    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100, **FILTER))
+    print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))

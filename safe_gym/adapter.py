@@ -36,6 +36,9 @@ class AdaptedEnv(gym.Env):
 
     state_low, state_high: the analysis box [n]; horizon [s]; dt: seconds per env step
     (default: the env's own ``dt``); periodic_dims, state_names: as ``problem_from_env``.
+    filter_preset: the filter's rules for this env where its defaults do not suffice
+    ({"admit": Lookahead(depth=10)}: ``SafetyFilterWrapper(env, cert)`` then applies them, as
+    it applies a registered env's preset; explicit rules still win).
 
     ``reset(options={"state": x})`` starts an episode from x; ``step`` adds
     ``info["failure_margin"]`` (l of the state after the step), ``info["failure"]`` (l <= 0,
@@ -46,7 +49,8 @@ class AdaptedEnv(gym.Env):
     def __init__(self, env: gym.Env, *, state: Callable, set_state: Callable, failure_margin: Callable,
                  state_low: Sequence[float], state_high: Sequence[float], horizon: float, dt: float | None = None,
                  periodic_dims: Sequence[int] = (), state_names: Sequence[str] | None = None,
-                 simulate: Callable | None = None, sim_dt: float | None = None, observe: Callable | None = None):
+                 simulate: Callable | None = None, sim_dt: float | None = None, observe: Callable | None = None,
+                 filter_preset: dict | None = None):
         if not isinstance(env, gym.Env):
             raise TypeError(f"adapt() takes a gymnasium.Env, got {type(env).__name__}")
         for name, fn in (("state", state), ("set_state", set_state), ("failure_margin", failure_margin)):
@@ -70,6 +74,7 @@ class AdaptedEnv(gym.Env):
         if simulate is not None:  # only then: the package takes an env's simulate as its batched simulator
             self._simulate, self.sim_dt = simulate, _positive("sim_dt", sim_dt if sim_dt is not None else self.dt)
             self.simulate = self._simulated
+        self.filter_preset = _rules(filter_preset)
         if hasattr(env.unwrapped, "compute_reward"):
             self.compute_reward = env.unwrapped.compute_reward
         self.action_space, self.observation_space = env.action_space, env.observation_space
@@ -152,6 +157,15 @@ class AdaptedEnv(gym.Env):
 def adapt(env: gym.Env, **functions) -> AdaptedEnv:
     """``AdaptedEnv(env, **functions)``: see there (and docs/envs.md)."""
     return AdaptedEnv(env, **functions)
+
+
+def _rules(rules: dict | None) -> dict | None:
+    if rules is None:
+        return None
+    if not isinstance(rules, dict) or not set(rules) <= {"admit", "intervene", "outside"}:
+        raise ValueError(f"adapt(): filter_preset is a dict of the filter's rules (admit=, intervene=, outside=), "
+                         f"got {rules!r}")
+    return dict(rules)
 
 
 def _box(low, high) -> tuple[np.ndarray, np.ndarray]:

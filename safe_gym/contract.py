@@ -21,6 +21,9 @@ capability             what the env offers                 what it buys
                        ``reset(options={"full_state"})``   from the full state of the live env
 ``VisitedTransitions`` ``visited_transitions(path, ...)``  learning from visited states where states
                                                            cannot be drawn (the quadruped)
+``filter_preset``      a dict of the filter's rules         the filter's own rules for this env where
+                       (``admit``, ``intervene``,           its defaults do not suffice (an adapted
+                       ``outside``)                         env's ``adapt(..., filter_preset=)``)
 =====================  ==================================  ===========================================
 
 The failure margin l(x) > 0 outside the failure set, <= 0 inside, takes a batch [B, n]

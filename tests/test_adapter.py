@@ -135,3 +135,20 @@ def test_a_registered_adapter_makes_envs_that_need_no_binding_by_hand(tmp_path):
     vec.reset()
     _, _, _, infos = vec.step(np.zeros((2, 1), dtype=np.float32))
     assert all("safety" in i for i in infos)
+
+
+def test_the_adapted_envs_filter_preset_is_what_the_defaults_apply():
+    from safe_gym.filters import CertificateAction, Lookahead, ValueCheck
+
+    env = adapted(filter_preset={"admit": Lookahead(depth=4)})
+    cert = safe_gym.compute_certificate(env, grid_shape=(31, 21), progress=False, verify=False)
+    with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
+        own = safe_gym.SafetyFilterWrapper(env, cert)
+        given = safe_gym.SafetyFilterWrapper(env, cert, admit=ValueCheck(), intervene=CertificateAction())
+        plain = safe_gym.SafetyFilterWrapper(adapted(), cert)
+    assert isinstance(own.admit, Lookahead) and own.admit.depth == 4
+    assert own.admit is not env.filter_preset["admit"]  # copied, as rules given to the wrapper are
+    assert isinstance(given.admit, ValueCheck)  # rules passed to the wrapper win
+    assert plain.admit.depth == Lookahead().depth
+    with pytest.raises(ValueError, match="filter_preset is a dict of the filter's rules"):
+        adapted(filter_preset={"depth": 4})

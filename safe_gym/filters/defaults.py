@@ -58,7 +58,11 @@ PRESETS = {"safe_gym/Quadruped-v0": _quadruped, "safe_gym/Parking-v0": _parking}
 
 
 def preset(env) -> dict:
-    """The rules of the env's preset ({} when it has none)."""
+    """The rules of the env's preset ({} when it has none): its own ``filter_preset`` (an adapted
+    env's, ``safe_gym.adapt(..., filter_preset=...)``), else the one PRESETS holds for its id."""
+    own = getattr(env.unwrapped, "filter_preset", None)
+    if own is not None:
+        return dict(own)
     spec = getattr(env, "spec", None)
     make = PRESETS.get(spec.id) if spec is not None else None
     return make() if make is not None else {}
