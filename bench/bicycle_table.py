@@ -32,8 +32,8 @@ from _report import command, machine, write
 
 import safe_gym
 from reach.grid import solve
+from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
-from safe_gym.ham_nn import HamNNSettings
 from safe_gym.problem import problem_from_env
 
 STATE_NAMES = ("x", "y", "v", "theta", "delta")

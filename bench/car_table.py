@@ -59,9 +59,9 @@ from _report import command, machine, write
 
 import safe_gym
 from reach.deepreach import DeepReachSettings
+from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from reach.verify import RULES, select_delta
-from safe_gym.ham_nn import HamNNSettings
 from safe_gym.verification import rollout_samples
 
 PAPER = {"ham-nn": {"mu_1e-2": 3.48, "mu_1e-3": 4.33, "hours": 1.5},

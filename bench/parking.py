@@ -26,9 +26,9 @@ import torch
 from _report import BENCH, command, machine, write
 
 import safe_gym
+from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from safe_gym.evaluate import run_episodes
-from safe_gym.ham_nn import HamNNSettings
 
 GRID = (51, 31, 24, 11)
 WORK = BENCH / ".work" / "parking"

@@ -40,9 +40,9 @@ import safe_gym
 from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margin, obstacle_frame_state
 from envs.quadruped.policy import TRAVEL_POLICY_FILE
 from reach.deepreach import DeepReachSettings
+from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from safe_gym.filters import CertificateAction, Lookahead, PreferredHold, SafestHold, ValueCheck
-from safe_gym.ham_nn import HamNNSettings
 from safe_gym.rollout_log import seconds_in
 from safe_gym.verification import FALLS, VerifySettings, rollout_samples, verify
 

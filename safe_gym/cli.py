@@ -103,8 +103,8 @@ def cmd_certify(args) -> int:
     start = time.perf_counter()
     learned = {}
     if args.method == "ham-nn":
+        from reach.ham_nn import HamNNSettings
         from reach.training import FitSettings
-        from safe_gym.ham_nn import HamNNSettings
 
         if args.margin and args.calibrated_margin:
             raise UsageError("give --margin or --calibrated-margin, not both")

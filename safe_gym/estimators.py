@@ -17,7 +17,7 @@ METHODS = {
     "ham-ca-axis": "Ham-CA with m + 2 queries per state (the paper's scalable variant)",
     "sampled": "max over n_controls uniformly sampled controls (black-box queries)",
     "grid": "max over a grid of nodes per control axis, corners included (black-box queries)",
-    "ham-nn": "Ham-NN: a network trained on Algorithm 1's black-box labels (see safe_gym.ham_nn)",
+    "ham-nn": "Ham-NN: a network trained on Algorithm 1's black-box labels (see reach.ham_nn)",
     "analytic": "the env's white-box model (drift, input_matrix): ground truth, not a black box",
 }
 
@@ -29,7 +29,7 @@ def make_estimator(method: str, env: gym.Env, problem: ReachProblem, blackbox: E
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
     if method == "ham-nn":
         raise ValueError("a Ham-NN estimator is trained, not built: use compute_certificate(env, method='ham-nn') "
-                         "or safe_gym.ham_nn.learn_hamiltonian")
+                         "or reach.ham_nn.learn_hamiltonian")
     if method == "analytic":
         return reference_hamiltonian(env, problem)
     box = blackbox or EnvBlackBox(env)

@@ -19,12 +19,7 @@ import torch
 from reach.dataset import collect
 from reach.deepreach import DeepReachSettings, train_value
 from reach.grid import Grid, SolverSettings, solve
-from safe_gym._version import __version__
-from safe_gym.blackbox import EnvBlackBox
-from safe_gym.certificate import Certificate, _jsonable, env_parameters, problem_data
-from safe_gym.contract import missing_problem, visited_transitions
-from safe_gym.estimators import METHODS, make_estimator
-from safe_gym.ham_nn import (
+from reach.ham_nn import (
     HamNNSettings,
     augmentation_data,
     control_from_transitions,
@@ -32,6 +27,11 @@ from safe_gym.ham_nn import (
     learn_from_transitions,
     learn_hamiltonian,
 )
+from safe_gym._version import __version__
+from safe_gym.blackbox import EnvBlackBox
+from safe_gym.certificate import Certificate, _jsonable, env_parameters, problem_data
+from safe_gym.contract import missing_problem, visited_transitions
+from safe_gym.estimators import METHODS, make_estimator
 from safe_gym.problem import problem_from_env
 from safe_gym.validate import env_instance, integer, number
 from safe_gym.verification import VerifySettings
@@ -65,7 +65,7 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     grid_shape:  nodes per state axis (default: the env's ``grid_shape``, else 11 each; grid only).
     horizon:     seconds (default: the env's).
     ham_nn:      for method="ham-nn": data, training and augmentation settings
-                 (``safe_gym.ham_nn.HamNNSettings``); ``augment_rounds`` overrides
+                 (``reach.ham_nn.HamNNSettings``); ``augment_rounds`` overrides
                  its number of Remark-1 rounds; work_dir: where its data and
                  training checkpoints go (a run given the same work_dir resumes;
                  default: a temporary directory, removed afterwards).

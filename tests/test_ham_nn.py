@@ -11,6 +11,7 @@ import torch
 import safe_gym
 from reach import Box, ReachProblem
 from reach.dataset import Dataset, collect, label_transitions
+from reach.ham_nn import HamNNSettings, control_grid, learn_control, learn_hamiltonian
 from reach.hamiltonian import CornerHamiltonian
 from reach.hamiltonian.neural import (
     NeuralHamiltonian,
@@ -21,7 +22,6 @@ from reach.hamiltonian.neural import (
     unnormalise_controls,
 )
 from reach.training import FitSettings, fit, validation_split
-from safe_gym.ham_nn import HamNNSettings, control_grid, learn_control, learn_hamiltonian
 
 
 class DoubleIntegrator:
@@ -457,7 +457,7 @@ def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_grad
     """Visited states, three recorded flows each, a value whose gradient is (1, 1) everywhere:
     <p, f_k> is c_k + x_0 d_k over sqrt 2, so the maximiser changes with x_0 (k = 2 below 0.5,
     k = 0 above)."""
-    from safe_gym.ham_nn import control_from_transitions
+    from reach.ham_nn import control_from_transitions
 
     class Linear:
         def grad(self, x, t=0.0):
@@ -491,3 +491,10 @@ def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_grad
             control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=bad)
     with pytest.raises(ValueError, match="no direction"):
         control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=(0, 1))
+
+
+def test_the_older_import_path_still_works():
+    from reach.ham_nn import HamNNSettings
+    from safe_gym.ham_nn import HamNNSettings as older
+
+    assert older is HamNNSettings

@@ -406,8 +406,8 @@ def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monk
 def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_path, method, control_data):
     import safe_gym
     from reach.deepreach import DeepReachSettings
+    from reach.ham_nn import HamNNSettings
     from reach.training import FitSettings
-    from safe_gym.ham_nn import HamNNSettings
     from safe_gym.verification import VerifySettings, verify
 
     fit = FitSettings(epochs=2, batch_size=64)
@@ -439,8 +439,8 @@ def test_a_certificate_refuses_an_env_that_runs_another_policy_or_autoencoder(sm
     from envs.quadruped.env import QuadrupedEnv
     from envs.quadruped.latent import Autoencoder
     from reach.deepreach import DeepReachSettings
+    from reach.ham_nn import HamNNSettings
     from reach.training import FitSettings
-    from safe_gym.ham_nn import HamNNSettings
 
     fit = FitSettings(epochs=1, batch_size=64)
     hs = HamNNSettings(hidden=(8,), fit=fit, control_hidden=(8,), control_fit=fit)
@@ -509,8 +509,8 @@ def test_a_field_is_filtered_in_the_frame_of_the_obstacle_whose_box_holds_the_ro
     import safe_gym
     from envs.quadruped.env import FIELD, QuadrupedEnv, failure_margin, field_spacing, obstacle_frame_state
     from reach.deepreach import DeepReachSettings
+    from reach.ham_nn import HamNNSettings
     from reach.training import FitSettings
-    from safe_gym.ham_nn import HamNNSettings
 
     centres = np.array(FIELD)
     gaps = np.linalg.norm(centres[:, None] - centres[None], axis=-1)[np.triu_indices(len(centres), 1)]
