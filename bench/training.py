@@ -4,6 +4,7 @@ unfiltered against filtered, seed by seed.
     python bench/training.py                       # bicycle, PPO, 3 seeds, 100k steps, 2 workers
     python bench/training.py --algos ppo sac --seeds 0 --steps 30000
     python bench/training.py --systems parking --algos sac --recipes unfiltered recipe --seeds 0 --steps 50000
+    python bench/training.py --systems car --recipes unfiltered recipe
 
 Recipes (the env an agent trains in; every agent is evaluated from the env's own starts):
   unfiltered  gym.make(id): failures end episodes; evaluated unfiltered, as it was trained.
@@ -19,8 +20,9 @@ The filtered agents are evaluated through the filter (how they are deployed), 10
 Each run is written to bench/.work/training/<run>.json when it ends, so a run that was cut
 short restarts only the runs it had not finished; the table holds every finished run of the
 same --steps (so `--algos sac` adds SAC's rows beside PPO's). The certificate is computed once
-into bench/.work/training/: the bicycle's is the quickstart's (21x21x11x21x7, verified); the
-parking lot's (highway-env, safe_gym/Parking-v0) is bench/parking.py's grid. A goal env (the parking
+into bench/.work/training/: the bicycle's is the demo's (21x21x11x21x7, verified); the slip-wheel
+car's is the env's own grid (11^6, verified, as bench/filter.py's); the parking lot's (highway-env,
+safe_gym/Parking-v0) is bench/parking.py's grid. A goal env (the parking
 lot) trains SB3's MultiInputPolicy, with HER under SAC; its goal is highway-env's is_success.
 """
 
@@ -37,9 +39,10 @@ import _report
 import numpy as np
 
 WORK = Path(__file__).resolve().parent / ".work" / "training"
-# name -> (env id, the certificate's grid, gym.make keywords). The parking lot's episodes are
-# cut to 20 s (highway-env's default is 100 s), the same for every recipe.
+# name -> (env id, the certificate's grid (None: the env's own), gym.make keywords). The parking
+# lot's episodes are cut to 20 s (highway-env's default is 100 s), the same for every recipe.
 SYSTEMS = {"bicycle": ("safe_gym/Bicycle-v0", (21, 21, 11, 21, 7), {}),
+           "car": ("safe_gym/SlipCar-v0", None, {}),
            "parking": ("safe_gym/Parking-v0", (51, 31, 24, 11), {"config": {"duration": 20}})}
 RECIPE = "filter+end+resets+value"
 PIECES = ("end", "resets", "applied", "value", "shape")
