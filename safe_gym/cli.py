@@ -120,7 +120,7 @@ def cmd_certify(args) -> int:
                                      args.calibrated_margin, args.control_grid, args.control_data)):
         raise UsageError("--states, --controls, --epochs, --margin, --calibrated-margin, --control-grid, "
                          "--control-data and --work-dir are for --method ham-nn")
-    given = {k: getattr(args, k) for k in ("iterations", "width", "points", "widen")}
+    given = {k: getattr(args, k) for k in ("iterations", "width", "points", "widen", "objective")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
 
@@ -130,9 +130,9 @@ def cmd_certify(args) -> int:
         learned["deepreach"] = DeepReachSettings(
             width=given["width"] or d.width, numpoints=given["points"] or d.numpoints, iterations=iterations,
             pretrain_iters=pretrain, counter_end=max(1, iterations - pretrain), widen=given["widen"],
-            focus_fraction=0.5 if given["widen"] else d.focus_fraction)
+            focus_fraction=0.5 if given["widen"] else d.focus_fraction, objective=given["objective"] or d.objective)
     elif any(v is not None for v in given.values()):
-        raise UsageError("--iterations, --width, --points and --widen are for --solver deepreach")
+        raise UsageError("--iterations, --width, --points, --widen and --objective are for --solver deepreach")
     cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
                                         grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
                                         accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,

@@ -132,6 +132,9 @@ def _certify(p: argparse.ArgumentParser, methods) -> None:
     p.add_argument("--widen", type=real(0), nargs="+", metavar="W", help="deepreach: train on the box extended by "
                    "W_i past both faces of coordinate i (0 on periodic ones), half of each iteration's states in "
                    "the env's box; the certificate keeps the env's box (default: the env's box)")
+    p.add_argument("--objective", choices=("hjb", "fvi", "dfvi"), help="deepreach: what the network is fitted to: "
+                   "the HJB variational inequality (hjb, default), or the paper's baselines, fitted value "
+                   "iteration (fvi) and its discounted form (dfvi), over a 6 x 6 control grid")
     p.add_argument("--no-verify", dest="verify", action="store_false", default="auto",
                    help="leave the certificate unverified (default: verified where cheap, the bicycle's "
                    "30,000 rollouts; else run safe-gym verify)")

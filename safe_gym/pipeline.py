@@ -16,6 +16,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from reach.blackbox import flow
 from reach.dataset import collect
 from reach.deepreach import DeepReachSettings, train_value
 from reach.grid import Grid, SolverSettings, solve
@@ -96,11 +97,14 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     grid = Grid(problem.state_box.low, problem.state_box.high, shape, periodic_dims=problem.periodic_dims)
     settings = settings or SolverSettings.with_accuracy(accuracy)
 
+    def box_flows(x, u):  # the black box's flows, for DeepReach's FVI and D-FVI objectives
+        return flow(box, problem, x.double(), u.double()).to(x.dtype)
+
     def solve_with(estimator, times=None, tag=None):
         if solver == "deepreach":
             ckpt = checkpoint if tag is None else Path(tag).with_suffix(".deepreach.ckpt")
             return train_value(replace(problem, horizon=horizon), estimator, deepreach, checkpoint=ckpt,
-                               device=device, progress=progress)
+                               device=device, progress=progress, flows=box_flows)
         return solve(grid, estimator, problem.margin, horizon, settings=settings, compile=compile, times=times,
                      checkpoint=checkpoint, progress=progress, device=device, dtype=dtype)
 

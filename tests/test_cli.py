@@ -51,6 +51,13 @@ def test_certify_ham_nn_writes_its_networks(tmp_path):
     assert table[1]["episodes"] == 2
 
 
+def test_certify_with_the_fvi_baseline(tmp_path):
+    out = tmp_path / "fvi.cert"
+    safe_gym_cli("certify", "bicycle", "--solver", "deepreach", "--objective", "fvi", "--iterations", "6", "--width",
+                 "8", "--points", "32", "--no-verify", "-o", str(out))
+    assert json.loads((out / "manifest.json").read_text())["provenance"]["deepreach"]["objective"] == "fvi"
+
+
 def test_certify_with_deepreach_then_evaluate(tmp_path):
     out = tmp_path / "dr.cert"
     printed = safe_gym_cli("certify", "bicycle", "--solver", "deepreach", "--iterations", "20", "--width", "16",

@@ -31,13 +31,16 @@ import torch
 from tqdm.auto import tqdm
 
 from reach._files import check_file_target
+from reach.deepreach.bellman import BellmanObjective, control_grid_nodes
 from reach.deepreach.value import NeuralValue, input_dim
 from reach.hamiltonian.base import Hamiltonian
 from reach.nets import SIREN
 from reach.problem import ReachProblem
 from reach.training import load_checkpoint, save_checkpoint
 
-__all__ = ["DeepReachSettings", "hjb_residual", "train_value"]
+__all__ = ["OBJECTIVES", "DeepReachSettings", "hjb_residual", "train_value"]
+
+OBJECTIVES = ("hjb", "fvi", "dfvi")  # DeepReach's residual; the paper's value-iteration baselines
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,14 @@ class DeepReachSettings:
     slide carries past +-2 m/s) has its value decided outside the box, where
     an unwidened network is never trained; the NeuralValue then answers, and
     clamps, on the widened box. None (default): the problem's box.
+
+    objective: "hjb" (default): the HJB variational inequality's residual, DeepReach. "fvi" and
+    "dfvi": the paper's value-iteration baselines (``reach.deepreach.bellman``): the network is
+    fitted to the Bellman target of one black-box step of ``bellman_dt`` seconds under each node
+    of a ``bellman_nodes``^m grid over the control box (the paper's car: 6 x 6, 2 ms), D-FVI
+    discounted by ``gamma`` annealed from its first to its last value (the paper: 0.99 -> 0.999;
+    its code keeps 0.9). They need the black box's flows (``train_value(flows=...)``;
+    ``compute_certificate`` passes the env's). The same network, sampling and curriculum.
     """
 
     width: int = 256
@@ -90,6 +101,10 @@ class DeepReachSettings:
     focus_fraction: float = 0.75
     gradient_penalty: tuple[float, ...] | None = None
     widen: tuple[float, ...] | None = None
+    objective: str = "hjb"
+    bellman_dt: float = 0.002
+    bellman_nodes: int = 6
+    gamma: tuple[float, float] = (0.99, 0.999)
 
     def __post_init__(self) -> None:
         if min(self.width, self.numpoints, self.counter_end, self.iterations, self.checkpoint_every) < 1:
@@ -108,6 +123,13 @@ class DeepReachSettings:
             object.__setattr__(self, "gradient_penalty", tuple(float(v) for v in self.gradient_penalty))
             if not all(math.isfinite(v) and v >= 0 for v in self.gradient_penalty):
                 raise ValueError("gradient_penalty weights must be finite and >= 0")
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if not (self.bellman_dt > 0 and self.bellman_nodes >= 2):
+            raise ValueError("bellman_dt must be positive and bellman_nodes >= 2")
+        object.__setattr__(self, "gamma", tuple(float(g) for g in self.gamma))
+        if len(self.gamma) != 2 or not all(0 < g < 1 for g in self.gamma):
+            raise ValueError(f"gamma is a (first, last) pair in (0, 1), got {self.gamma!r}")
         if self.widen is not None:
             object.__setattr__(self, "widen", tuple(float(v) for v in self.widen))
             if not all(math.isfinite(v) and v >= 0 for v in self.widen):
@@ -140,14 +162,17 @@ def _loss(value, hamiltonian, x, tau, penalty) -> torch.Tensor:
     return loss
 
 
-def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepReachSettings | None = None, *,
-                checkpoint=None, device=None, progress: bool = True, callback=None) -> NeuralValue:
+def train_value(problem: ReachProblem, hamiltonian: Hamiltonian | None, settings: DeepReachSettings | None = None,
+                *, checkpoint=None, device=None, progress: bool = True, callback=None,
+                flows=None) -> NeuralValue:
     """Train DeepReach's value network for ``problem`` with the estimator ``hamiltonian``.
 
     checkpoint: a file path; training resumes from it (and raises ValueError if it
     belongs to other settings). device: where the network and the sampled states
     live (the estimator must accept tensors there). callback(iteration, loss), if
-    given, is called after every iteration. Returns the NeuralValue (float32).
+    given, is called after every iteration. flows(x [B, n], u [B, m]) -> [B, n]: the black
+    box's flows, for ``settings.objective`` "fvi" or "dfvi" (then ``hamiltonian`` is not
+    used). Returns the NeuralValue (float32).
     """
     s = settings or DeepReachSettings()
     device = torch.device(device or "cpu")
@@ -164,6 +189,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     gen = torch.Generator(device=device).manual_seed(s.seed)
     tag = json.dumps({"settings": _tagged(s), "value_scale": scale, "box": [problem.state_box.low,
                       problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
+    objective = _bellman(problem, s, flows)
     state = {"iteration": 0, "losses": [], "seconds": 0.0}
     if checkpoint is not None:
         check_file_target(checkpoint, "checkpoint")  # before the training, not at its first save
@@ -186,6 +212,9 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
         tau = _curriculum(s, k, problem.horizon, gen, device)
         if k < s.pretrain_iters:  # tau = 0: drive O(0, x) to 0 (V = l holds by construction)
             loss = net(value.features(x, tau)).abs().mean()
+        elif objective is not None:
+            done = (k - s.pretrain_iters) / max(s.iterations - s.pretrain_iters - 1, 1)
+            loss = objective.loss(value, x, tau, done)
         else:
             loss = _loss(value, hamiltonian, x, tau, penalty)
         opt.zero_grad(set_to_none=True)
@@ -210,6 +239,19 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian, settings: DeepR
     return value
 
 
+def _bellman(problem: ReachProblem, s: DeepReachSettings, flows):
+    """FVI's or D-FVI's objective for these settings; None for the HJB residual."""
+    if s.objective == "hjb":
+        return None
+    if flows is None:
+        raise ValueError(f"objective={s.objective!r} steps the black box: pass flows= (compute_certificate passes "
+                         "the env's)")
+    if s.gradient_penalty is not None:
+        raise ValueError("gradient_penalty is a term of the HJB objective; FVI and D-FVI take none")
+    controls = control_grid_nodes(problem.control_box.low, problem.control_box.high, s.bellman_nodes)
+    return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None)
+
+
 def _tagged(s: DeepReachSettings) -> dict:
     """The settings a checkpoint is tied to. The focus, penalty and widening options are left out when
     unused, so a checkpoint written before they existed still resumes."""
@@ -221,6 +263,9 @@ def _tagged(s: DeepReachSettings) -> dict:
         del tagged["gradient_penalty"]
     if s.widen is None:
         del tagged["widen"]
+    if s.objective == "hjb":
+        for key in ("objective", "bellman_dt", "bellman_nodes", "gamma"):
+            del tagged[key]
     return tagged
 
 

@@ -1,0 +1,89 @@
+"""The paper's value-iteration baselines for DeepReach's network: FVI and D-FVI.
+
+Instead of the HJB variational inequality's residual, the network is fitted to a Bellman target
+built from one short step of the black box under each control of a fixed set:
+
+    y(x, tau) = min{ l(x), max_u V(x + h f(x, u), tau - h) },   h = min(dt, tau)
+
+FVI's loss is mean |V(x, tau) - y|; D-FVI's, mean |V(x, tau) - ((1 - gamma) l(x) + gamma y)|.
+The target is the live network (no gradient is stopped through it: a full residual gradient, as
+the paper's code does). Where tau < dt the step is the time left, so at tau = 0 the target is
+min(l(x), l(x)) = l(x), which the exact parameterisation already holds (the paper's code instead
+puts 0 in place of max V while its curriculum window is shorter than dt).
+
+gamma: D-FVI's discount, a number or (first, last) annealed linearly over the iterations after
+pre-training; the paper anneals 0.99 -> 0.999 (its code keeps 0.9).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from reach.deepreach.value import NeuralValue
+
+__all__ = ["BellmanObjective", "bellman_target", "control_grid_nodes"]
+
+Flows = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x [B, n], u [B, m]) -> f [B, n]
+
+
+def control_grid_nodes(low, high, nodes: int) -> torch.Tensor:
+    """The ``nodes``^m grid over the control box [low, high], corners included: [K, m]."""
+    axes = [torch.linspace(float(lo), float(hi), nodes, dtype=torch.float64) for lo, hi in zip(low, high)]
+    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
+
+
+def bellman_target(value: Callable, margin: Callable, flows: Flows, controls: torch.Tensor, x: torch.Tensor,
+                   tau: torch.Tensor, dt: float) -> torch.Tensor:
+    """y = min(l(x), max_k V(x + h f(x, u_k), tau - h)), h = min(dt, tau): [B].
+
+    value(x [N, n], tau [N]) -> [N] (differentiable; the target keeps its gradient);
+    margin(x) -> l [B]; flows(x, u) -> [B, n] for paired rows; controls [K, m].
+    """
+    b, k = len(x), len(controls)
+    h = torch.clamp(tau, max=dt)
+    xs = x.detach().repeat_interleave(k, 0)
+    us = controls.to(x.device, x.dtype).repeat(b, 1)
+    f = flows(xs, us).to(x.dtype)
+    hs = h.detach().repeat_interleave(k, 0)
+    after = value(xs + hs[:, None] * f, (tau.detach() - h.detach()).repeat_interleave(k, 0))
+    best = after.reshape(b, k).amax(dim=1)
+    return torch.minimum(margin(x).to(best.dtype), best)
+
+
+@dataclass
+class BellmanObjective:
+    """FVI (gamma None) or D-FVI's loss for ``reach.deepreach.train_value(objective=...)``."""
+
+    flows: Flows
+    controls: torch.Tensor
+    dt: float = 0.002
+    gamma: float | tuple[float, float] | None = None
+
+    def __post_init__(self) -> None:
+        if not self.dt > 0:
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        self.controls = torch.as_tensor(self.controls, dtype=torch.float64)
+        if self.controls.ndim != 2 or not len(self.controls):
+            raise ValueError(f"controls must be [K, m] with K >= 1, got shape {tuple(self.controls.shape)}")
+        if self.gamma is not None:
+            ends = self.gamma if isinstance(self.gamma, tuple) else (self.gamma, self.gamma)
+            if len(ends) != 2 or not all(0 < g < 1 for g in ends):
+                raise ValueError(f"gamma must be in (0, 1), or a (first, last) pair of such, got {self.gamma!r}")
+
+    def discount(self, progress: float) -> float | None:
+        """gamma at ``progress`` in [0, 1] of the training after pre-training (None for FVI)."""
+        if self.gamma is None or not isinstance(self.gamma, tuple):
+            return self.gamma
+        first, last = self.gamma
+        return first + (last - first) * min(max(progress, 0.0), 1.0)
+
+    def loss(self, value: NeuralValue, x: torch.Tensor, tau: torch.Tensor, progress: float) -> torch.Tensor:
+        margin = value.failure_margin
+        y = bellman_target(value.raw, margin, self.flows, self.controls, x, tau, self.dt)
+        gamma = self.discount(progress)
+        if gamma is not None:
+            y = (1 - gamma) * margin(x).to(y.dtype) + gamma * y
+        return (value.raw(x, tau) - y).abs().mean()

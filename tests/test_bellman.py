@@ -1,0 +1,132 @@
+"""FVI and D-FVI, the paper's value-iteration baselines: the target and losses by hand, the control
+grid, the discount's annealing, training through DeepReach's loop, and a certificate from them."""
+
+import math
+
+import pytest
+import torch
+
+from reach import Box, ReachProblem
+from reach.deepreach import DeepReachSettings, NeuralValue, train_value
+from reach.deepreach.bellman import BellmanObjective, bellman_target, control_grid_nodes
+from reach.nets import SIREN
+
+
+def dubins_problem():
+    """A Dubins car at 1 m/s, x = (px, py, heading), turn rate in [-1, 1]; avoid the unit disc."""
+    return ReachProblem(Box((-3.0, -3.0, -math.pi), (3.0, 3.0, math.pi)), Box((-1.0,), (1.0,)),
+                        lambda x: torch.linalg.vector_norm(x[:, :2], dim=1) - 1.0, horizon=1.0, periodic_dims=(2,))
+
+
+def along_u(x, u):
+    """x' = u: the flow is the control."""
+    return u.to(x.dtype)
+
+
+class LineValue:
+    """V(x, tau) = w x + tau with a weight to differentiate, and l(x) = 10 + x."""
+
+    def __init__(self):
+        self.w = torch.tensor(1.0, dtype=torch.float64, requires_grad=True)
+
+    def raw(self, x, tau):
+        return self.w * x[:, 0] + tau
+
+    def failure_margin(self, x):
+        return 10.0 + x[:, 0]
+
+
+CONTROLS = torch.tensor([[-1.0], [1.0]], dtype=torch.float64)
+X = torch.tensor([[0.5], [0.5]], dtype=torch.float64)
+TAU = torch.tensor([1.0, 0.05], dtype=torch.float64)
+
+
+def test_the_target_by_hand():
+    v = LineValue()
+    y = bellman_target(v.raw, v.failure_margin, along_u, CONTROLS, X, TAU, dt=0.1)
+    # tau = 1: the best of x -+ 0.1 is 0.6, V(0.6, 0.9) = 1.5 < l = 10.5. tau = 0.05 < dt: a step of
+    # 0.05 to 0.55, V(0.55, 0) = 0.55.
+    assert y.tolist() == pytest.approx([1.5, 0.55])
+    y.sum().backward()  # the target is the live network: its gradient is not stopped
+    assert v.w.grad == pytest.approx(0.6 + 0.55)
+    low = bellman_target(v.raw, lambda x: x[:, 0] - 0.2, along_u, CONTROLS, X, TAU, dt=0.1)
+    assert low.tolist() == pytest.approx([0.3, 0.3])  # l wins where it is the smaller
+
+
+def test_fvi_and_dfvi_losses_by_hand():
+    v = LineValue()
+    fvi = BellmanObjective(along_u, CONTROLS, dt=0.1)
+    x, tau = X[:1], TAU[:1]
+    assert float(fvi.loss(v, x, tau, 0.0).detach()) == pytest.approx(0.0)  # V(0.5, 1) = 1.5 = y
+    dfvi = BellmanObjective(along_u, CONTROLS, dt=0.1, gamma=0.9)
+    # |1.5 - (0.1 * 10.5 + 0.9 * 1.5)| = 0.9
+    assert float(dfvi.loss(v, x, tau, 0.0).detach()) == pytest.approx(0.9)
+
+
+def test_the_discount_anneals_from_first_to_last():
+    o = BellmanObjective(along_u, CONTROLS, gamma=(0.99, 0.999))
+    assert [o.discount(p) for p in (0.0, 0.5, 1.0, 2.0)] == pytest.approx([0.99, 0.9945, 0.999, 0.999])
+    assert BellmanObjective(along_u, CONTROLS).discount(0.5) is None
+    for bad in (dict(gamma=1.0), dict(gamma=(0.9,)), dict(dt=0.0), dict(controls=torch.zeros(0, 1))):
+        with pytest.raises(ValueError):
+            BellmanObjective(along_u, **{"controls": CONTROLS, **bad})
+
+
+def test_the_paper_car_control_grid():
+    nodes = control_grid_nodes((-math.pi / 10, -18794.0), (math.pi / 10, 5600.0), 6)
+    assert nodes.shape == (36, 2)
+    deltas = sorted(set(nodes[:, 0].tolist()))
+    forces = sorted(set(nodes[:, 1].tolist()))
+    assert deltas == pytest.approx([-math.pi / 10 + i * (math.pi / 5) / 5 for i in range(6)])
+    assert forces == pytest.approx([-18794.0 + j * 24394.0 / 5 for j in range(6)])
+
+
+def test_fvi_and_dfvi_train_through_deepreach_and_keep_the_boundary_condition(tmp_path):
+    def dubins_flows(x, u):
+        return torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2]), u[:, 0].to(x.dtype)], 1)
+
+    p = dubins_problem()
+    x = p.state_box.sample(1000, generator=torch.Generator().manual_seed(3))
+    tau = torch.rand(1000, generator=torch.Generator().manual_seed(4))
+    for objective in ("fvi", "dfvi"):
+        s = DeepReachSettings(width=32, hidden_layers=2, numpoints=400, pretrain_iters=10, counter_end=100,
+                              iterations=200, lr=1e-4, lr_decay=1.0, checkpoint_every=50, value_scale=50.0,
+                              objective=objective, bellman_dt=0.05, bellman_nodes=3)
+        rule = BellmanObjective(dubins_flows, control_grid_nodes((-1.0,), (1.0,), 3), 0.05,
+                                s.gamma if objective == "dfvi" else None)
+        torch.manual_seed(0)  # the initialisation train_value makes with seed 0
+        before = NeuralValue(SIREN(5, 32, 2), p.state_box.low, p.state_box.high, p.horizon, 50.0, p.periodic_dims,
+                             failure_margin=p.margin)
+        start = float(rule.loss(before, x, tau, 1.0).detach())
+        v = train_value(p, None, s, checkpoint=tmp_path / f"{objective}.ckpt", progress=False, flows=dubins_flows)
+        assert float(rule.loss(v, x, tau, 1.0).detach()) < 0.5 * start  # held-out states: the Bellman error falls
+        assert torch.equal(v.value(x, t=1.0), p.margin(x).to(v.value(x, t=1.0).dtype))  # V(x, T) = l exactly
+        assert torch.isfinite(v.value(x, t=0.0)).all()
+    with pytest.raises(ValueError, match="settings"):  # an FVI checkpoint does not resume DeepReach's objective
+        train_value(p, None, DeepReachSettings(**{**s.__dict__, "objective": "hjb"}),
+                    checkpoint=tmp_path / "dfvi.ckpt", progress=False)
+
+
+def test_bad_bellman_settings_are_refused():
+    for bad in (dict(objective="vi"), dict(bellman_dt=0.0), dict(bellman_nodes=1), dict(gamma=(0.9, 1.0))):
+        with pytest.raises(ValueError):
+            DeepReachSettings(**bad)
+    with pytest.raises(ValueError, match="pass flows="):
+        train_value(dubins_problem(), None, DeepReachSettings(objective="fvi", iterations=1), progress=False)
+    with pytest.raises(ValueError, match="gradient_penalty"):
+        train_value(dubins_problem(), None, DeepReachSettings(objective="fvi", gradient_penalty=(0, 0, 1),
+                                                              iterations=1), progress=False, flows=along_u)
+
+
+def test_a_certificate_from_fvi_on_the_bicycle_black_box():
+    import gymnasium as gym
+
+    import safe_gym
+
+    env = gym.make("safe_gym/Bicycle-v0")
+    s = DeepReachSettings(width=16, hidden_layers=1, numpoints=64, pretrain_iters=2, counter_end=5, iterations=8,
+                          checkpoint_every=4, objective="dfvi", bellman_nodes=2)
+    cert = safe_gym.compute_certificate(env, solver="deepreach", deepreach=s, verify=False, progress=False)
+    assert cert.provenance["deepreach"]["objective"] == "dfvi"
+    assert math.isfinite(cert.value_at([-4.0, 0.0, 1.0, 0.0, 0.0]))
+    assert cert.safe_action_at([-4.0, 0.0, 1.0, 0.0, 0.0]).shape == (2,)  # Ham-CA's corners, as the paper's rule
