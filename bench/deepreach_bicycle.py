@@ -45,7 +45,9 @@ from _report import command, machine, write
 from grid_boundaries import inner, solve, widened
 
 import safe_gym
+from reach.blackbox import flow
 from reach.deepreach import DeepReachSettings, train_value
+from reach.deepreach.train import OBJECTIVES
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 
 
@@ -112,6 +114,10 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--work-dir", default=None,
                     help="checkpoint each row's training here (an interrupted run resumes) and save its value")
+    ap.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=["hjb"],
+                    help="what the network is fitted to: DeepReach's HJB residual, or the paper's FVI / D-FVI "
+                         "baselines (the Bellman target of the black box's 2 ms step over the 2x2 control corners); "
+                         "other than hjb alone, the page is deepreach_bicycle_objectives")
     ap.add_argument("--quick", action="store_true")
     args = ap.parse_args()
     if args.quick:
@@ -133,6 +139,11 @@ def main() -> None:
                                  pretrain_iters=args.pretrain, counter_end=args.counter_end,
                                  iterations=args.iterations, lr=args.lr, lr_decay=args.decay,
                                  value_scale=float(problem.margin(torch.tensor([[5.0, 5.0, 0, 0, 0]]))) / 0.02)
+    box = safe_gym.EnvBlackBox(env)
+
+    def flows(x, u):  # the black box's flows, for FVI and D-FVI's one-step targets
+        return flow(box, problem, x.double(), u.double()).to(x.dtype)
+
     rows = {}
     for w in args.train_half_widths:
         low, high = list(problem.state_box.low), list(problem.state_box.high)
@@ -151,17 +162,22 @@ def main() -> None:
         if args.work_dir is not None:
             Path(args.work_dir).mkdir(parents=True, exist_ok=True)
             ckpt = Path(args.work_dir) / (f"w{w:g}.ckpt" if not extra else f"w{w:g}_steer{lock:.3f}.ckpt")
-        value = train_value(wide, reference_hamiltonian(env, wide), settings, device=args.device, checkpoint=ckpt)
-        if ckpt is not None:
-            value.save(ckpt.with_suffix(".safetensors"))
-        # the training's own clock (it adds up across resumes)
-        row = dict(compare(value, grid, truth), train_seconds=value.info["seconds"],
-                   final_loss=value.info["losses"][-1][1], focus_half_width=fw if settings.focus_low else None)
-        row["seconds_per_iteration"] = row["train_seconds"] / args.iterations
-        if extra:
-            row["vs_paper_box_grid"] = compare(value, grid, paper_box.values)
-        rows[f"{w:g}"] = row
-        print(w, row, flush=True)
+        for objective in args.objectives:
+            chosen = replace(settings, objective=objective, bellman_nodes=2)
+            at = None if ckpt is None or objective == "hjb" else ckpt.with_name(f"{ckpt.stem}_{objective}.ckpt")
+            value = train_value(wide, reference_hamiltonian(env, wide), chosen, device=args.device,
+                                checkpoint=ckpt if objective == "hjb" else at, flows=flows)
+            if ckpt is not None:
+                value.save((ckpt if objective == "hjb" else at).with_suffix(".safetensors"))
+            # the training's own clock (it adds up across resumes)
+            row = dict(compare(value, grid, truth), train_seconds=value.info["seconds"],
+                       final_loss=value.info["losses"][-1][1], focus_half_width=fw if settings.focus_low else None)
+            row["seconds_per_iteration"] = row["train_seconds"] / args.iterations
+            if extra:
+                row["vs_paper_box_grid"] = compare(value, grid, paper_box.values)
+            key = f"{w:g}" if args.objectives == ["hjb"] else f"{w:g} {objective}"
+            rows[key] = row
+            print(key, row, flush=True)
     info = machine()
     g = truth
     result = {"machine": info, "command": command(), "grid": args.grid, "truth_seconds": truth_s,
@@ -186,11 +202,11 @@ def main() -> None:
            if args.focus_half_width is not None else ". ") +
         f"Compared at all {g.numel():,} nodes of the paper's box, t = 0.",
         "",
-        "| trained on positions | MSE | max abs error | sign agreement | FP (%) | FN (%) | training (s) |",
+        "| trained on positions (objective) | MSE | max abs error | sign agreement | FP (%) | FN (%) | training (s) |",
         "|---|---|---|---|---|---|---|",
     ]
     for w, r in rows.items():
-        lines.append(f"| [-{w}, {w}]^2 | {r['mse']:.2e} | {r['max_abs']:.3f} | {100 * r['sign_agreement']:.2f} % | "
+        lines.append(f"| {_label(w)} | {r['mse']:.2e} | {r['max_abs']:.3f} | {100 * r['sign_agreement']:.2f} % | "
                      f"{r['fp']:.2f} | {r['fn']:.2f} | {r['train_seconds']:.0f} |")
     if extra:
         lines += ["", "The same networks against the paper-box grid (its steering faces extrapolated):", "",
@@ -198,16 +214,22 @@ def main() -> None:
                   "|---|---|---|---|---|---|"]
         for w, r in rows.items():
             q = r["vs_paper_box_grid"]
-            lines.append(f"| [-{w}, {w}]^2 | {q['mse']:.2e} | {q['max_abs']:.3f} | "
+            lines.append(f"| {_label(w)} | {q['mse']:.2e} | {q['max_abs']:.3f} | "
                          f"{100 * q['sign_agreement']:.2f} % | {q['fp']:.2f} | {q['fn']:.2f} |")
     for w, r in rows.items():
-        lines += ["", f"MSE by speed, [-{w}, {w}]^2 (m/s: MSE): "
+        lines += ["", f"MSE by speed, {_label(w)} (m/s: MSE): "
                   + ", ".join(f"{k}: {m:.1e}" for k, m in r["mse_by_speed"].items()) + "."]
     lines += ["", "Target (issue 6): MSE <= 1e-3."]
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:
-        write("deepreach_bicycle", result, markdown)
+        write("deepreach_bicycle" if args.objectives == ["hjb"] else "deepreach_bicycle_objectives", result, markdown)
+
+
+def _label(key: str) -> str:
+    """A row's key, "15" or "15 fvi", as the box it trained on (and its objective)."""
+    w, *objective = key.split()
+    return f"[-{w}, {w}]^2" + (f" ({objective[0]})" if objective else "")
 
 
 if __name__ == "__main__":
