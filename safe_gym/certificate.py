@@ -9,6 +9,7 @@ is pickled.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -137,10 +138,20 @@ class Certificate:
             cert.bind(self._bound_env, set_state, get_state, **overrides)
         return cert
 
-    def with_verification(self, threshold: float, epsilon: float, beta: float, record: dict) -> Certificate:
+    def copy(self) -> Certificate:
+        """A copy with the same value, policy, threshold and provenance (its own dicts), bound as
+        this one is. The value function and learned networks are shared: they are not changed."""
+        return self.with_verification(self.threshold, self.epsilon, self.beta,
+                                      self.provenance.get("verification"))
+
+    def with_verification(self, threshold: float, epsilon: float | None, beta: float | None,
+                          record: dict | None) -> Certificate:
         """This certificate verified: a copy with the verified threshold, its epsilon and beta, and
         the verification's ``record`` in its provenance (``safe_gym.verify`` makes it)."""
-        provenance = dict(self.provenance, verification=record)
+        provenance = copy.deepcopy(self.provenance)
+        provenance.pop("verification", None)
+        if record is not None:
+            provenance["verification"] = copy.deepcopy(record)
         cert = Certificate(self.value_function, self.method, self.problem_data, threshold, epsilon, beta,
                            provenance, self.method_options, self.learned, self.policy_spec)
         if self._bound_to is not None:

@@ -110,6 +110,10 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
 
     learned, learned_info = None, None
     visited = visited_transitions(env)
+    if visited is not None and deepreach is not None and deepreach.objective != "hjb":
+        raise ValueError(f"objective={deepreach.objective!r} steps the black box from drawn states; "
+                         f"{type(env.unwrapped).__name__}'s states cannot be drawn (it learns from visited ones): "
+                         "use objective='hjb'")
     if visited is not None and method in ("ham-nn", "ham-ca"):
         # States that cannot be drawn (the quadruped's): learn from visited ones.
         if checkpoint is not None:

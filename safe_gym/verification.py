@@ -298,11 +298,12 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
     settings = settings or VerifySettings()
     if not isinstance(settings, VerifySettings):
         raise TypeError(f"settings must be a VerifySettings, got {type(settings).__name__}")
+    if not isinstance(cert, Certificate):
+        raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
+    cert = cert.copy()  # the rollouts bind it to env: the caller's certificate stays as it was
     n_samples, epsilons, beta, rule, seed, hold, falls, guard = (
         settings.n_samples, settings.epsilons, settings.beta, settings.rule, settings.seed, settings.hold,
         settings.falls, settings.guard)
-    if not isinstance(cert, Certificate):
-        raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
     env_instance("env", env)
     n_samples, seed, guard = integer("n_samples", n_samples, low=1), integer("seed", seed, low=0), \
         integer("guard (control periods)", guard, low=0)
@@ -371,6 +372,8 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     settings = VerifySettings(n_samples, tuple(epsilons), beta, rule, seed, hold, falls, guard)
     verified = verify(cert, env, settings, checkpoint=checkpoint, samples=samples, rollout_seconds=rollout_seconds,
                       progress=progress)
+    if cert.policy is None or cert._bound_to is not env.unwrapped:  # as the rollouts bound it before
+        cert.bind(env)
     cert.threshold, cert.epsilon, cert.beta = verified.threshold, verified.epsilon, verified.beta
     cert.provenance["verification"] = verified.provenance["verification"]
     return verified.verification

@@ -103,7 +103,7 @@ def test_fvi_and_dfvi_train_through_deepreach_and_keep_the_boundary_condition(tm
         assert torch.equal(v.value(x, t=1.0), p.margin(x).to(v.value(x, t=1.0).dtype))  # V(x, T) = l exactly
         assert torch.isfinite(v.value(x, t=0.0)).all()
     with pytest.raises(ValueError, match="settings"):  # an FVI checkpoint does not resume DeepReach's objective
-        train_value(p, None, DeepReachSettings(**{**s.__dict__, "objective": "hjb"}),
+        train_value(p, lambda x, costate: torch.zeros(len(x)), DeepReachSettings(**{**s.__dict__, "objective": "hjb"}),
                     checkpoint=tmp_path / "dfvi.ckpt", progress=False)
 
 
@@ -130,3 +130,23 @@ def test_a_certificate_from_fvi_on_the_bicycle_black_box():
     assert cert.provenance["deepreach"]["objective"] == "dfvi"
     assert math.isfinite(cert.value_at([-4.0, 0.0, 1.0, 0.0, 0.0]))
     assert cert.safe_action_at([-4.0, 0.0, 1.0, 0.0, 0.0]).shape == (2,)  # Ham-CA's corners, as the paper's rule
+
+
+def test_next_states_are_put_into_the_box():
+    from reach.deepreach.bellman import box_projection
+
+    project = box_projection((-1.0, -math.pi), (1.0, math.pi), periodic_dims=(1,))
+    out = project(torch.tensor([[1.5, math.pi + 0.25], [-3.0, -math.pi - 0.5], [0.2, 0.1]], dtype=torch.float64))
+    want = torch.tensor([[1.0, -math.pi + 0.25], [-1.0, math.pi - 0.5], [0.2, 0.1]], dtype=torch.float64)
+    assert torch.allclose(out, want)
+
+
+def test_the_checkpoint_tags_of_the_objectives():
+    from reach.deepreach.train import _tagged
+
+    fvi = _tagged(DeepReachSettings(objective="fvi"))
+    assert fvi["objective"] == "fvi" and "gamma" not in fvi  # FVI does not discount
+    assert _tagged(DeepReachSettings(objective="fvi", gamma=(0.9, 0.9))) == fvi
+    assert tuple(_tagged(DeepReachSettings(objective="dfvi"))["gamma"]) == (0.99, 0.999)
+    with pytest.raises(ValueError, match="needs a Hamiltonian"):
+        train_value(dubins_problem(), None, DeepReachSettings(iterations=1), progress=False)

@@ -131,6 +131,20 @@ def test_verify_returns_a_verified_copy(small_certificate, tmp_path):
         safe_gym.verify(cert, env, VerifySettings(2000, (1e-2,)), samples=(values, costs["margin"], hold_steps))
 
 
+def test_verify_leaves_an_unbound_certificate_unbound_and_its_provenance_its_own(small_certificate, tmp_path):
+    import gymnasium as gym
+
+    import safe_gym
+
+    env = gym.make("safe_gym/Bicycle-v0")
+    loaded = safe_gym.Certificate.load(small_certificate.save(tmp_path / "c"))  # not bound to any env
+    verified = safe_gym.verify(loaded, env, safe_gym.VerifySettings(3000, (1e-2,)), progress=False)
+    assert loaded.policy is None and loaded._bound_to is None  # the rollouts bound the copy, not it
+    assert verified._bound_to is env.unwrapped
+    verified.provenance["env_kwargs"]["note"] = "mine"
+    assert "note" not in loaded.provenance["env_kwargs"]
+
+
 def test_verify_certificate_the_older_form_verifies_in_place_and_warns(small_certificate):
     import gymnasium as gym
 

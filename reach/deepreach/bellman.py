@@ -12,7 +12,9 @@ min(l(x), l(x)) = l(x), which the exact parameterisation already holds (the pape
 puts 0 in place of max V while its curriculum window is shorter than dt).
 
 gamma: D-FVI's discount, a number or (first, last) annealed linearly over the iterations after
-pre-training; the paper anneals 0.99 -> 0.999 (its code keeps 0.9).
+pre-training; the paper anneals 0.99 -> 0.999 (its code keeps 0.9). The next states are put into
+the training box before the network sees them (``box_projection``: periodic coordinates wrapped,
+the others clamped), where a value function answers for a state outside its box.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import torch
 
 from reach.deepreach.value import NeuralValue
 
-__all__ = ["BellmanObjective", "bellman_target", "control_grid_nodes"]
+__all__ = ["BellmanObjective", "bellman_target", "box_projection", "control_grid_nodes"]
 
 Flows = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x [B, n], u [B, m]) -> f [B, n]
 
@@ -35,12 +37,27 @@ def control_grid_nodes(low, high, nodes: int) -> torch.Tensor:
     return torch.cartesian_prod(*axes).reshape(-1, len(axes))
 
 
+def box_projection(low, high, periodic_dims=()) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Next states into the box: periodic coordinates wrapped into [low, high), the others clamped
+    to it (as a value function clamps a state outside its box; the paper's quadruped targets clamp)."""
+    lo, hi = torch.tensor(low, dtype=torch.float64), torch.tensor(high, dtype=torch.float64)
+    periodic = torch.zeros(len(lo), dtype=torch.bool)
+    periodic[list(periodic_dims)] = True
+
+    def project(x: torch.Tensor) -> torch.Tensor:
+        a, b = lo.to(x.device, x.dtype), hi.to(x.device, x.dtype)
+        wrapped = torch.remainder(x - a, b - a) + a
+        return torch.where(periodic.to(x.device), wrapped, torch.minimum(torch.maximum(x, a), b))
+    return project
+
+
 def bellman_target(value: Callable, margin: Callable, flows: Flows, controls: torch.Tensor, x: torch.Tensor,
-                   tau: torch.Tensor, dt: float) -> torch.Tensor:
+                   tau: torch.Tensor, dt: float, project: Callable | None = None) -> torch.Tensor:
     """y = min(l(x), max_k V(x + h f(x, u_k), tau - h)), h = min(dt, tau): [B].
 
     value(x [N, n], tau [N]) -> [N] (differentiable; the target keeps its gradient);
-    margin(x) -> l [B]; flows(x, u) -> [B, n] for paired rows; controls [K, m].
+    margin(x) -> l [B]; flows(x, u) -> [B, n] for paired rows; controls [K, m]; project: where
+    the next states go before V sees them (``box_projection``), None for as they are.
     """
     b, k = len(x), len(controls)
     h = torch.clamp(tau, max=dt)
@@ -48,7 +65,8 @@ def bellman_target(value: Callable, margin: Callable, flows: Flows, controls: to
     us = controls.to(x.device, x.dtype).repeat(b, 1)
     f = flows(xs, us).to(x.dtype)
     hs = h.detach().repeat_interleave(k, 0)
-    after = value(xs + hs[:, None] * f, (tau.detach() - h.detach()).repeat_interleave(k, 0))
+    nxt = xs + hs[:, None] * f
+    after = value(nxt if project is None else project(nxt), (tau.detach() - h.detach()).repeat_interleave(k, 0))
     best = after.reshape(b, k).amax(dim=1)
     return torch.minimum(margin(x).to(best.dtype), best)
 
@@ -61,6 +79,7 @@ class BellmanObjective:
     controls: torch.Tensor
     dt: float = 0.002
     gamma: float | tuple[float, float] | None = None
+    project: Callable | None = None
 
     def __post_init__(self) -> None:
         if not self.dt > 0:
@@ -82,7 +101,7 @@ class BellmanObjective:
 
     def loss(self, value: NeuralValue, x: torch.Tensor, tau: torch.Tensor, progress: float) -> torch.Tensor:
         margin = value.failure_margin
-        y = bellman_target(value.raw, margin, self.flows, self.controls, x, tau, self.dt)
+        y = bellman_target(value.raw, margin, self.flows, self.controls, x, tau, self.dt, self.project)
         gamma = self.discount(progress)
         if gamma is not None:
             y = (1 - gamma) * margin(x).to(y.dtype) + gamma * y

@@ -31,7 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from reach._files import check_file_target
-from reach.deepreach.bellman import BellmanObjective, control_grid_nodes
+from reach.deepreach.bellman import BellmanObjective, box_projection, control_grid_nodes
 from reach.deepreach.value import NeuralValue, input_dim
 from reach.hamiltonian.base import Hamiltonian
 from reach.nets import SIREN
@@ -189,7 +189,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian | None, settings
     gen = torch.Generator(device=device).manual_seed(s.seed)
     tag = json.dumps({"settings": _tagged(s), "value_scale": scale, "box": [problem.state_box.low,
                       problem.state_box.high], "horizon": problem.horizon}, sort_keys=True, default=repr)
-    objective = _bellman(problem, s, flows)
+    objective = _bellman(problem, s, flows, hamiltonian)
     state = {"iteration": 0, "losses": [], "seconds": 0.0}
     if checkpoint is not None:
         check_file_target(checkpoint, "checkpoint")  # before the training, not at its first save
@@ -239,9 +239,11 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian | None, settings
     return value
 
 
-def _bellman(problem: ReachProblem, s: DeepReachSettings, flows):
+def _bellman(problem: ReachProblem, s: DeepReachSettings, flows, hamiltonian):
     """FVI's or D-FVI's objective for these settings; None for the HJB residual."""
     if s.objective == "hjb":
+        if hamiltonian is None:
+            raise ValueError("objective='hjb' needs a Hamiltonian estimator (hamiltonian=None is for FVI and D-FVI)")
         return None
     if flows is None:
         raise ValueError(f"objective={s.objective!r} steps the black box: pass flows= (compute_certificate passes "
@@ -249,7 +251,8 @@ def _bellman(problem: ReachProblem, s: DeepReachSettings, flows):
     if s.gradient_penalty is not None:
         raise ValueError("gradient_penalty is a term of the HJB objective; FVI and D-FVI take none")
     controls = control_grid_nodes(problem.control_box.low, problem.control_box.high, s.bellman_nodes)
-    return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None)
+    into_box = box_projection(problem.state_box.low, problem.state_box.high, problem.periodic_dims)
+    return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None, into_box)
 
 
 def _tagged(s: DeepReachSettings) -> dict:
@@ -266,6 +269,8 @@ def _tagged(s: DeepReachSettings) -> dict:
     if s.objective == "hjb":
         for key in ("objective", "bellman_dt", "bellman_nodes", "gamma"):
             del tagged[key]
+    elif s.objective == "fvi":
+        del tagged["gamma"]  # FVI does not discount: a gamma given does not change its training
     return tagged
 
 
