@@ -6,6 +6,7 @@ Each runs in a temporary folder (they write certificates beside themselves), at 
 documents; the test suite executes the same notebooks (tests/test_notebooks.py).
 """
 
+import os
 import sys
 import tempfile
 from pathlib import Path
@@ -22,7 +23,9 @@ def execute(path: Path) -> None:
     with tempfile.TemporaryDirectory() as work:
         nbclient.NotebookClient(nb, timeout=1200, kernel_name="python3",
                                 resources={"metadata": {"path": work}}).execute()
-    nbformat.write(nb, path)
+    new = path.with_name(f".{path.name}.new")  # a run killed mid-write leaves the stored notebook whole
+    nbformat.write(nb, new)
+    os.replace(new, path)
 
 
 if __name__ == "__main__":

@@ -138,26 +138,26 @@ class Certificate:
             cert.bind(self._bound_env, set_state, get_state, **overrides)
         return cert
 
-    def copy(self) -> Certificate:
+    def copy(self, env: gym.Env | None = None) -> Certificate:
         """A copy with the same value, policy, threshold and provenance (its own dicts), bound as
-        this one is. The value function and learned networks are shared: they are not changed."""
-        return self.with_verification(self.threshold, self.epsilon, self.beta,
-                                      self.provenance.get("verification"))
-
-    def with_verification(self, threshold: float, epsilon: float | None, beta: float | None,
-                          record: dict | None) -> Certificate:
-        """This certificate verified: a copy with the verified threshold, its epsilon and beta, and
-        the verification's ``record`` in its provenance (``safe_gym.verify`` makes it)."""
-        provenance = copy.deepcopy(self.provenance)
-        provenance.pop("verification", None)
-        if record is not None:
-            provenance["verification"] = copy.deepcopy(record)
-        cert = Certificate(self.value_function, self.method, self.problem_data, threshold, epsilon, beta,
-                           provenance, self.method_options, self.learned, self.policy_spec)
-        if self._bound_to is not None:
+        this one is, or to ``env`` where given. The value function and learned networks are
+        shared: nothing changes them."""
+        cert = Certificate(self.value_function, self.method, self.problem_data, self.threshold, self.epsilon,
+                           self.beta, copy.deepcopy(self.provenance), self.method_options, self.learned,
+                           self.policy_spec)
+        if env is not None and (self._bound_to is None or env.unwrapped is not self._bound_to):
+            cert.bind(env)
+        elif self._bound_to is not None:
             set_state, get_state, overrides = self._bind_args
             cert.bind(self._bound_env, set_state, get_state, **overrides)
         return cert
+
+    def _verified(self, threshold, epsilon, beta, record) -> None:
+        """Set the verification's outcome (``safe_gym.verify`` does, on its own copy)."""
+        self.threshold, self.epsilon, self.beta = float(threshold), epsilon, beta
+        self.provenance.pop("verification", None)
+        if record is not None:
+            self.provenance["verification"] = copy.deepcopy(record)
 
     @property
     def verification(self) -> list:

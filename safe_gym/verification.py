@@ -300,7 +300,7 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
         raise TypeError(f"settings must be a VerifySettings, got {type(settings).__name__}")
     if not isinstance(cert, Certificate):
         raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
-    cert = cert.copy()  # the rollouts bind it to env: the caller's certificate stays as it was
+    cert = cert.copy(env)  # verified as a copy bound to env: the caller's certificate stays as it was
     n_samples, epsilons, beta, rule, seed, hold, falls, guard = (
         settings.n_samples, settings.epsilons, settings.beta, settings.rule, settings.seed, settings.hold,
         settings.falls, settings.guard)
@@ -350,7 +350,8 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
     threshold = 0.0 if strictest.delta == -math.inf else float(strictest.delta)
     record = {"rule": rule, "n_samples": n_samples, "seed": seed, "hold_steps": hold_steps, "falls": falls,
               "guard": int(guard), "seconds": time.perf_counter() - started, "results": [r.to_json() for r in results]}
-    return cert.with_verification(threshold, strictest.epsilon, beta, record)
+    cert._verified(threshold, strictest.epsilon, beta, record)  # our own copy: no second one
+    return cert
 
 
 def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,

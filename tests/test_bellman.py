@@ -8,7 +8,8 @@ import torch
 
 from reach import Box, ReachProblem
 from reach.deepreach import DeepReachSettings, NeuralValue, train_value
-from reach.deepreach.bellman import BellmanObjective, bellman_target, control_grid_nodes
+from reach.deepreach.bellman import BellmanObjective, bellman_target, box_projection
+from reach.hamiltonian.sampled import control_grid
 from reach.nets import SIREN
 
 
@@ -73,7 +74,9 @@ def test_the_discount_anneals_from_first_to_last():
 
 
 def test_the_paper_car_control_grid():
-    nodes = control_grid_nodes((-math.pi / 10, -18794.0), (math.pi / 10, 5600.0), 6)
+    car = ReachProblem(Box((-1.0,), (1.0,)), Box((-math.pi / 10, -18794.0), (math.pi / 10, 5600.0)),
+                       lambda x: x[:, 0], horizon=1.0)
+    nodes = control_grid(car, 6)  # what DeepReachSettings(bellman_nodes=6) gives FVI
     assert nodes.shape == (36, 2)
     deltas = sorted(set(nodes[:, 0].tolist()))
     forces = sorted(set(nodes[:, 1].tolist()))
@@ -92,8 +95,8 @@ def test_fvi_and_dfvi_train_through_deepreach_and_keep_the_boundary_condition(tm
         s = DeepReachSettings(width=32, hidden_layers=2, numpoints=400, pretrain_iters=10, counter_end=100,
                               iterations=200, lr=1e-4, lr_decay=1.0, checkpoint_every=50, value_scale=50.0,
                               objective=objective, bellman_dt=0.05, bellman_nodes=3)
-        rule = BellmanObjective(dubins_flows, control_grid_nodes((-1.0,), (1.0,), 3), 0.05,
-                                s.gamma if objective == "dfvi" else None)
+        rule = BellmanObjective(dubins_flows, control_grid(p, 3), 0.05, s.gamma if objective == "dfvi" else None,
+                                box_projection(p))
         torch.manual_seed(0)  # the initialisation train_value makes with seed 0
         before = NeuralValue(SIREN(5, 32, 2), p.state_box.low, p.state_box.high, p.horizon, 50.0, p.periodic_dims,
                              failure_margin=p.margin)
@@ -108,7 +111,8 @@ def test_fvi_and_dfvi_train_through_deepreach_and_keep_the_boundary_condition(tm
 
 
 def test_bad_bellman_settings_are_refused():
-    for bad in (dict(objective="vi"), dict(bellman_dt=0.0), dict(bellman_nodes=1), dict(gamma=(0.9, 1.0))):
+    for bad in (dict(objective="vi"), dict(bellman_dt=0.0), dict(bellman_dt=float("nan")), dict(bellman_nodes=1),
+                dict(bellman_nodes=2.5), dict(gamma=(0.9, 1.0)), dict(gamma=(float("nan"), 0.9))):
         with pytest.raises(ValueError):
             DeepReachSettings(**bad)
     with pytest.raises(ValueError, match="pass flows="):
@@ -133,9 +137,9 @@ def test_a_certificate_from_fvi_on_the_bicycle_black_box():
 
 
 def test_next_states_are_put_into_the_box():
-    from reach.deepreach.bellman import box_projection
-
-    project = box_projection((-1.0, -math.pi), (1.0, math.pi), periodic_dims=(1,))
+    p = ReachProblem(Box((-1.0, -math.pi), (1.0, math.pi)), Box((-1.0,), (1.0,)), lambda x: x[:, 0], horizon=1.0,
+                     periodic_dims=(1,))
+    project = box_projection(p)
     out = project(torch.tensor([[1.5, math.pi + 0.25], [-3.0, -math.pi - 0.5], [0.2, 0.1]], dtype=torch.float64))
     want = torch.tensor([[1.0, -math.pi + 0.25], [-1.0, math.pi - 0.5], [0.2, 0.1]], dtype=torch.float64)
     assert torch.allclose(out, want)

@@ -597,3 +597,11 @@ def test_an_envs_preset_is_its_default_and_any_rule_given_turns_it_off(small_cer
     assert isinstance(env.intervene, SafestHold)
     mine = wrapped(small_certificate, admit=Lookahead(1))
     assert mine.admit.depth == 1 and isinstance(mine.intervene, NearestAdmissible) and mine.outside.rule == "unsafe"
+
+
+def test_a_rule_that_is_not_a_rule_is_refused_by_name(small_certificate):
+    env = gym.make("safe_gym/Bicycle-v0")
+    with pytest.raises(TypeError, match=r"admit= takes a rule of safe_gym.filters"):
+        SafetyFilterWrapper(env, small_certificate, admit="lookahead")
+    with pytest.raises(TypeError, match=r"intervene= takes a rule of safe_gym.filters"):
+        SafetyFilterWrapper(env, small_certificate, intervene=lambda look: None)

@@ -25,29 +25,24 @@ from dataclasses import dataclass
 import torch
 
 from reach.deepreach.value import NeuralValue
+from reach.problem import ReachProblem
 
-__all__ = ["BellmanObjective", "bellman_target", "box_projection", "control_grid_nodes"]
+__all__ = ["BellmanObjective", "bellman_target", "box_projection"]
 
 Flows = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]  # (x [B, n], u [B, m]) -> f [B, n]
 
 
-def control_grid_nodes(low, high, nodes: int) -> torch.Tensor:
-    """The ``nodes``^m grid over the control box [low, high], corners included: [K, m]."""
-    axes = [torch.linspace(float(lo), float(hi), nodes, dtype=torch.float64) for lo, hi in zip(low, high)]
-    return torch.cartesian_prod(*axes).reshape(-1, len(axes))
-
-
-def box_projection(low, high, periodic_dims=()) -> Callable[[torch.Tensor], torch.Tensor]:
-    """Next states into the box: periodic coordinates wrapped into [low, high), the others clamped
-    to it (as a value function clamps a state outside its box; the paper's quadruped targets clamp)."""
-    lo, hi = torch.tensor(low, dtype=torch.float64), torch.tensor(high, dtype=torch.float64)
-    periodic = torch.zeros(len(lo), dtype=torch.bool)
-    periodic[list(periodic_dims)] = True
+def box_projection(problem: ReachProblem) -> Callable[[torch.Tensor], torch.Tensor]:
+    """Next states into the problem's box: periodic coordinates wrapped (``wrap_state``), the others
+    clamped to it (as a value function clamps a state outside its box; the paper's quadruped
+    targets clamp)."""
+    lo, hi = torch.tensor(problem.state_box.low), torch.tensor(problem.state_box.high)
+    free = torch.ones(len(lo), dtype=torch.bool)
+    free[list(problem.periodic_dims)] = False
 
     def project(x: torch.Tensor) -> torch.Tensor:
         a, b = lo.to(x.device, x.dtype), hi.to(x.device, x.dtype)
-        wrapped = torch.remainder(x - a, b - a) + a
-        return torch.where(periodic.to(x.device), wrapped, torch.minimum(torch.maximum(x, a), b))
+        return torch.where(free.to(x.device), torch.minimum(torch.maximum(x, a), b), problem.wrap_state(x))
     return project
 
 

@@ -31,9 +31,10 @@ import torch
 from tqdm.auto import tqdm
 
 from reach._files import check_file_target
-from reach.deepreach.bellman import BellmanObjective, box_projection, control_grid_nodes
+from reach.deepreach.bellman import BellmanObjective, box_projection
 from reach.deepreach.value import NeuralValue, input_dim
 from reach.hamiltonian.base import Hamiltonian
+from reach.hamiltonian.sampled import control_grid
 from reach.nets import SIREN
 from reach.problem import ReachProblem
 from reach.training import load_checkpoint, save_checkpoint
@@ -125,9 +126,12 @@ class DeepReachSettings:
                 raise ValueError("gradient_penalty weights must be finite and >= 0")
         if self.objective not in OBJECTIVES:
             raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
-        if not (self.bellman_dt > 0 and self.bellman_nodes >= 2):
-            raise ValueError("bellman_dt must be positive and bellman_nodes >= 2")
-        object.__setattr__(self, "gamma", tuple(float(g) for g in self.gamma))
+        if not (self.bellman_dt > 0 and isinstance(self.bellman_nodes, int) and self.bellman_nodes >= 2):
+            raise ValueError("bellman_dt must be a positive number of seconds and bellman_nodes an integer >= 2")
+        try:
+            object.__setattr__(self, "gamma", tuple(float(g) for g in self.gamma))
+        except TypeError:
+            raise ValueError(f"gamma is a (first, last) pair in (0, 1), got {self.gamma!r}") from None
         if len(self.gamma) != 2 or not all(0 < g < 1 for g in self.gamma):
             raise ValueError(f"gamma is a (first, last) pair in (0, 1), got {self.gamma!r}")
         if self.widen is not None:
@@ -250,9 +254,9 @@ def _bellman(problem: ReachProblem, s: DeepReachSettings, flows, hamiltonian):
                          "the env's)")
     if s.gradient_penalty is not None:
         raise ValueError("gradient_penalty is a term of the HJB objective; FVI and D-FVI take none")
-    controls = control_grid_nodes(problem.control_box.low, problem.control_box.high, s.bellman_nodes)
-    into_box = box_projection(problem.state_box.low, problem.state_box.high, problem.periodic_dims)
-    return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None, into_box)
+    controls = control_grid(problem, s.bellman_nodes)
+    return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None,
+                            box_projection(problem))
 
 
 def _tagged(s: DeepReachSettings) -> dict:

@@ -74,8 +74,13 @@ def completed(look, admit, intervene) -> tuple:
     certificate's action."""
     if admit is None:
         admit = Lookahead() if look.can_predict else ValueCheck()
+    if not hasattr(admit, "predicts") or not hasattr(admit, "score"):
+        raise TypeError(f"admit= takes a rule of safe_gym.filters (Lookahead(...), ValueCheck(...)), got {admit!r}")
     if intervene is None:
         intervene = NearestAdmissible() if admit.predicts else CertificateAction()
+    if not hasattr(intervene, "predicts") or not hasattr(intervene, "check"):
+        raise TypeError("intervene= takes a rule of safe_gym.filters (NearestAdmissible(...), CertificateAction(...), "
+                        f"SafestHold(...), PreferredHold(...)), got {intervene!r}")
     if intervene.predicts and not admit.predicts:
         raise ValueError(f"{type(intervene).__name__} chooses among predicted actions: use it with a Lookahead, "
                          "not a ValueCheck")
