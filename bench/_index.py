@@ -49,6 +49,10 @@ def _car(d: dict) -> str:
                      for m in ("ham-nn", "ham-ca") if m in d and "joint" in d[m])
 
 
+def _table_one(d: dict) -> str:
+    return "; ".join(f"{r['name']} {_pct(r['mu']['0.01'])} / {_pct(r['mu']['0.001'])}" for r in d["rows"])
+
+
 HEADLINES = {
     "blackbox_throughput": lambda d: f"{max(r['queries_per_s'] for r in d['rows']):.2g} queries/s at best",
     "grid_solver": lambda d: f"{d['ratio']:.3f}x hj_reachability's time ({d['hj_reachability']['seconds']:,.0f} s)",
@@ -76,6 +80,7 @@ HEADLINES = {
 def headline(name: str, data: dict) -> str:
     """The page's headline figure, from its JSON; '' where none is defined or it cannot be read."""
     fn = HEADLINES.get(name) or (_training if name.startswith("training") else
+                                 _table_one if name.startswith("table_one") else
                                  _quadruped if name.startswith("quadruped") else None)
     try:
         return fn(data) if fn else ""

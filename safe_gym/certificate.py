@@ -122,8 +122,8 @@ class Certificate:
         A verification holds for one closed loop, so the copy is unverified
         (threshold 0, no epsilon): verify it before filtering with it. Bound to the
         env this one is bound to; saved and loaded with its policy."""
-        if method not in METHODS or method == "ham-nn":
-            usable = ", ".join(m for m in METHODS if m != "ham-nn")
+        if method not in METHODS or method in ("ham-nn", "mb"):
+            usable = ", ".join(m for m in METHODS if m not in ("ham-nn", "mb"))
             raise ValueError(f"a policy comes from a black-box estimator ({usable}), got {method!r}")
         unknown = sorted(set(options) - POLICY_OPTIONS)
         if unknown:

@@ -18,6 +18,8 @@ METHODS = {
     "sampled": "max over n_controls uniformly sampled controls (black-box queries)",
     "grid": "max over a grid of nodes per control axis, corners included (black-box queries)",
     "ham-nn": "Ham-NN: a network trained on Algorithm 1's black-box labels (see reach.ham_nn)",
+    "mb": "MB: an ensemble of control-affine networks fitted to black-box transitions, its spread charged as a "
+          "disturbance (see reach.ensemble; the paper's model-based baseline)",
     "analytic": "the env's white-box model (drift, input_matrix): ground truth, not a black box",
 }
 
@@ -27,9 +29,9 @@ def make_estimator(method: str, env: gym.Env, problem: ReachProblem, blackbox: E
     """The estimator ``method`` (a key of METHODS) on env's black box."""
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}")
-    if method == "ham-nn":
-        raise ValueError("a Ham-NN estimator is trained, not built: use compute_certificate(env, method='ham-nn') "
-                         "or reach.ham_nn.learn_hamiltonian")
+    if method in ("ham-nn", "mb"):
+        raise ValueError(f"a {method} estimator is trained, not built: use compute_certificate(env, method={method!r}) "
+                         "(or reach.ham_nn.learn_hamiltonian, reach.ensemble.fit_ensemble)")
     if method == "analytic":
         return reference_hamiltonian(env, problem)
     box = blackbox or EnvBlackBox(env)

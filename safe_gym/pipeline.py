@@ -19,6 +19,7 @@ import torch
 from reach.blackbox import flow
 from reach.dataset import collect
 from reach.deepreach import DeepReachSettings, train_value
+from reach.ensemble import EnsembleSettings, RobustHamiltonian, fit_ensemble, transitions
 from reach.grid import Grid, SolverSettings, solve
 from reach.ham_nn import (
     HamNNSettings,
@@ -47,7 +48,7 @@ DEFAULT_NODES = 11  # per axis, for envs that suggest no grid
 VERIFY_SAMPLES = 30_000
 
 
-def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "grid", *,
+def compute_certificate(env: gym.Env, method: str | EnsembleSettings = "ham-ca", solver: str = "grid", *,
                         grid_shape: tuple[int, ...] | None = None, horizon: float | None = None,
                         accuracy: str = "high", settings: SolverSettings | None = None, seed: int = 0,
                         n_controls: int = 1000, compile: bool | str = "auto", checkpoint=None,
@@ -57,7 +58,9 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
                         verify: bool | str = "auto", **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
-    method:      a Hamiltonian estimator of ``safe_gym.estimators.METHODS`` ("ham-ca", ...).
+    method:      a Hamiltonian estimator of ``safe_gym.estimators.METHODS`` ("ham-ca", ...);
+                 "mb" (the paper's model-based baseline) takes its settings as the method
+                 itself: ``method=reach.ensemble.EnsembleSettings(...)``.
     solver:      "grid" (the level-set solver) or "deepreach" (the neural solver,
                  for state spaces too large for a grid; ``deepreach`` holds its
                  ``reach.deepreach.DeepReachSettings``, and its training resumes
@@ -80,6 +83,8 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
     describe the problem to this call only. On an env that describes its problem, the keywords
     replace its fields for this analysis (another box, another l) without a warning.
     """
+    mb = method if isinstance(method, EnsembleSettings) else EnsembleSettings() if method == "mb" else None
+    method = "mb" if mb is not None else method
     _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls, augment_rounds, verify)
     _warn_hooks(env, set_state, get_state, problem_overrides)
     started = time.perf_counter()
@@ -114,6 +119,9 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         raise ValueError(f"objective={deepreach.objective!r} steps the black box from drawn states; "
                          f"{type(env.unwrapped).__name__}'s states cannot be drawn (it learns from visited ones): "
                          "use objective='hjb'")
+    if visited is not None and method == "mb":
+        raise ValueError(f"method='mb' fits its ensemble to transitions from drawn states; "
+                         f"{type(env.unwrapped).__name__}'s states cannot be drawn (it learns from visited ones)")
     if visited is not None and method in ("ham-nn", "ham-ca"):
         # States that cannot be drawn (the quadruped's): learn from visited ones.
         if checkpoint is not None:
@@ -156,6 +164,10 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         domain = replace(problem if widen is None else problem.widened(widen), horizon=horizon)
         with tempfile.TemporaryDirectory() if work_dir is None else contextlib.nullcontext(work_dir) as wd:
             value, learned, learned_info = _ham_nn(box, domain, hs, seed, Path(wd), solve_with, compile, progress)
+    elif method == "mb":
+        widen = deepreach.widen if solver == "deepreach" and deepreach is not None else None
+        domain = replace(problem if widen is None else problem.widened(widen), horizon=horizon)
+        value, learned_info = _model_based(box, domain, mb, seed, work_dir, solve_with, progress)
     else:
         value = solve_with(make_estimator(method, env, problem, box, seed=seed, n_controls=n_controls))
     provenance = {
@@ -166,13 +178,16 @@ def compute_certificate(env: gym.Env, method: str = "ham-ca", solver: str = "gri
         "method": method, "solver": solver, "grid_shape": list(shape) if solver == "grid" else None,
         "deepreach": _jsonable((deepreach or DeepReachSettings()).__dict__) if solver == "deepreach" else None,
         "horizon": horizon,
-        "solver_info": _jsonable(value.info), "seed": seed, "ham_nn": learned_info, "package_version": __version__,
+        "solver_info": _jsonable(value.info), "seed": seed, "ham_nn": learned_info if method != "mb" else None,
+        **({"mb": learned_info} if method == "mb" else {}), "package_version": __version__,
         "torch_version": torch.__version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "seconds": time.perf_counter() - started,
     }
     options = {"seed": seed, "n_controls": n_controls} if method == "sampled" else {}
+    # MB's safe policy is the black box's own corners (the paper's, METHOD.md 7.3), as Ham-CA's
     cert = Certificate(value, method, problem_data(problem), threshold=0.0, provenance=provenance,
-                       method_options=options, learned=learned)
+                       method_options=options, learned=learned,
+                       policy={"method": "ham-ca", "options": {}} if method == "mb" else None)
     cert.bind(env, set_state=set_state, get_state=get_state, **problem_overrides)
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
     if verify is True or (verify == "auto" and cheap):
@@ -223,6 +238,24 @@ def _ham_nn(box, problem, hs: HamNNSettings, seed: int, work_dir: Path, solve_wi
                                           progress=progress)
         info["control"] = dict(u_info, collect_seconds=collect_s)
     return value, estimator, info
+
+
+def _model_based(box, problem, settings: EnsembleSettings, seed: int, work_dir, solve_with, progress):
+    """MB: transitions drawn in the (solver's) box, the ensemble fitted, the robust
+    Hamiltonian solved. Returns (value, info for the provenance)."""
+    started = time.perf_counter()
+    x, u, f = transitions(box, problem, settings.n_samples, seed=seed)
+    collect_s = time.perf_counter() - started
+    if work_dir is not None:
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
+    ensemble = fit_ensemble(x, u, f, problem, settings, seed=seed, work_dir=work_dir, progress=progress)
+    if work_dir is not None:
+        ensemble.save(work_dir)
+    t0 = time.perf_counter()
+    value = solve_with(RobustHamiltonian(ensemble, problem, settings.disturbance),
+                       tag=None if work_dir is None else Path(work_dir) / "value_mb")
+    info = dict(ensemble.info, collect_seconds=collect_s, solve_seconds=time.perf_counter() - t0)
+    return value, info
 
 
 def _check_arguments(env, method, solver, grid_shape, horizon, seed, n_controls, augment_rounds, verify) -> None:
