@@ -19,6 +19,7 @@ nav:
   - Layout: layout.md
   - Notebooks:
       - The bicycle's safety filter: notebooks/01_bicycle_safety_filter.ipynb
+      - The slip-wheel car: notebooks/02_slip_wheel_car.ipynb
       - The quadruped: notebooks/03_quadruped.ipynb
       - Your own env: notebooks/04_your_own_env.ipynb
 plugins:
