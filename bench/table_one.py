@@ -81,6 +81,10 @@ def markdown(args, rows, deepreach, ham_nn, mb, info) -> str:
     best = {eps: min(rows, key=lambda r: r["mu"][eps])["name"] for eps in EPSILONS}
     lines += ["", f"Lowest mu here: {best[1e-2]} at eps = 1e-2, {best[1e-3]} at eps = 1e-3 "
               "(the paper's claim: Ham-NN at both)."]
+    if all(r["mu"][1e-3] > 90 for r in rows):
+        lines.append("At this budget no method's value has converged (every mu(1e-3) above 90 %): the table shows "
+                     "the comparison being made, not which method wins; DeepReach on the bicycle needs some 60,000 "
+                     "iterations (bench/deepreach_bicycle.py).")
     return "\n".join(lines)
 
 
