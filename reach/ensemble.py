@@ -17,10 +17,12 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import torch
+from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from torch import nn
 
-from reach._files import replace_atomically
+from reach._checks import as_batch, check_same_batch
+from reach._files import check_file_target, replace_atomically
 from reach.blackbox import BlackBox, flow
 from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian
 from reach.problem import ReachProblem
@@ -124,19 +126,24 @@ class Ensemble:
                    for name, v in net.state_dict().items()}
         meta = {"config": json.dumps(self.nets[0].config()), "n_models": str(len(self.nets)),
                 "info": json.dumps(self.info)}
+        Path(folder).mkdir(parents=True, exist_ok=True)
         replace_atomically(Path(folder) / ENSEMBLE_FILE, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
         return ENSEMBLE_FILE
 
     @classmethod
     def load(cls, folder) -> Ensemble:
-        from safetensors import safe_open
-
-        path = Path(folder) / ENSEMBLE_FILE
-        with safe_open(str(path), "pt") as f:
-            meta = f.metadata()
-        tensors, config = load_file(str(path)), json.loads(meta["config"])
+        """The models ``save`` wrote in ``folder``; ValueError for a file that is not one."""
+        path = check_file_target(Path(folder) / ENSEMBLE_FILE, "ensemble file")
+        if not path.is_file():
+            raise ValueError(f"{path} does not exist: no ensemble was saved in {folder}")
+        try:
+            with safe_open(str(path), "pt") as f:
+                meta = f.metadata() or {}
+            tensors, config, n_models = load_file(str(path)), json.loads(meta["config"]), int(meta["n_models"])
+        except Exception as e:  # noqa: BLE001 - whatever the parser says of a file that is not ours
+            raise ValueError(f"{path} is not an ensemble file written by Ensemble.save ({e})") from None
         nets = []
-        for k in range(int(meta["n_models"])):
+        for k in range(n_models):
             own = {name[len(f"{k}."):]: v for name, v in tensors.items() if name.startswith(f"{k}.")}
             net = ControlAffineNet(config["n"], config["m"], config["width"], own["state_mean"], own["state_std"],
                                    own["control_low"], own["control_high"], own["f_mean"], own["f_std"],
@@ -163,8 +170,11 @@ def fit_ensemble(x: torch.Tensor, u: torch.Tensor, f: torch.Tensor, problem: Rea
     """``settings.n_models`` ControlAffineNets, model k on its own random subset of the
     transitions (seed + k). ``work_dir``: each fit checkpoints there (a stopped run resumes)."""
     s = settings or EnsembleSettings()
-    if not (x.shape[0] == u.shape[0] == f.shape[0]):
-        raise ValueError(f"x, u and f must have the same number of rows, got {x.shape[0]}, {u.shape[0]}, {f.shape[0]}")
+    x, f = as_batch("x", x, problem.state_dim), as_batch("f", f, problem.state_dim)
+    u = as_batch("u", u, problem.control_dim)
+    check_same_batch(x=x, u=u, f=f)
+    if len(x) < 10:
+        raise ValueError(f"fit_ensemble needs at least 10 transitions, got {len(x)}")
     started = time.perf_counter()
     x, u, f = x.float(), u.float(), f.float()
     clo, chi = problem.control_box.tensors(dtype=torch.float32)

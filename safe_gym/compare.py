@@ -2,11 +2,13 @@
 Table I (Ham-NN against Ham-CA, FVI, D-FVI and MB) on any env this package can certify.
 
 Every approach is a row of data, ``Approach(name, method, objective)``: what
-``compute_certificate`` is given (the estimator, DeepReach's objective); nothing here
-branches on its name. The same DeepReach network, sampling and budget for all, the same
-conformal verification (``VerifySettings``) with the same rollout rules. Each certificate
-and each verification's rollouts are kept in ``work_dir``: a rerun with the same settings
-reads the finished ones back and resumes a cut one (DeepReach's checkpoint, the rollouts').
+``compute_certificate`` is given (the estimator, DeepReach's objective). The only method
+names read here are the learned estimators' (Ham-NN's settings go to it alone, and both
+keep a folder of their work rather than one checkpoint). All share one DeepReach network,
+sampling and budget and one conformal verification (``VerifySettings``) with the same
+rollout rules. Each certificate and each verification's rollouts are kept in ``work_dir``:
+a rerun with the same settings reads the finished ones back and resumes a cut one
+(DeepReach's checkpoint, the rollouts').
 
 >>> import gymnasium as gym, safe_gym
 >>> from safe_gym.compare import TABLE_I, compare
@@ -100,7 +102,8 @@ def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, 
     extra = {}
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
-        learns = approach.method == "ham-nn" or isinstance(approach.method, EnsembleSettings) or approach.method == "mb"
+        # the learned estimators keep their data and fits in a folder; the others one DeepReach checkpoint
+        learns = isinstance(approach.method, EnsembleSettings) or approach.method in ("ham-nn", "mb")
         extra = {"work_dir": folder / "work"} if learns else {"checkpoint": folder / "deepreach.ckpt"}
     started = time.perf_counter()
     cert = compute_certificate(env, method=approach.method, solver="deepreach", deepreach=deepreach,

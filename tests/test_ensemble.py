@@ -101,6 +101,28 @@ def test_the_ensemble_round_trips_through_its_file(tmp_path):
         assert torch.equal(a, b)
 
 
+def test_a_file_that_is_not_an_ensemble_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="no ensemble was saved"):
+        Ensemble.load(tmp_path)
+    (tmp_path / "mb_ensemble.safetensors").write_text("not a safetensors file")
+    with pytest.raises(ValueError, match="not an ensemble file"):
+        Ensemble.load(tmp_path)
+    assert (tmp_path / "mb_ensemble.safetensors").read_text() == "not a safetensors file"  # left as it was
+
+
+def test_bad_transitions_are_refused():
+    problem = plane()
+    x, u, f = transitions(LinearBox(), problem, 100, seed=0)
+    bad = f.clone()
+    bad[3, 1] = float("nan")
+    with pytest.raises(ValueError, match="f contains NaN"):
+        fit_ensemble(x, u, bad, problem, progress=False)
+    with pytest.raises(ValueError, match=r"u must have shape \[B, 2\]"):
+        fit_ensemble(x, u[:, :1], f, problem, progress=False)
+    with pytest.raises(ValueError, match="batch sizes differ"):
+        fit_ensemble(x, u[:50], f, problem, progress=False)
+
+
 @pytest.mark.parametrize("bad, message", [({"n_models": 1}, "n_models"), ({"subset": 0.0}, "subset"),
                                           ({"disturbance": -1.0}, "disturbance"), ({"n_samples": 3}, "n_samples")])
 def test_bad_ensemble_settings_are_refused(bad, message):
