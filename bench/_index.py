@@ -72,6 +72,9 @@ HEADLINES = {
                              f"{len(d['kill_points'])} kill points loadable",
     "delta_grid": lambda d: "delta(1e-3) " + ", ".join(f"{r['delta']:.3f} at {r['grid']}, {r['control_dt'] * 1e3:g} ms"
                                                       for r in d["rows"]),
+    "delta_violations": lambda d: "; ".join(f"{r['grid']}: highest failing V {r['top'][0]['V']:.3f}, "
+                                            f"{r['still_failing']['1 ms']} of {r['failed_above_0']} still fail "
+                                            "re-chosen every 1 ms" for r in d["rows"] if r["top"]),
     "parking": lambda d: f"{d['throughput']['policy_step']['queries_per_s']:,.0f} queries/s; random: "
                          f"{d['rows'][0]['failures']} crashes unfiltered, {d['rows'][1]['failures']} filtered",
 }
