@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import tempfile
+import time
 from dataclasses import replace
 
 import gymnasium as gym
@@ -32,7 +33,8 @@ from reach.ensemble import EnsembleSettings
 from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from safe_gym.compare import TABLE_I, compare
-from safe_gym.verification import VerifySettings
+from safe_gym.pipeline import compute_certificate
+from safe_gym.verification import VerifySettings, verify
 
 SYSTEMS = {"bicycle": "safe_gym/Bicycle-v0", "car": "safe_gym/SlipCar-v0"}
 # The paper's Table I (RTX 3090): mu at 1e-2 and 1e-3 [%], training hours.
@@ -56,7 +58,19 @@ def settings(args) -> tuple[DeepReachSettings, HamNNSettings, EnsembleSettings]:
     return deepreach, ham_nn, mb
 
 
-def markdown(args, rows, deepreach, ham_nn, mb, info) -> str:
+def grid_reference(env, samples: int) -> dict:
+    """The env's default certificate (Ham-CA on its grid), verified as the rows are: what a
+    converged value of the same system verifies to."""
+    start = time.perf_counter()
+    cert = compute_certificate(env, verify=False, progress=False)
+    trained = time.perf_counter() - start
+    checked = verify(cert, env, VerifySettings(n_samples=samples, epsilons=EPSILONS), progress=False)
+    results = checked.verification
+    return {"name": "grid", "mu": {r.epsilon: r.mu for r in results}, "delta": {r.epsilon: r.delta for r in results},
+            "training_seconds": trained, "verification_seconds": checked.provenance["verification"]["seconds"]}
+
+
+def markdown(args, rows, grid_row, deepreach, ham_nn, mb, info) -> str:
     lines = [
         f"## Table I on the {args.system} (five methods, one DeepReach budget, verified alike)",
         "",
@@ -78,13 +92,19 @@ def markdown(args, rows, deepreach, ham_nn, mb, info) -> str:
                      f"{r['delta'][1e-3]:.3f} | {r['training_seconds']:.0f} | {r['verification_seconds']:.0f} |")
     for name, (mu2, mu3, hours) in PAPER.get(args.system, {}).items():
         lines.append(f"| {name}, paper (GPU) | {mu2:.2f} % | {mu3:.2f} % | | | {hours * 3600:.0f} | |")
+    g = grid_row
+    lines.append(f"| Ham-CA on the grid (the env's default certificate) | {g['mu'][1e-2]:.2f} % | "
+                 f"{g['mu'][1e-3]:.2f} % | "
+                 f"{g['delta'][1e-2]:.3f} | {g['delta'][1e-3]:.3f} | {g['training_seconds']:.0f} | "
+                 f"{g['verification_seconds']:.0f} |")
     best = {eps: min(rows, key=lambda r: r["mu"][eps])["name"] for eps in EPSILONS}
     lines += ["", f"Lowest mu here: {best[1e-2]} at eps = 1e-2, {best[1e-3]} at eps = 1e-3 "
               "(the paper's claim: Ham-NN at both)."]
-    if all(r["mu"][1e-3] > 90 for r in rows):
-        lines.append("At this budget no method's value has converged (every mu(1e-3) above 90 %): the table shows "
-                     "the comparison being made, not which method wins; DeepReach on the bicycle needs some 60,000 "
-                     "iterations (bench/deepreach_bicycle.py).")
+    if all(r["mu"][1e-3] > g["mu"][1e-3] for r in rows):
+        lines.append("Every DeepReach row verifies a smaller safe set than the grid's certificate of the same "
+                     "system: at this budget the networks have not converged, and the table shows the comparison "
+                     "being made more than which method wins (DeepReach on the bicycle needed some 60,000 "
+                     "iterations to match the grid, bench/deepreach_bicycle.py).")
     return "\n".join(lines)
 
 
@@ -119,14 +139,17 @@ def main() -> None:
                        verification=VerifySettings(n_samples=args.samples, epsilons=EPSILONS))
     for r in rows:
         r.pop("certificate")
+    grid_row = grid_reference(env, args.samples)
     info = machine()
-    page = markdown(args, rows, deepreach, ham_nn, mb, info)
+    page = markdown(args, rows, grid_row, deepreach, ham_nn, mb, info)
     print(page)
     if not args.quick:
         data = {"machine": info, "command": command(), "deepreach": deepreach.__dict__, "ham_nn": ham_nn.to_json(),
                 "mb": mb.to_json(), "samples": args.samples,
                 "rows": [dict(r, mu={str(k): v for k, v in r["mu"].items()},
                               delta={str(k): v for k, v in r["delta"].items()}) for r in rows],
+                "grid": dict(grid_row, mu={str(k): v for k, v in grid_row["mu"].items()},
+                             delta={str(k): v for k, v in grid_row["delta"].items()}),
                 "paper": PAPER.get(args.system)}
         write(f"table_one_{args.system}", data, page)
 
