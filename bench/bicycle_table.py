@@ -51,7 +51,7 @@ def compare(values: torch.Tensor, truth: torch.Tensor) -> dict:
 
 def certify(env, method, grid, **kw):
     start = time.perf_counter()
-    cert = safe_gym.compute_certificate(env, method=method, grid_shape=grid, progress=True, **kw)
+    cert = safe_gym.compute_certificate(env, method, safe_gym.GridSolver(grid), progress=True, **kw)
     return cert, time.perf_counter() - start
 
 

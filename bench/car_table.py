@@ -96,7 +96,7 @@ def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) ->
     start = time.perf_counter()
     extra = {"ham_nn": hs, "work_dir": f"{work}/{method}"} if method == "ham-nn" else {
         "checkpoint": f"{work}/{method}.ckpt"}
-    cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, **extra)
+    cert = safe_gym.compute_certificate(env, method, safe_gym.DeepReachSolver(dr), **extra)
     cert.provenance["car_table"], cert.provenance["car_table_seconds"] = settings, time.perf_counter() - start
     cert.save(saved)
     return cert, cert.provenance["car_table_seconds"]

@@ -127,7 +127,7 @@ def main() -> None:
     problem = problem_from_env(env)
     lock, extra = steering_nodes(problem, args.grid, args.steering_lock)
     t0 = time.perf_counter()
-    paper_box = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(args.grid),
+    paper_box = safe_gym.compute_certificate(env, "analytic", safe_gym.GridSolver(tuple(args.grid)),
                                              progress=False).value_function
     truths = {"paper_box": (paper_box.values, time.perf_counter() - t0)}
     if extra:

@@ -24,7 +24,7 @@ def one(grid: tuple[int, ...], control_dt: float) -> dict:
 
     env = gym.make("safe_gym/Bicycle-v0", control_dt=control_dt)
     start = time.perf_counter()
-    cert = safe_gym.compute_certificate(env, grid_shape=grid, progress=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), progress=False)
     nodes = 1
     for n in grid:
         nodes *= n

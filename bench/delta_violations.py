@@ -31,7 +31,7 @@ def one(grid: tuple[int, ...]) -> dict:
     from safe_gym.verification import rollout_samples
 
     env = gym.make("safe_gym/Bicycle-v0")
-    cert = safe_gym.compute_certificate(env, grid_shape=grid, verify=False, progress=False).bind(env)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), verify=False, progress=False).bind(env)
     values, costs, _ = rollout_samples(cert, env, SAMPLES, seed=0, progress=False)
     states = cert.problem.state_box.sample(SAMPLES, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     v, j = values.numpy(), costs.numpy()
@@ -40,11 +40,11 @@ def one(grid: tuple[int, ...]) -> dict:
     x = states[failed]
     again = {}
     for name, steps in (("10 ms", 10), ("1 ms", 1)):
-        again[name] = int((rollout_costs(cert._box, cert.problem, cert.policy, x, hold_steps=steps,
+        again[name] = int((rollout_costs(cert.binding.box, cert.problem, cert.policy, x, hold_steps=steps,
                                          batch_size=4096) <= 0).sum()) if len(x) else 0
     gridded = cert.with_policy("grid", nodes=9).bind(env)
-    again["9 x 9 grid argmax"] = int((rollout_costs(gridded._box, gridded.problem, gridded.policy, x, hold_steps=50,
-                                                    batch_size=4096) <= 0).sum()) if len(x) else 0
+    again["9 x 9 grid argmax"] = int((rollout_costs(gridded.binding.box, gridded.problem, gridded.policy, x,
+                                                    hold_steps=50, batch_size=4096) <= 0).sum()) if len(x) else 0
     top = [{"V": float(v[i]), "J": float(j[i]), "state": [round(float(s), 3) for s in states[i]]}
            for i in failed[:TOP]]
     return {"grid": "x".join(map(str, grid)), "failed": int((j <= 0).sum()), "failed_above_0": len(failed),
@@ -56,9 +56,9 @@ def one(grid: tuple[int, ...]) -> dict:
 def markdown(rows: list[dict], meta: dict) -> str:
     lines = ["## Where the bicycle's delta comes from: the failed rollouts with the highest V", "",
              f"`{meta['command']}` ({meta['machine']['cpu']}, {meta['machine']['torch_threads']} threads): "
-             f"`compute_certificate(env, grid_shape=...)` (Ham-CA), {SAMPLES:,} verification rollouts (seed 0, the "
-             "safe action held 50 ms); the failures with V > 0 rolled out again with the safe action re-chosen more "
-             "often, or from a 9 x 9 control grid's argmax.", ""]
+             f"`compute_certificate(env, solver=GridSolver(...))` (Ham-CA), {SAMPLES:,} verification rollouts "
+             "(seed 0, the safe action held 50 ms); the failures with V > 0 rolled out again with the safe action "
+             "re-chosen more often, or from a 9 x 9 control grid's argmax.", ""]
     for r in rows:
         low, mid, high = r["speed_of_failed_above_0"] or (0, 0, 0)
         lines += [f"**{r['grid']}**: {r['failed']:,} failed rollouts, {r['failed_above_0']} of them from V > 0 "

@@ -213,7 +213,7 @@ def other_systems(episodes, names):
             example = importlib.import_module(module)
             env = example.make_env()
             start = time.perf_counter()
-            cert = safe_gym.compute_certificate(env, grid_shape=grid, verify=True, progress=False)
+            cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), verify=True, progress=False)
             out[name] = _random_rows(env, cert, episodes, time.perf_counter() - start)
     return out
 

@@ -29,7 +29,7 @@ AXES = ("p_x", "p_y", "v", "heading", "steering")
 
 def solve(env, low, high, shape) -> tuple[torch.Tensor, float]:
     t0 = time.perf_counter()
-    cert = safe_gym.compute_certificate(env, method="analytic", grid_shape=tuple(shape), progress=False,
+    cert = safe_gym.compute_certificate(env, "analytic", safe_gym.GridSolver(tuple(shape)), progress=False,
                                         state_low=low, state_high=high)
     return cert.value_function.values.double(), time.perf_counter() - t0
 

@@ -3,7 +3,7 @@ box's speed, a certificate on the defaults, and a random agent filtered and unfi
 
 1. Black-box queries/s on one core: ``simulate`` of 10,000 random (state, control) pairs, one
    highway-env ``Vehicle`` put in each state and stepped with its own kinematics (no reset).
-2. ``compute_certificate(env, grid_shape=GRID)`` on its defaults (Ham-CA; verified with 30,000
+2. ``compute_certificate(env, solver=GridSolver(GRID))`` on its defaults (Ham-CA; verified with 30,000
    rollouts because the adapted env offers a batched simulate), and with ``method="ham-nn"``
    (highway-env's ``Vehicle`` is not control-affine; HAM_NN's data budget). Kept in
    bench/.work/parking/ and reused by a later run with the same grid and method.
@@ -64,7 +64,7 @@ def certificate(env, grid, quick, method="ham-ca"):
     if quick and method == "ham-nn":
         extra["ham_nn"] = HamNNSettings(n_states=2_000, n_controls=8, augment_rounds=0, fit=FitSettings(epochs=2))
         extra.pop("work_dir")
-    cert = safe_gym.compute_certificate(env, method=method, grid_shape=grid, progress=False, **extra)
+    cert = safe_gym.compute_certificate(env, method, safe_gym.GridSolver(grid), progress=False, **extra)
     seconds = time.perf_counter() - start
     if not quick:
         WORK.mkdir(parents=True, exist_ok=True)
@@ -120,7 +120,7 @@ def markdown(r) -> str:
              f"({t['policy_step']['dt']:.2f} s, 3 frames), {t['frame']['queries_per_s']:,.0f}/s per frame. "
              "What limits it: one Python `Vehicle.step` per frame and state (highway-env steps one vehicle at a "
              "time).", "",
-             f"Certificates: `compute_certificate(env, method=..., grid_shape={tuple(r['grid'])})`, verified with "
+             f"Certificates: `compute_certificate(env, ..., GridSolver({tuple(r['grid'])}))`, verified with "
              "30,000 rollouts (the default where the env has a batched simulate). Ham-NN with `HAM_NN` "
              f"({HAM_NN.n_states:,} states x {HAM_NN.n_controls} controls, no augmentation round): highway-env's "
              "`Vehicle` is not control-affine (its steering enters through the slip angle's arctangent), so "

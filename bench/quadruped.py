@@ -74,8 +74,8 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
         if made.exists():
             cert = _made_with(safe_gym.Certificate.load(made, env=env), dr, hs, made)
         else:
-            cert = safe_gym.compute_certificate(env, method=method, solver="deepreach", deepreach=dr, ham_nn=hs,
-                                                work_dir=work / method)
+            estimator = safe_gym.HamNN(hs) if method == "ham-nn" else safe_gym.HamCA(settings=hs)
+            cert = safe_gym.compute_certificate(env, estimator, safe_gym.DeepReachSolver(dr), work_dir=work / method)
             cert = safe_gym.Certificate.load(cert.save(made), env=env)  # as a resumed run will see it
         # One set of rollouts serves both fall rules; kept as they finish, so a stopped run resumes.
         kept = path.with_name(path.name.removesuffix(".cert") + "-rollouts.safetensors")

@@ -58,7 +58,8 @@ def certificate_path(system: str) -> Path:
         import safe_gym
 
         env_id, grid, kwargs = SYSTEMS[system]
-        safe_gym.compute_certificate(gym.make(env_id, **kwargs), grid_shape=grid, progress=False).save(path)
+        safe_gym.compute_certificate(gym.make(env_id, **kwargs), solver=safe_gym.GridSolver(grid),
+                                     progress=False).save(path)
     return path
 
 

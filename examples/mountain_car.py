@@ -42,6 +42,6 @@ def make_env(**kwargs):
 
 if __name__ == "__main__":
     env = make_env()
-    cert = safe_gym.compute_certificate(env, grid_shape=(91, 71), verify=True)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((91, 71)), verify=True)
     starts = cert.safe_states(100)
     print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))

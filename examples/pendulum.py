@@ -37,6 +37,6 @@ def make_env(**kwargs):
 
 if __name__ == "__main__":
     env = make_env()
-    cert = safe_gym.compute_certificate(env, grid_shape=(61, 61), verify=True)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((61, 61)), verify=True)
     starts = cert.safe_states(100)  # where the filter's guarantee holds
     print(safe_gym.evaluate(env, "random", certificate=cert, initial_states=starts, episodes=100))

@@ -7,19 +7,29 @@ from safe_gym._version import __version__
 from safe_gym.adapter import AdaptedEnv, adapt
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.certificate import Certificate
+from safe_gym.estimators import Analytic, ControlGrid, HamCA, HamNN, ModelBased, Sampled
 from safe_gym.evaluate import evaluate
 from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 from safe_gym.registration import register_envs
+from safe_gym.solvers import DeepReachSolver, GridSolver
 from safe_gym.verification import VerifySettings, verify, verify_certificate
 
 register_envs()
 
 __all__ = [
     "AdaptedEnv",
+    "Analytic",
     "Certificate",
+    "ControlGrid",
+    "DeepReachSolver",
     "EnvBlackBox",
+    "GridSolver",
+    "HamCA",
+    "HamNN",
+    "ModelBased",
+    "Sampled",
     "SafetyFilterWrapper",
     "VerifySettings",
     "__version__",

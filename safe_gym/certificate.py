@@ -16,7 +16,6 @@ import json
 import math
 import os
 import tempfile
-import warnings
 from pathlib import Path
 
 import gymnasium as gym
@@ -24,16 +23,14 @@ import numpy as np
 import torch
 from safetensors import safe_open
 
-from reach.blackbox import flow_one
 from reach.deepreach import NeuralValue
 from reach.grid import GridValue
 from reach.hamiltonian.neural import NeuralHamiltonian
-from reach.policy import ValueGradientPolicy
 from reach.verify import Verification
 from safe_gym import certificate_files as files_
-from safe_gym.blackbox import EnvBlackBox, GetState, SetState
-from safe_gym.estimators import METHODS, make_estimator
-from safe_gym.problem import problem_from_env
+from safe_gym.binding import Binding
+from safe_gym.blackbox import GetState, SetState
+from safe_gym.estimators import METHODS
 from safe_gym.validate import integer
 
 __all__ = ["Certificate"]
@@ -76,42 +73,31 @@ class Certificate:
         self.threshold, self.epsilon, self.beta = float(threshold), epsilon, beta
         self.provenance = dict(provenance or {})
         self.learned = learned
-        self.policy = None
-        self.problem = None
-        self._estimator = self._box = self._candidates = None
-        self._bound_to = self._bound_env = None
-        self._margin_one = self._own_margin = None
+        self.binding: Binding | None = None  # what ties it to an env (bind)
         self._recent = {}  # state bytes -> value_at, the last few (see value_at)
 
     # -- binding to an env -----------------------------------------------------------
 
     def bind(self, env: gym.Env, set_state: SetState | None = None, get_state: GetState | None = None,
              **problem_overrides) -> Certificate:
-        """Attach env's black box for the safe policy; raises ValueError if env's problem differs."""
-        problem = problem_from_env(env, called="binding a certificate to an env (the filter, Certificate.load, "
-                                   "evaluate)", **problem_overrides)
-        self._check_matches(env, problem)
-        box = EnvBlackBox(env, set_state=set_state, get_state=get_state)
-        if self.policy_spec is not None:
-            spec = self.policy_spec
-            self._estimator = make_estimator(spec["method"], env, problem, box, **spec["options"])
-        else:
-            self._estimator = self.learned or make_estimator(self.method, env, problem, box, **self.method_options)
-        self._box = box
-        candidates = self._estimator.candidate_controls()
-        self._candidates = None if candidates is None else candidates.double().numpy()
-        # l at one state without torch: the env's own margin when the problem is the env's.
-        own = getattr(env.unwrapped, "failure_margin", None)
-        self._own_margin = own if own is not None and "failure_margin" not in problem_overrides else None
-        self._margin_one = self._own_margin or (lambda s: float(problem.margin(torch.as_tensor(s[None]))[0]))
-        self.problem = problem
+        """Attach env's black box for the safe policy (a ``safe_gym.binding.Binding``); raises
+        ValueError if env's problem differs. Returns this certificate."""
+        self.binding = Binding(self, env, set_state, get_state, **problem_overrides)
         self._recent = {}
-        if isinstance(self.value_function, NeuralValue):  # V = l + tau c O needs this problem's l
-            self.value_function.failure_margin = problem.margin
-        self.policy = ValueGradientPolicy(self.value_function, self._estimator)
-        self._bound_to, self._bound_env = env.unwrapped, env
-        self._bind_args = (set_state, get_state, problem_overrides)
         return self
+
+    def is_bound_to(self, env: gym.Env) -> bool:
+        return self.binding is not None and self.binding.unwrapped is env.unwrapped
+
+    @property
+    def problem(self):
+        """The bound env's ``ReachProblem`` (with its failure margin l); None until bound."""
+        return None if self.binding is None else self.binding.problem
+
+    @property
+    def policy(self):
+        """The safe policy on the bound env's black box (``reach.policy.ValueGradientPolicy``); None until bound."""
+        return None if self.binding is None else self.binding.policy
 
     def with_policy(self, method: str, **options) -> Certificate:
         """This value function with another safe policy: the argmax of the black-box
@@ -133,9 +119,8 @@ class Certificate:
         cert = Certificate(self.value_function, self.method, self.problem_data, provenance=provenance,
                            method_options=self.method_options, learned=self.learned,
                            policy={"method": method, "options": options})
-        if self._bound_to is not None:
-            set_state, get_state, overrides = self._bind_args
-            cert.bind(self._bound_env, set_state, get_state, **overrides)
+        if self.binding is not None:
+            cert.binding = self.binding.rebind(cert)
         return cert
 
     def copy(self, env: gym.Env | None = None) -> Certificate:
@@ -145,11 +130,10 @@ class Certificate:
         cert = Certificate(self.value_function, self.method, self.problem_data, self.threshold, self.epsilon,
                            self.beta, copy.deepcopy(self.provenance), self.method_options, self.learned,
                            self.policy_spec)
-        if env is not None and (self._bound_to is None or env.unwrapped is not self._bound_to):
+        if env is not None and not self.is_bound_to(env):
             cert.bind(env)
-        elif self._bound_to is not None:
-            set_state, get_state, overrides = self._bind_args
-            cert.bind(self._bound_env, set_state, get_state, **overrides)
+        elif self.binding is not None:
+            cert.binding = self.binding.rebind(cert)
         return cert
 
     def _verified(self, threshold, epsilon, beta, record) -> None:
@@ -166,51 +150,6 @@ class Certificate:
         record = self.provenance.get("verification") or {}
         names = {f.name for f in dataclasses.fields(Verification)}
         return [Verification(**{k: v for k, v in r.items() if k in names}) for r in record.get("results", [])]
-
-    def _check_matches(self, env, problem) -> None:
-        mine = self.problem_data
-        theirs = problem_data(problem)
-        wrong = [k for k in ("state_low", "state_high", "control_low", "control_high", "periodic_dims")
-                 if len(mine[k]) != len(theirs[k])
-                 or not np.allclose(np.asarray(mine[k], float), np.asarray(theirs[k], float), rtol=0, atol=1e-9)]
-        env_id = env.spec.id if env.spec else None
-        cert_id = self.provenance.get("env_id")
-        if cert_id and env_id and cert_id != env_id:
-            wrong.insert(0, f"env id ({cert_id} vs {env_id})")
-        if wrong:
-            raise ValueError(f"this certificate was computed for another problem: {', '.join(wrong)} differ. "
-                             f"Certify this env (safe-gym certify) or load the certificate made for it.")
-        self._check_identity(env)
-        kwargs = env_parameters(env)
-        recorded = self.provenance.get("env_kwargs", kwargs)
-        recorded = {k: v for k, v in recorded.items() if k not in NOT_DYNAMICS} if isinstance(recorded, dict) \
-            else recorded
-        if cert_id and kwargs != recorded:
-            warnings.warn(f"env parameters {kwargs} differ from the certificate's "
-                          f"{self.provenance.get('env_kwargs')}; the guarantee is for the latter", stacklevel=3)
-
-    def _check_identity(self, env) -> None:
-        """An env that names what it runs inside (``black_box_identity()``: the quadruped's policy
-        and autoencoder) must run what the certificate was made with."""
-        identity = getattr(env.unwrapped, "black_box_identity", None)
-        if identity is None:
-            return
-        theirs, mine = identity(), self.provenance.get("env_identity")
-        if mine is not None and not (isinstance(mine, dict) and all(isinstance(v, str) for v in mine.values())):
-            raise ValueError(f"this certificate's env_identity is not a name -> fingerprint table: {mine!r}")
-        if mine is None:
-            warnings.warn(f"this certificate records no black-box identity (made before certificates did), so "
-                          f"it cannot be checked against the env's {theirs}", stacklevel=4)
-            return
-        wrong = sorted(k for k in mine if mine[k] != theirs.get(k))
-        if wrong:
-            raise ValueError(f"this certificate was computed for another black box: its {', '.join(wrong)} "
-                             f"{[mine[k] for k in wrong]} differ from the env's {[theirs.get(k) for k in wrong]}. "
-                             "Certify this env, or make the env with the files the certificate was made with.")
-        unrecorded = sorted(set(theirs) - set(mine))
-        if unrecorded:  # made before the env named these parts: what it names is checked, these cannot be
-            warnings.warn(f"this certificate records no {', '.join(unrecorded)} of its black box (made before "
-                          f"the env named them), so those are not checked", stacklevel=4)
 
     # -- use ---------------------------------------------------------------------------
 
@@ -251,8 +190,8 @@ class Certificate:
             v = float(self.value(torch.as_tensor(state))[0])
         else:
             v = fast(state)
-            if self.problem is not None:
-                v = min(v, float(self._margin_one(state)))
+            if self.binding is not None:
+                v = self.binding.capped(v, state)
         if len(self._recent) >= 8:
             del self._recent[next(iter(self._recent))]
         self._recent[key] = v
@@ -264,13 +203,7 @@ class Certificate:
         states = self._many(states)
         fast = getattr(self.value_function, "value_many", None)
         v = fast(states) if fast is not None else self.value(torch.as_tensor(states)).double().numpy()
-        if self.problem is None:
-            return v
-        if self._own_margin is not None:  # the env's own l, vectorised in numpy
-            margin = np.asarray(self._own_margin(states), dtype=np.float64)
-        else:
-            margin = self.problem.margin(torch.as_tensor(states)).double().numpy()
-        return np.minimum(v, margin)
+        return v if self.binding is None else np.minimum(v, self.binding.margins(states))
 
     def contains_many(self, states) -> np.ndarray:
         """[B, n] states -> [B] bool: inside the certified box (periodic dimensions always are)."""
@@ -315,25 +248,13 @@ class Certificate:
     def candidate_controls(self) -> np.ndarray | None:
         """[K, m] float64: the fixed controls the safe policy chooses among (Ham-CA: the
         control box's corners), or None when its estimator has no fixed set or it is unbound."""
-        return self._candidates
+        return None if self.binding is None else self.binding.candidates
 
     def safe_action_at(self, state) -> np.ndarray:
         """The safe action at one state, [m] numpy."""
         if self.policy is None:
             raise RuntimeError("the certificate is not bound to an env: call cert.bind(env) first")
-        state = self._one(state)
-        fast = getattr(self.value_function, "grad_one", None)
-        if fast is not None and self._candidates is not None:
-            # The estimator's own rule, argmax <p, f^(x, u)> over its fixed candidates,
-            # in numpy for one state: ~0.2 ms here instead of ~1 ms through torch.
-            p = fast(state)
-            gains = [float(flow_one(self._box, self.problem, state, u) @ p) for u in self._candidates]
-            if not all(map(math.isfinite, gains)):
-                raise RuntimeError(f"the black box returned non-finite states from {state.tolist()}")
-            return self._candidates[int(np.argmax(gains))].copy()
-        x = torch.as_tensor(state)[None]
-        p = torch.as_tensor(fast(state))[None] if fast else self.value_function.grad(x).to(x.dtype)
-        return self._estimator.optimal_control(x, p.to(x.dtype))[0].numpy()
+        return self.binding.safe_action_at(self.value_function, self._one(state))
 
     def _one(self, state) -> np.ndarray:
         """One state as float64 [n]; a wrong length or a NaN raises (the fast paths trust it)."""
@@ -407,24 +328,6 @@ class Certificate:
         policy = "" if self.policy_spec is None else f", policy={self.policy_spec['method']!r}"
         return (f"Certificate(method={self.method!r}{policy}, env={self.provenance.get('env_id')!r}, "
                 f"threshold={self.threshold}, bound={self.policy is not None})")
-
-
-def problem_data(problem) -> dict:
-    """The JSON-able part of a ReachProblem (everything but the failure margin)."""
-    return {"state_low": list(problem.state_box.low), "state_high": list(problem.state_box.high),
-            "control_low": list(problem.control_box.low), "control_high": list(problem.control_box.high),
-            "periodic_dims": list(problem.periodic_dims), "horizon": problem.horizon,
-            "state_names": list(problem.state_names) if problem.state_names else None}
-
-
-# Keywords of gym.make that change what an env shows, not what it does.
-NOT_DYNAMICS = ("render_mode",)
-
-
-def env_parameters(env: gym.Env) -> dict:
-    """The env's make() keywords the guarantee depends on (JSON-able): all but NOT_DYNAMICS."""
-    kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
-    return {k: v for k, v in kwargs.items() if k not in NOT_DYNAMICS}
 
 
 def _batch(x) -> torch.Tensor:

@@ -101,7 +101,21 @@ def cmd_certify(args) -> int:
     check_target(args.output, args.overwrite)  # before the computation, not after it
     env = _make(args.env, **_env_kwargs(args.env_kwargs))
     start = time.perf_counter()
-    learned = {}
+    method, solver = _estimator(args), _solver(args)
+    cert = safe_gym.compute_certificate(env, method, solver, horizon=args.horizon, seed=args.seed,
+                                        verify=args.verify, work_dir=args.work_dir)
+    cert.save(args.output, overwrite=args.overwrite)
+    where = f"grid {cert.provenance['grid_shape']}" if args.solver == "grid" else "DeepReach"
+    print(f"certificate for {env.spec.id} ({args.method}, {where}) written to {args.output} in "
+          f"{time.perf_counter() - start:.1f} s")
+    return 0
+
+
+def _estimator(args):
+    """certify's estimator: the method's name, or Ham-NN's object from its flags."""
+    from safe_gym.estimators import HamNN
+
+    method = args.method
     if args.method == "ham-nn":
         from reach.ham_nn import HamNNSettings
         from reach.training import FitSettings
@@ -115,11 +129,18 @@ def cmd_certify(args) -> int:
                            augment_rounds=args.augment_rounds, margin=args.margin or 0.0,
                            calibrated_margin=args.calibrated_margin or 0.0, control_grid=args.control_grid or 0,
                            control_data=args.control_data or "dataset")
-        learned = {"ham_nn": hs, "work_dir": args.work_dir}
+        method = HamNN(hs, compile="auto" if args.compile is None else args.compile)
     elif any(v is not None for v in (args.states, args.controls, args.epochs, args.work_dir, args.margin,
                                      args.calibrated_margin, args.control_grid, args.control_data)):
         raise UsageError("--states, --controls, --epochs, --margin, --calibrated-margin, --control-grid, "
                          "--control-data and --work-dir are for --method ham-nn")
+    return method
+
+
+def _solver(args):
+    """certify's solver object from its flags."""
+    from safe_gym.solvers import DeepReachSolver, GridSolver
+
     given = {k: getattr(args, k) for k in ("iterations", "width", "points", "widen", "objective")}
     if args.solver == "deepreach":
         from reach.deepreach import DeepReachSettings
@@ -127,22 +148,17 @@ def cmd_certify(args) -> int:
         d = DeepReachSettings()
         iterations = given["iterations"] or d.iterations
         pretrain = min(d.pretrain_iters, iterations // 10)
-        learned["deepreach"] = DeepReachSettings(
+        solver = DeepReachSolver(DeepReachSettings(
             width=given["width"] or d.width, numpoints=given["points"] or d.numpoints, iterations=iterations,
             pretrain_iters=pretrain, counter_end=max(1, iterations - pretrain), widen=given["widen"],
-            focus_fraction=0.5 if given["widen"] else d.focus_fraction, objective=given["objective"] or d.objective)
+            focus_fraction=0.5 if given["widen"] else d.focus_fraction, objective=given["objective"] or d.objective),
+            checkpoint=args.checkpoint)
     elif any(v is not None for v in given.values()):
         raise UsageError("--iterations, --width, --points, --widen and --objective are for --solver deepreach")
-    cert = safe_gym.compute_certificate(env, method=args.method, solver=args.solver,
-                                        grid_shape=tuple(args.grid) if args.grid else None, horizon=args.horizon,
-                                        accuracy=args.accuracy, seed=args.seed, checkpoint=args.checkpoint,
-                                        compile="auto" if args.compile is None else args.compile,
-                                        verify=args.verify, **learned)
-    cert.save(args.output, overwrite=args.overwrite)
-    where = f"grid {cert.provenance['grid_shape']}" if args.solver == "grid" else "DeepReach"
-    print(f"certificate for {env.spec.id} ({args.method}, {where}) written to {args.output} in "
-          f"{time.perf_counter() - start:.1f} s")
-    return 0
+    else:
+        solver = GridSolver(tuple(args.grid) if args.grid else None, accuracy=args.accuracy,
+                            compile="auto" if args.compile is None else args.compile, checkpoint=args.checkpoint)
+    return solver
 
 
 def cmd_evaluate(args) -> int:

@@ -2,9 +2,9 @@
 Table I (Ham-NN against Ham-CA, FVI, D-FVI and MB) on any env this package can certify.
 
 Every approach is a row of data, ``Approach(name, method, objective)``: what
-``compute_certificate`` is given (the estimator, DeepReach's objective). The only method
-names read here are the learned estimators' (Ham-NN's settings go to it alone, and both
-keep a folder of their work rather than one checkpoint). All share one DeepReach network,
+``compute_certificate`` is given (the estimator, DeepReach's objective). No method name is
+read here: the estimator objects say whether they learn (and keep a folder of their work
+rather than one checkpoint). All share one DeepReach network,
 sampling and budget and one conformal verification (``VerifySettings``) with the same
 rollout rules. Each certificate and each verification's rollouts are kept in ``work_dir``:
 a rerun with the same settings reads the finished ones back and resumes a cut one
@@ -26,10 +26,11 @@ from pathlib import Path
 import gymnasium as gym
 
 from reach.deepreach import DeepReachSettings
-from reach.ensemble import EnsembleSettings
 from reach.ham_nn import HamNNSettings
 from safe_gym.certificate import Certificate, _jsonable
+from safe_gym.estimators import HamNN, as_estimator
 from safe_gym.pipeline import compute_certificate
+from safe_gym.solvers import DeepReachSolver
 from safe_gym.verification import VerifySettings, verify
 
 __all__ = ["TABLE_I", "Approach", "compare"]
@@ -37,17 +38,21 @@ __all__ = ["TABLE_I", "Approach", "compare"]
 
 @dataclass(frozen=True)
 class Approach:
-    """One row: ``method`` is compute_certificate's (an estimator's name, or MB's
-    ``EnsembleSettings``), ``objective`` DeepReach's ("hjb", "fvi", "dfvi"). FVI and D-FVI
+    """One row: ``method`` is compute_certificate's (an estimator's name or object of
+    ``safe_gym.estimators``), ``objective`` DeepReach's ("hjb", "fvi", "dfvi"). FVI and D-FVI
     fit the value to a Bellman target and use no estimator in training; their safe policy is
     Ham-CA's corners through the black box, the paper's for its non-NN baselines (METHOD.md 7.3)."""
 
     name: str
-    method: str | EnsembleSettings = "ham-ca"
+    method: object = "ham-ca"
     objective: str = "hjb"
 
     def to_json(self) -> dict:
-        method = self.method.to_json() if isinstance(self.method, EnsembleSettings) else self.method
+        method = self.method
+        if not isinstance(method, str):  # an object: its name and settings
+            estimator = as_estimator(method)
+            settings = getattr(estimator, "settings", None)
+            method = {"name": estimator.name, "settings": settings.to_json() if settings is not None else None}
         return {"name": self.name, "method": method, "objective": self.objective}
 
 
@@ -62,7 +67,8 @@ def compare(env: gym.Env, approaches=TABLE_I, *, deepreach: DeepReachSettings, h
     resumed training), "verification_seconds", "certificate" (its folder, with ``work_dir``)}.
 
     ``deepreach``: the network and budget all share (its ``objective`` is each approach's);
-    ``ham_nn``: Ham-NN's data and fits; ``verification``: the rollouts, epsilons and beta.
+    ``ham_nn``: the data and fits of a Ham-NN row given by name (a ``HamNN`` object brings its
+    own); ``verification``: the rollouts, epsilons and beta.
     """
     verification = verification or VerifySettings()
     names = [a.name for a in approaches]
@@ -91,24 +97,28 @@ def compare(env: gym.Env, approaches=TABLE_I, *, deepreach: DeepReachSettings, h
 def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, folder, progress):
     """(the approach's unverified certificate, its training seconds); one saved in ``folder``
     with the same settings is read back, one trained with others refused."""
+    estimator = as_estimator(approach.method)
+    shared = ham_nn is not None and isinstance(approach.method, str) and isinstance(estimator, HamNN)
+    if shared:  # a Ham-NN row by name takes compare's Ham-NN settings
+        estimator = HamNN(ham_nn)
     settings = _jsonable({"approach": approach.to_json(), "deepreach": asdict(deepreach),
-                          "ham_nn": ham_nn.to_json() if ham_nn is not None and approach.method == "ham-nn" else None})
+                          "ham_nn": ham_nn.to_json() if shared else None})
     saved = None if folder is None else folder / "certificate"
     if saved is not None and (saved / "manifest.json").exists():
         cert = Certificate.load(saved, env=env)
         if cert.provenance.get("compare") != json.loads(json.dumps(settings)):
             raise ValueError(f"{saved} holds a certificate made with other settings; give another work_dir")
         return cert, cert.provenance["compare_seconds"]
-    extra = {}
+    solver, work = DeepReachSolver(deepreach), None
     if folder is not None:
         folder.mkdir(parents=True, exist_ok=True)
         # the learned estimators keep their data and fits in a folder; the others one DeepReach checkpoint
-        learns = isinstance(approach.method, EnsembleSettings) or approach.method in ("ham-nn", "mb")
-        extra = {"work_dir": folder / "work"} if learns else {"checkpoint": folder / "deepreach.ckpt"}
+        if estimator.learns:
+            work = folder / "work"
+        else:
+            solver = DeepReachSolver(deepreach, checkpoint=folder / "deepreach.ckpt")
     started = time.perf_counter()
-    cert = compute_certificate(env, method=approach.method, solver="deepreach", deepreach=deepreach,
-                               ham_nn=ham_nn if approach.method == "ham-nn" else None, verify=False,
-                               progress=progress, **extra)
+    cert = compute_certificate(env, estimator, solver, verify=False, work_dir=work, progress=progress)
     # DeepReach's own clock runs on across resumed calls: a call that finished a cut training counts it whole
     seconds = max(time.perf_counter() - started, float(cert.value_function.info.get("seconds", 0.0)))
     cert.provenance["compare"], cert.provenance["compare_seconds"] = settings, seconds

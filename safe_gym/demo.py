@@ -12,6 +12,7 @@ from safe_gym.evaluate import Evaluation, as_policy, run_episodes
 from safe_gym.filter import SafetyFilterWrapper
 from safe_gym.pipeline import compute_certificate
 from safe_gym.plots import brt_slice, rollout
+from safe_gym.solvers import GridSolver
 
 DEMO_FILES = {"report.md", "brt_slice.png", "bicycle.cert"}
 
@@ -42,7 +43,7 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
     start = time.perf_counter()
     print(f"certifying safe_gym/Bicycle-v0 with Ham-CA on a {'x'.join(map(str, grid_shape))} grid, then verifying "
           "it with 30,000 rollouts ...", flush=True)
-    cert = compute_certificate(env, method="ham-ca", grid_shape=grid_shape, seed=seed)
+    cert = compute_certificate(env, "ham-ca", GridSolver(grid_shape), seed=seed)
     certify_s = time.perf_counter() - start
     cert.save(out / "bicycle.cert", overwrite=True)  # the demo's own folder
     cert = Certificate.load(out / "bicycle.cert", env=env)

@@ -51,7 +51,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     >>> import gymnasium as gym, safe_gym
     >>> env = gym.make("safe_gym/Bicycle-v0")
-    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), progress=False)
+    >>> cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), progress=False)
     >>> env = safe_gym.SafetyFilterWrapper(env, cert)
     >>> _ = env.reset(options={"state": [-2.9, 0.0, 4.0, 0.0, 0.0]})  # fast, heading for the obstacle
     >>> _, _, _, _, info = env.step([2.0, 0.0])                         # the agent accelerates into it
@@ -66,7 +66,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, certificate=certificate, admit=admit, intervene=intervene,
                                                  outside=outside, threshold=threshold)
         gym.Wrapper.__init__(self, env)
-        if certificate.policy is None or certificate._bound_to is not env.unwrapped:
+        if not certificate.is_bound_to(env):
             certificate.bind(env, set_state=set_state, get_state=get_state)
         self.certificate = certificate
         self.threshold = _finite(default_threshold(certificate) if threshold is None else threshold)

@@ -48,7 +48,7 @@ class EndOnIntervention(gym.Wrapper, gym.utils.RecordConstructorArgs):
     >>> import gymnasium as gym, safe_gym
     >>> from safe_gym.training import EndOnIntervention
     >>> env = gym.make("safe_gym/Bicycle-v0")
-    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), progress=False)
+    >>> cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), progress=False)
     >>> env = EndOnIntervention(safe_gym.SafetyFilterWrapper(env, cert))
     >>> _ = env.reset(options={"state": [-2.9, 0.0, 4.0, 0.0, 0.0]})  # fast, heading for the obstacle
     >>> _, _, terminated, _, info = env.step([2.0, 0.0])

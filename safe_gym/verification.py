@@ -18,6 +18,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from reach.parallel import Ray, as_executor, run_shards
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta, zero_violation_samples
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
@@ -48,24 +49,25 @@ def _by_rule(cost: np.ndarray, fell: np.ndarray, falls):
 
 def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
                     progress: bool = True, falls: str = "violation", guard: int = 0,
-                    checkpoint=None) -> tuple[torch.Tensor, torch.Tensor, int]:
+                    checkpoint=None, backend="local") -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
     (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
     read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
     set of rollouts (the rules differ only for envs that report falls). ``guard``,
-    ``checkpoint``: see ``verify_certificate``."""
+    ``checkpoint``: see ``verify_certificate``; ``backend``: see ``verify``."""
+    executor = as_executor(backend)
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
     _check_falls(falls)
-    if cert.policy is None or cert._bound_to is not env.unwrapped:
+    if not cert.is_bound_to(env):
         cert.bind(env)
     check_guard(guard, env, ())  # the number first; the candidates only where a guard runs
     candidates = candidate_controls(cert, None, env.action_space) if guard else None
     guard = check_guard(guard, env, candidates)
     if guard and not getattr(env.unwrapped, "partial_state", False):
         raise ValueError("guard= is for envs rolled out through env copies (partial_state)")
-    problem, box = cert.problem, cert._box
+    problem, box = cert.problem, cert.binding.box
     hold_steps = 1
     if hold == "control_period":
         period = getattr(env.unwrapped, "dt", None)
@@ -86,26 +88,40 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
             starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
+                                         workers=executor or 2,
                                          falls=falls, guard=guard, candidates=candidates, checkpoint=checkpoint,
                                          key=cert.policy_digest() if checkpoint is not None else None)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
     values = torch.cat([cert.value(states[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
     with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-        costs = _closed_form_costs(cert, env, states, hold_steps, hold == "paper", seed, checkpoint, bar.update)
+        costs = _closed_form_costs(cert, env, states, hold_steps, hold == "paper", seed, checkpoint, bar.update,
+                                   executor)
     return values, costs if isinstance(falls, str) else {rule: costs for rule in falls}, hold_steps
 
 
 CHUNK = 65536  # states per checkpointed part of closed-form rollouts (4 of rollout_costs' batches)
+SHARD = 16384  # states per rollout batch: the unit that runs in process or as one Ray task
 
 
-def _closed_form_costs(cert, env, states, hold_steps, time_varying, seed, checkpoint, progress) -> torch.Tensor:
-    """rollout_costs through the certificate's black box, chunk by chunk into ``checkpoint``."""
-    def run(x):
-        return rollout_costs(cert._box, cert.problem, cert.policy, x, hold_steps=hold_steps, batch_size=16384,
-                             time_varying=time_varying, progress=progress).double()
+def _closed_form_costs(cert, env, states, hold_steps, time_varying, seed, checkpoint, progress,
+                       executor=None) -> torch.Tensor:
+    """rollout_costs through the certificate's black box, shard by shard (in process or on
+    ``executor``), kept chunk by chunk in ``checkpoint``. The shards are SHARD states
+    whatever runs them, so the costs are the same bit for bit."""
+    shared = (cert.binding.box, cert.problem, cert.policy, hold_steps, time_varying)
+    here = None if executor is not None else progress  # in process: progress within each shard
+
+    def run(x) -> np.ndarray:  # x's rollouts, its shards gathered in order
+        shards = [(x[a:a + SHARD],) for a in range(0, len(x), SHARD)]
+        out = {}
+        for i, cost in run_shards(executor, _rollout_shard, shards, (*shared, here) if here else shared):
+            out[i] = cost
+            if executor is not None:
+                progress(len(cost))
+        return np.concatenate([out[i] for i in range(len(shards))])
     if checkpoint is None:
-        return run(states)
+        return torch.from_numpy(run(states))
     spec = env.spec
     settings = {"kind": "closed-form", "key": cert.policy_digest(), "env": None if spec is None else
                 [spec.id, spec.kwargs], "seed": seed, "hold_steps": hold_steps, "time_varying": time_varying,
@@ -116,14 +132,21 @@ def _closed_form_costs(cert, env, states, hold_steps, time_varying, seed, checkp
         progress(sum(len(p["cost"]) for p in log.parts.values()))
         for k, a in enumerate(chunks):
             if k not in log.parts:
-                log.add(k, cost=run(states[a:a + CHUNK]).numpy())
+                log.add(k, cost=run(states[a:a + CHUNK]))
     finally:
         log.flush()
     return torch.from_numpy(np.concatenate([log.parts[k]["cost"] for k in range(len(chunks))]))
 
 
+def _rollout_shard(box, problem, policy, hold_steps, time_varying, *rest) -> np.ndarray:
+    """One shard's costs, float64 numpy; ``rest``: (progress, x) in process, (x,) on Ray."""
+    progress, x = (rest[0], rest[1]) if len(rest) == 2 else (None, rest[0])
+    return rollout_costs(box, problem, policy, x, hold_steps=hold_steps, batch_size=SHARD,
+                         time_varying=time_varying, progress=progress).double().numpy()
+
+
 def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
-                 workers: int = 2, batch: int = 64, progress=None,
+                 workers: int | Ray = 2, batch: int = 64, progress=None,
                  falls: str = "violation", guard: int = 0, candidates: np.ndarray | None = None,
                  checkpoint=None, key: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Closed-loop rollouts through copies of the env itself, for envs whose
@@ -140,6 +163,8 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     ``falls="margin"`` such a rollout keeps the min of l up to its fall, the
     paper's failure set; a tuple of rules: {rule: J} from the same rollouts).
     ``batch`` copies per worker run in lockstep, so the policy sees batches.
+    ``workers``: processes of this machine, or a ``reach.parallel.Ray`` (each batch a Ray task,
+    the env rebuilt in the worker from its pickled form).
     ``guard`` > 0: each copy's control is overruled where, held that many periods
     from the copy's full state, it fails (``safe_gym.guard.guarded_action``, with
     ``candidates`` [K, m] to fall back on).
@@ -160,6 +185,9 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     pool = None
     if not todo:
         results = iter(())
+    elif isinstance(workers, Ray):  # as they finish, each kept at once: (position in todo, result)
+        payload = pickle.dumps((env.unwrapped, policy, margin, guard, candidates))
+        results = workers.run(_env_shard, [(jobs[k],) for k in todo], (payload,))
     elif workers <= 1 or len(todo) == 1:
         _rollout_init(pickle.dumps((env.unwrapped, policy, margin, guard, candidates)))
         results = map(_rollout_batch, (jobs[k] for k in todo))
@@ -168,8 +196,9 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
         pool = ProcessPoolExecutor(workers, mp_context=get_context("spawn"), initializer=_rollout_init,
                                    initargs=(payload,))
         results = pool.map(_rollout_batch, [jobs[k] for k in todo])
+    finished = ((todo[i], r) for i, r in results) if isinstance(workers, Ray) else zip(todo, results)
     try:
-        for k, (x0, cost, down) in zip(todo, results):
+        for k, (x0, cost, down) in finished:
             done[k] = {"start": x0, "cost": cost, "fell": down}
             if log is not None:
                 log.add(k, **done[k])
@@ -203,12 +232,20 @@ def _env_log(checkpoint, key, env, states, seed, steps, batch, guard, candidates
 
 
 _ROLLOUT: tuple | None = None
+_PAYLOAD: bytes | None = None  # what _ROLLOUT was made from (a Ray worker serves many shards)
 
 
 def _rollout_init(payload: bytes) -> None:
-    global _ROLLOUT
+    global _ROLLOUT, _PAYLOAD
     torch.set_num_threads(1)
-    _ROLLOUT = pickle.loads(payload)
+    _ROLLOUT, _PAYLOAD = pickle.loads(payload), payload
+
+
+def _env_shard(payload: bytes, job):
+    """One batch of env_rollouts as a Ray task: the env and policy unpickled once per worker."""
+    if _PAYLOAD != payload:
+        _rollout_init(payload)
+    return _rollout_batch(job)
 
 
 def _rollout_batch(args) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -274,7 +311,7 @@ class VerifySettings:
 
 def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = None, *, checkpoint=None,
            samples: tuple | None = None, rollout_seconds: float | None = None,
-           progress: bool = True) -> Certificate:
+           progress: bool = True, backend="local") -> Certificate:
     """A verified copy of ``cert``: its threshold delta at the smallest epsilon (0 where no rollout
     fails above any V), its epsilon and beta set, the results in ``.verification`` and its
     provenance. ``cert`` itself is left as it was.
@@ -283,13 +320,17 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
     under the conditional rule). ``checkpoint``: a file keeping the rollouts as they finish
     (``safe_gym.rollout_log``): a stopped verification resumes from it, a finished one reads its
     rollouts back; a file from other states, settings or another policy is refused.
+    ``backend``: where the rollouts run: "local" (this process; env copies in 2 processes) or
+    "ray" / a ``reach.parallel.Ray(workers=, address=)``: each shard of rollouts a Ray task.
+    The same seed gives the same rollouts, delta and mu on either, bit for bit.
     ``samples``: (V, J, hold_steps) from ``rollout_samples`` with these settings, to verify from
     rollouts already run (both fall rules from one set of rollouts: ``rollout_samples(...,
     falls=FALLS)``, then each rule's J here); ``rollout_seconds``: what they took.
 
     >>> import gymnasium as gym, safe_gym
     >>> env = gym.make("safe_gym/Bicycle-v0")
-    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), verify=False, progress=False)
+    >>> cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), verify=False,
+    ...                                     progress=False)
     >>> settings = safe_gym.VerifySettings(n_samples=20_000, epsilons=(1e-2,))
     >>> checked = safe_gym.verify(cert, env, settings, progress=False)
     >>> cert.epsilon is None, checked.epsilon, checked.threshold == checked.verification[0].delta
@@ -332,7 +373,7 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
         raise ValueError("samples= are rollouts run already; checkpoint= is for rollouts this call runs: pass one")
     if samples is None:
         values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
-                                                    falls=falls, guard=guard, checkpoint=checkpoint)
+                                                    falls=falls, guard=guard, checkpoint=checkpoint, backend=backend)
         if checkpoint is not None:  # the time of every run that worked on these rollouts
             started = time.perf_counter() - (seconds_in(checkpoint) or 0.0)
     else:
@@ -373,7 +414,7 @@ def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000
     settings = VerifySettings(n_samples, tuple(epsilons), beta, rule, seed, hold, falls, guard)
     verified = verify(cert, env, settings, checkpoint=checkpoint, samples=samples, rollout_seconds=rollout_seconds,
                       progress=progress)
-    if cert.policy is None or cert._bound_to is not env.unwrapped:  # as the rollouts bound it before
+    if not cert.is_bound_to(env):  # as the rollouts bound it before
         cert.bind(env)
     cert.threshold, cert.epsilon, cert.beta = verified.threshold, verified.epsilon, verified.beta
     cert.provenance["verification"] = verified.provenance["verification"]

@@ -34,4 +34,4 @@ def pairs(bicycle_problem):
 def small_certificate():
     """A Ham-CA certificate of the bicycle on a tiny grid (seconds to compute)."""
     env = gym.make("safe_gym/Bicycle-v0")
-    return safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), progress=False)
+    return safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), progress=False)

@@ -65,7 +65,7 @@ def adapted(**extra):
 def test_an_env_that_describes_nothing_is_told_to_adapt_naming_the_function_called():
     with pytest.raises(ValueError, match=r"compute_certificate: Cart does not describe .*safe_gym\.adapt\(env, "
                                          r"state_low=\.\.\., state_high=\.\.\., failure_margin=\.\.\., horizon="):
-        safe_gym.compute_certificate(Cart(), grid_shape=(5, 5), progress=False)
+        safe_gym.compute_certificate(Cart(), solver=safe_gym.GridSolver((5, 5)), progress=False)
     with pytest.raises(ValueError, match="states no step length: pass dt="):
         safe_gym.adapt(Cart(), **{k: v for k, v in HOOKS.items() if k != "dt"})
     with pytest.raises(ValueError, match="state_low .* must be finite"):
@@ -109,7 +109,7 @@ def test_steps_report_failure_by_the_margin_where_the_env_does_not():
 def test_certified_and_filtered_through_the_adapter_alone(simulate):
     extra = {} if simulate is None else {"simulate": _simulate}
     env = adapted(**extra)
-    cert = safe_gym.compute_certificate(env, grid_shape=(31, 21), progress=False, verify=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((31, 21)), progress=False, verify=False)
     assert cert.value_at([0.0, 0.0]) > 0.5 and cert.value_at([0.95, 1.0]) < 0  # too fast to stop: unsafe
     with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
         filtered = safe_gym.SafetyFilterWrapper(env, cert)
@@ -128,7 +128,7 @@ def test_a_registered_adapter_makes_envs_that_need_no_binding_by_hand(tmp_path):
     if env_id not in gym.registry:
         gym.register(env_id, entry_point=lambda **kw: safe_gym.adapt(Cart(**kw), **HOOKS), max_episode_steps=60)
     env = gym.make(env_id)
-    cert = safe_gym.compute_certificate(env, grid_shape=(21, 11), progress=False, verify=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((21, 11)), progress=False, verify=False)
     path = cert.save(tmp_path / "cart.cert")
     assert safe_gym.Certificate.load(path, gym.make(env_id)).provenance["env_id"] == env_id
     vec = make_vec_env(env_id, n_envs=2, wrapper_class=lambda e: safe_gym.SafetyFilterWrapper(e, cert, threshold=0.1))
@@ -141,7 +141,7 @@ def test_the_adapted_envs_filter_preset_is_what_the_defaults_apply():
     from safe_gym.filters import CertificateAction, Lookahead, ValueCheck
 
     env = adapted(filter_preset={"admit": Lookahead(depth=4)})
-    cert = safe_gym.compute_certificate(env, grid_shape=(31, 21), progress=False, verify=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((31, 21)), progress=False, verify=False)
     with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
         own = safe_gym.SafetyFilterWrapper(env, cert)
         given = safe_gym.SafetyFilterWrapper(env, cert, admit=ValueCheck(), intervene=CertificateAction())

@@ -130,7 +130,7 @@ def test_a_certificate_from_fvi_on_the_bicycle_black_box():
     env = gym.make("safe_gym/Bicycle-v0")
     s = DeepReachSettings(width=16, hidden_layers=1, numpoints=64, pretrain_iters=2, counter_end=5, iterations=8,
                           checkpoint_every=4, objective="dfvi", bellman_nodes=2)
-    cert = safe_gym.compute_certificate(env, solver="deepreach", deepreach=s, verify=False, progress=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.DeepReachSolver(s), verify=False, progress=False)
     assert cert.provenance["deepreach"]["objective"] == "dfvi"
     assert math.isfinite(cert.value_at([-4.0, 0.0, 1.0, 0.0, 0.0]))
     assert cert.safe_action_at([-4.0, 0.0, 1.0, 0.0, 0.0]).shape == (2,)  # Ham-CA's corners, as the paper's rule

@@ -44,6 +44,6 @@ def test_wide_truth_is_read_at_the_paper_nodes(paper_bicycle, paper_problem):
     margin = paper_problem.failure_margin(grid.states(dtype=torch.float64)).reshape(shape)
     assert (values.double() <= margin + 1e-6).all()
     # it is not the paper box's solution: near the steering faces the wide grid sees past them
-    paper = safe_gym.compute_certificate(paper_bicycle, method="analytic", grid_shape=shape,
+    paper = safe_gym.compute_certificate(paper_bicycle, "analytic", safe_gym.GridSolver(shape),
                                          progress=False).value_function.values
     assert not torch.allclose(values, paper.double(), atol=1e-4)

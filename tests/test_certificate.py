@@ -89,7 +89,7 @@ def test_compute_certificate_rejects_bad_arguments(bicycle):
     with pytest.raises(ValueError, match="unknown solver"):
         safe_gym.compute_certificate(bicycle, solver="magic", progress=False)
     with pytest.raises(ValueError, match="axes for a 5-D state"):
-        safe_gym.compute_certificate(bicycle, grid_shape=(9, 9), progress=False)
+        safe_gym.compute_certificate(bicycle, solver=safe_gym.GridSolver((9, 9)), progress=False)
 
 
 def test_single_state_inputs_are_checked(small_certificate):
@@ -113,7 +113,7 @@ def test_brt_slice_draws_and_rejects_bad_axes(small_certificate, tmp_path):
 
 def test_a_black_box_returning_nan_raises_in_the_safe_action(small_certificate, monkeypatch):
     cert = small_certificate
-    monkeypatch.setattr(cert._box, "step_one", lambda x, u: np.full_like(x, np.nan))
+    monkeypatch.setattr(cert.binding.box, "step_one", lambda x, u: np.full_like(x, np.nan))
     with pytest.raises(RuntimeError, match="non-finite"):
         cert.safe_action_at([-3.0, 1.0, 2.0, 0.0, 0.0])
 

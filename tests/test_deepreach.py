@@ -219,8 +219,8 @@ def test_a_deepreach_certificate_saves_loads_and_acts(tmp_path):
     env = gym.make("safe_gym/Bicycle-v0")
     s = DeepReachSettings(width=16, hidden_layers=1, numpoints=200, pretrain_iters=5, counter_end=20,
                           iterations=30, checkpoint_every=10)
-    cert = safe_gym.compute_certificate(env, method="ham-ca", solver="deepreach", deepreach=s,
-                                        checkpoint=tmp_path / "dr.ckpt", progress=False)
+    cert = safe_gym.compute_certificate(env, "ham-ca", safe_gym.DeepReachSolver(s, checkpoint=tmp_path / "dr.ckpt"),
+                                        progress=False)
     assert isinstance(cert.value_function, NeuralValue) and cert.provenance["deepreach"]["iterations"] == 30
     cert.save(tmp_path / "cert")
     loaded = Certificate.load(tmp_path / "cert", env=env)
@@ -229,6 +229,6 @@ def test_a_deepreach_certificate_saves_loads_and_acts(tmp_path):
     action = loaded.safe_action_at(state)
     assert action.shape == (2,) and set(map(abs, action.tolist())) == {2.0}  # a corner of the control box
     # resuming from the finished checkpoint reproduces the certificate without training
-    again = safe_gym.compute_certificate(env, method="ham-ca", solver="deepreach", deepreach=s,
-                                         checkpoint=tmp_path / "dr.ckpt", progress=False)
+    again = safe_gym.compute_certificate(env, "ham-ca", safe_gym.DeepReachSolver(s, checkpoint=tmp_path / "dr.ckpt"),
+                                         progress=False)
     assert again.value_at(state) == cert.value_at(state)

@@ -135,7 +135,7 @@ TINY_MB = EnsembleSettings(n_models=2, width=16, n_samples=3000, fit=FitSettings
 
 def test_an_mb_certificate_takes_the_black_box_corners_as_its_policy(tmp_path):
     env = gym.make("safe_gym/Bicycle-v0")
-    cert = safe_gym.compute_certificate(env, method=TINY_MB, grid_shape=(7, 7, 5, 7, 5), verify=False,
+    cert = safe_gym.compute_certificate(env, TINY_MB, safe_gym.GridSolver((7, 7, 5, 7, 5)), verify=False,
                                         progress=False, work_dir=tmp_path / "mb")
     assert cert.method == "mb" and cert.policy_spec == {"method": "ham-ca", "options": {}}
     assert cert.provenance["mb"]["settings"]["n_models"] == 2 and (tmp_path / "mb" / "mb_ensemble.safetensors").exists()
@@ -153,7 +153,7 @@ def test_mb_is_refused_where_it_cannot_be_built():
 
     with pytest.raises(ValueError, match="trained, not built"):
         make_estimator("mb", env, problem_from_env(env, called="test"))
-    cert = safe_gym.compute_certificate(env, grid_shape=(5, 5, 3, 5, 3), verify=False, progress=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((5, 5, 3, 5, 3)), verify=False, progress=False)
     with pytest.raises(ValueError, match="black-box estimator"):
         cert.with_policy("mb")
 

@@ -31,7 +31,7 @@ CASES = {"pendulum": ((41, 41), [0.0, 0.0], [1.0, 0.0]),  # upright at rest; 1 r
 def test_an_example_env_is_certified_and_filtered_through_the_adapter_alone(name):
     grid, safe, doomed = CASES[name]
     env = example(name).make_env()
-    cert = safe_gym.compute_certificate(env, grid_shape=grid, progress=False, verify=False)
+    cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), progress=False, verify=False)
     assert cert.value_at(safe) > 0.1 and cert.value_at(doomed) < 0
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", safe_gym.filters.UnverifiedCertificateWarning)

@@ -60,7 +60,8 @@ def test_defaults_are_a_look_ahead_at_the_verified_threshold(small_certificate):
 
 
 def test_an_unverified_certificate_is_warned_about_and_gets_the_margin(bicycle):
-    cert = safe_gym.compute_certificate(bicycle, grid_shape=(7, 7, 5, 7, 5), verify=False, progress=False)
+    cert = safe_gym.compute_certificate(bicycle, solver=safe_gym.GridSolver((7, 7, 5, 7, 5)), verify=False,
+                                        progress=False)
     assert cert.epsilon is None and cert.threshold == 0.0
     with pytest.warns(UnverifiedCertificateWarning, match="not verified"):
         env = SafetyFilterWrapper(bicycle, cert)
@@ -484,17 +485,17 @@ def test_an_env_it_cannot_predict_gets_the_value_check():
     hooks = dict(set_state=set_state, get_state=lambda e: e.state)
     with pytest.warns(DeprecationWarning, match=r"compute_certificate\(set_state=, get_state=, failure_margin=, "
                       r"periodic_dims=, state_high=, state_low=\) is deprecated.*safe_gym.adapt"):
-        cert = safe_gym.compute_certificate(env, grid_shape=(15, 15), state_low=[-np.pi, -8.0],
-                                            state_high=[np.pi, 8.0], periodic_dims=[0], horizon=1.0, verify=False,
-                                            progress=False, failure_margin=lambda x: 2.0 - torch.abs(x[:, 0]),
-                                            **hooks)
+        cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((15, 15)), **hooks,
+                                            state_low=[-np.pi, -8.0], state_high=[np.pi, 8.0], periodic_dims=[0],
+                                            horizon=1.0, verify=False, progress=False,
+                                            failure_margin=lambda x: 2.0 - torch.abs(x[:, 0]))
     adapted = safe_gym.adapt(gym.make("Pendulum-v1"), state=lambda e: e.state, set_state=lambda e, x: set_state(e, x)
                              or np.array([np.cos(x[0]), np.sin(x[0]), x[1]], np.float32),
                              failure_margin=lambda x: 2.0 - np.abs(x[:, 0]), state_low=[-np.pi, -8.0],
                              state_high=[np.pi, 8.0], periodic_dims=[0], horizon=1.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # the adapter's way warns nothing
-        same = safe_gym.compute_certificate(adapted, grid_shape=(15, 15), verify=False, progress=False)
+        same = safe_gym.compute_certificate(adapted, solver=safe_gym.GridSolver((15, 15)), verify=False, progress=False)
     assert torch.allclose(same.value_function.values, cert.value_function.values, atol=1e-5)
     with pytest.warns(UnverifiedCertificateWarning):
         blind = SafetyFilterWrapper(env, cert, get_state=hooks["get_state"])

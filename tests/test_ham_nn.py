@@ -271,7 +271,7 @@ def test_u_psi_learns_at_the_value_gradients_on_a_grid(nn_certificate, tmp_path)
     """control_data="gradients": u_psi's own samples at the final value's gradients, after the solve."""
     env, _, _, hs = nn_certificate
     hs = replace(hs, augment_rounds=0, control_data="gradients", control_grid=3)
-    cert = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
+    cert = safe_gym.compute_certificate(env, safe_gym.HamNN(hs), safe_gym.GridSolver((7, 7, 5, 7, 5)),
                                         work_dir=tmp_path, progress=False)
     control = cert.provenance["ham_nn"]["control"]
     assert control["u_samples"] == 1500 and (tmp_path / "control_data" / "manifest.json").exists()
@@ -290,8 +290,8 @@ def nn_certificate(tmp_path_factory):
                        fit=FitSettings(epochs=2), control_hidden=(16,), control_fit=FitSettings(epochs=1),
                        augment_rounds=1, augment_states=1500)
     work = tmp_path_factory.mktemp("work")
-    cert = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
-                                        work_dir=work, progress=False)
+    cert = safe_gym.compute_certificate(env, safe_gym.HamNN(hs), safe_gym.GridSolver((7, 7, 5, 7, 5)), work_dir=work,
+                                        progress=False)
     return env, cert, work, hs
 
 
@@ -300,8 +300,8 @@ def test_pipeline_runs_rounds_and_resumes(nn_certificate):
     rounds = cert.provenance["ham_nn"]["rounds"]
     assert [r["samples"] for r in rounds] == [3000, 4500]  # the augmentation round added its states
     assert {p.name for p in work.iterdir()} >= {"data", "augment_1", "h_net_0.ckpt", "h_net_1.ckpt", "u_net.ckpt"}
-    again = safe_gym.compute_certificate(env, method="ham-nn", grid_shape=(7, 7, 5, 7, 5), ham_nn=hs,
-                                         work_dir=work, progress=False)  # everything resumed from work_dir
+    again = safe_gym.compute_certificate(env, safe_gym.HamNN(hs), safe_gym.GridSolver((7, 7, 5, 7, 5)), work_dir=work,
+                                         progress=False)  # everything resumed from work_dir
     assert torch.equal(again.value_function.values, cert.value_function.values)
 
 
@@ -444,8 +444,8 @@ def test_ham_nn_learns_on_the_widened_box_deepreach_trains_on(tmp_path):
                        augment_rounds=0, control_data="gradients", control_grid=3)
     dr = DeepReachSettings(width=16, hidden_layers=1, numpoints=200, pretrain_iters=2, counter_end=5, iterations=8,
                            widen=(1.0, 1.0, 0.0, 0.0, 0.0))
-    cert = safe_gym.compute_certificate(env, method="ham-nn", solver="deepreach", deepreach=dr, ham_nn=hs,
-                                        work_dir=tmp_path, progress=False)
+    cert = safe_gym.compute_certificate(env, safe_gym.HamNN(hs), safe_gym.DeepReachSolver(dr), work_dir=tmp_path,
+                                        progress=False)
     high = env.unwrapped.state_high
     assert cert.problem.state_box.high[0] == high[0] and float(cert.value_function.high[0]) == high[0] + 1.0
     for part in ("data", "control_data"):

@@ -115,11 +115,6 @@ def test_a_threshold_below_the_verified_one_warns(small_certificate):
 COMPUTE_CASES = {
     "env-as-id": (dict(env="safe_gym/Bicycle-v0"), TypeError, r"gym.make\('safe_gym/Bicycle-v0'\)"),
     "env-none": (dict(env=None), TypeError, "gymnasium.Env"),
-    "grid-fraction": (dict(grid_shape=(7.5, 7, 5, 7, 5)), ValueError, r"grid_shape\[0\]"),
-    "grid-two-nodes": (dict(grid_shape=(2, 7, 5, 7, 5)), ValueError, r"grid_shape\[0\]"),
-    "grid-rank": (dict(grid_shape=(7, 7)), ValueError, "2 axes for a 5-D state"),
-    "grid-text": (dict(grid_shape="77575"), TypeError, "grid_shape"),
-    "grid-beyond-memory": (dict(grid_shape=(100_000, 100_000, 5, 7, 5)), ValueError, "GiB, this machine has"),
     "horizon-nan": (dict(horizon=NAN), ValueError, "horizon"),
     "horizon-negative": (dict(horizon=-1.0), ValueError, "horizon"),
     "method-unknown": (dict(method="ham-xx"), ValueError, "unknown method"),
@@ -127,6 +122,21 @@ COMPUTE_CASES = {
     "seed-negative": (dict(seed=-1), ValueError, "seed"),
     "verify-text": (dict(verify="yes"), ValueError, "verify"),
 }
+
+
+GRID_CASES = {
+    "grid-fraction": ((7.5, 7, 5, 7, 5), ValueError, r"grid_shape\[0\]"),
+    "grid-two-nodes": ((2, 7, 5, 7, 5), ValueError, r"grid_shape\[0\]"),
+    "grid-rank": ((7, 7), ValueError, "2 axes for a 5-D state"),
+    "grid-text": ("77575", TypeError, "grid_shape"),
+    "grid-beyond-memory": ((100_000, 100_000, 5, 7, 5), ValueError, "GiB, this machine has"),
+}
+
+
+@pytest.mark.parametrize("shape, error, match", GRID_CASES.values(), ids=GRID_CASES.keys())
+def test_a_bad_grid_is_refused_before_any_work(shape, error, match):
+    with pytest.raises(error, match=match):
+        safe_gym.compute_certificate(bike(), solver=safe_gym.GridSolver(shape), progress=False)
 
 
 @pytest.mark.parametrize("kwargs, error, match", COMPUTE_CASES.values(), ids=COMPUTE_CASES.keys())

@@ -60,7 +60,8 @@ def test_a_goal_env_keeps_its_reward_function_through_adapter_and_filter(parking
 def test_sac_with_her_trains_through_the_filter(parking):
     from stable_baselines3 import SAC, HerReplayBuffer
 
-    cert = safe_gym.compute_certificate(parking, grid_shape=(11, 7, 8, 3), progress=False, verify=False)
+    cert = safe_gym.compute_certificate(parking, solver=safe_gym.GridSolver((11, 7, 8, 3)), progress=False,
+                                        verify=False)
     with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
         filtered = safe_gym.SafetyFilterWrapper(gym.make("safe_gym/Parking-v0", config={"duration": 4}), cert)
     obs, _ = filtered.reset(seed=0)
@@ -75,7 +76,8 @@ def test_sac_with_her_trains_through_the_filter(parking):
 
 
 def test_the_parking_lot_filter_looks_three_periods_ahead(parking):
-    cert = safe_gym.compute_certificate(parking, grid_shape=(11, 7, 8, 3), progress=False, verify=False)
+    cert = safe_gym.compute_certificate(parking, solver=safe_gym.GridSolver((11, 7, 8, 3)), progress=False,
+                                        verify=False)
     with pytest.warns(safe_gym.filters.UnverifiedCertificateWarning):
         filtered = safe_gym.SafetyFilterWrapper(parking, cert)
     assert filtered.admit.depth == 3 and type(filtered.intervene).__name__ == "NearestAdmissible"

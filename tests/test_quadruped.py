@@ -413,8 +413,9 @@ def test_a_quadruped_certificate_from_visited_states_end_to_end(small_env, tmp_p
     fit = FitSettings(epochs=2, batch_size=64)
     hs = HamNNSettings(hidden=(16,), fit=fit, control_hidden=(16,), control_fit=fit, control_data=control_data)
     dr = DeepReachSettings(width=16, numpoints=64, iterations=6, pretrain_iters=2, counter_end=4, checkpoint_every=3)
-    cert = safe_gym.compute_certificate(small_env, method=method, solver="deepreach", ham_nn=hs, deepreach=dr,
-                                        work_dir=tmp_path / "w", progress=False)
+    cert = safe_gym.compute_certificate(small_env,
+                                        {"ham-nn": safe_gym.HamNN(hs), "ham-ca": safe_gym.HamCA(settings=hs)}[method],
+                                        safe_gym.DeepReachSolver(dr), work_dir=tmp_path / "w", progress=False)
     info = cert.provenance["ham_nn"]
     assert len(info["controls"]) == (4 if method == "ham-ca" else 6) and info["samples"] > 0
     # u_psi at the solved value's gradients: the visited states once per time (0 and the quarters)
@@ -445,7 +446,7 @@ def test_a_certificate_refuses_an_env_that_runs_another_policy_or_autoencoder(sm
     fit = FitSettings(epochs=1, batch_size=64)
     hs = HamNNSettings(hidden=(8,), fit=fit, control_hidden=(8,), control_fit=fit)
     dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
-    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", ham_nn=hs, deepreach=dr,
+    cert = safe_gym.compute_certificate(small_env, safe_gym.HamCA(settings=hs), safe_gym.DeepReachSolver(dr),
                                         work_dir=tmp_path / "w", progress=False)
     cert.save(tmp_path / "c")
     same = QuadrupedEnv(policy=LowLevelPolicy.load(random_policy(tmp_path / "same.safetensors")),
@@ -527,7 +528,7 @@ def test_a_field_is_filtered_in_the_frame_of_the_obstacle_whose_box_holds_the_ro
     fit = FitSettings(epochs=1, batch_size=64)
     hs = HamNNSettings(hidden=(8,), fit=fit, control_hidden=(8,), control_fit=fit)
     dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
-    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", ham_nn=hs, deepreach=dr,
+    cert = safe_gym.compute_certificate(small_env, safe_gym.HamCA(settings=hs), safe_gym.DeepReachSolver(dr),
                                         work_dir=tmp_path / "w", progress=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the field's env arguments differ from the one obstacle's on purpose
@@ -587,8 +588,8 @@ def field_certificate(small_env, tmp_path):
     from reach.deepreach import DeepReachSettings
 
     dr = DeepReachSettings(width=8, numpoints=32, iterations=2, pretrain_iters=1, counter_end=1)
-    cert = safe_gym.compute_certificate(small_env, method="ham-ca", solver="deepreach", deepreach=dr,
-                                        work_dir=tmp_path / "w", progress=False)
+    cert = safe_gym.compute_certificate(small_env, "ham-ca", safe_gym.DeepReachSolver(dr), work_dir=tmp_path / "w",
+                                        progress=False)
     field = QuadrupedEnv(obstacles=FIELD, goal=(14.0, 0.0), policy=small_env.walker.policy,
                          encoder=small_env.encoder)
     with warnings.catch_warnings():

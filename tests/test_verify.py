@@ -139,8 +139,8 @@ def test_verify_leaves_an_unbound_certificate_unbound_and_its_provenance_its_own
     env = gym.make("safe_gym/Bicycle-v0")
     loaded = safe_gym.Certificate.load(small_certificate.save(tmp_path / "c"))  # not bound to any env
     verified = safe_gym.verify(loaded, env, safe_gym.VerifySettings(3000, (1e-2,)), progress=False)
-    assert loaded.policy is None and loaded._bound_to is None  # the rollouts bound the copy, not it
-    assert verified._bound_to is env.unwrapped
+    assert loaded.policy is None and loaded.binding is None  # the rollouts bound the copy, not it
+    assert verified.is_bound_to(env)
     verified.provenance["env_kwargs"]["note"] = "mine"
     assert "note" not in loaded.provenance["env_kwargs"]
 
@@ -172,10 +172,10 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
         calls.append(t)
         return inner(x)  # the tiny grid holds t = 0 only; what matters here is the t asked for
 
-    cert.policy = recording
+    cert.binding.policy = recording
     at_zero = cert.value_function.value
     monkeypatch.setattr(cert.value_function, "value", lambda x, t=0.0: at_zero(x))  # pretend it has time
-    box_dt = cert._box.dt
+    box_dt = cert.binding.box.dt
     for hold, period in (("paper", PAPER_PERIOD), ("control_period", env.unwrapped.dt)):
         calls.clear()
         _, costs, hold_steps = rollout_samples(cert, env, 50, hold=hold, progress=False)
@@ -187,7 +187,7 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
         else:
             assert set(calls) == {0.0}
     monkeypatch.undo()
-    cert.policy = inner  # the tiny grid's value holds t = 0 only: refused before any rollout
+    cert.binding.policy = inner  # the tiny grid's value holds t = 0 only: refused before any rollout
     with pytest.raises(ValueError, match="every time of the horizon"):
         rollout_samples(cert, env, 5, hold="paper", progress=False)
     env.unwrapped.partial_state = True

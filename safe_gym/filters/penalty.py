@@ -16,7 +16,8 @@ class InterventionPenalty(gym.Wrapper, gym.utils.RecordConstructorArgs):
     >>> import gymnasium as gym, safe_gym
     >>> from safe_gym.filters import InterventionPenalty
     >>> env = gym.make("safe_gym/Bicycle-v0")
-    >>> cert = safe_gym.compute_certificate(env, grid_shape=(9, 9, 5, 9, 5), verify=False, progress=False)
+    >>> cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), verify=False,
+    ...                                     progress=False)
     >>> env = InterventionPenalty(safe_gym.SafetyFilterWrapper(env, cert, threshold=0.0), penalty=0.1)
     """
 

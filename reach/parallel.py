@@ -1,0 +1,101 @@
+"""Where embarrassingly parallel shards run: in this process, or as Ray tasks.
+
+A shard is ``fn(*args)`` for a module-level ``fn``; its result depends on its arguments
+alone, so the same shards give the same results, bit for bit, wherever they run and in
+whatever order they finish. Callers cut their work into shards of a fixed size (never by
+the number of workers) and put the results back in shard order.
+
+``Ray(workers=2)`` runs each shard as a Ray task of one CPU. It starts a local Ray of
+``workers`` CPUs when none is running (``address=`` joins a running cluster instead:
+``Ray(address="auto")`` or ``"ray://host:10001"``) and leaves one the caller started as
+it is. A worker that dies mid-shard has its shard rerun (``max_retries`` times), so
+nothing is lost or counted twice; callers that checkpoint keep each finished shard as
+it arrives, as they do in process.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+
+__all__ = ["BACKENDS", "Ray", "as_executor", "run_shards"]
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Ray:
+    """Run shards as Ray tasks. workers: the CPUs of the local Ray this starts when none is
+    running (None: all of this machine's); address: a running cluster to join instead;
+    max_retries: reruns of a shard whose worker died."""
+
+    workers: int | None = 2
+    address: str | None = None
+    max_retries: int = 3
+
+    def __post_init__(self):
+        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+            raise ValueError(f"workers must be a positive integer or None, got {self.workers!r}")
+        if not isinstance(self.max_retries, int) or self.max_retries < 0:
+            raise ValueError(f"max_retries must be a non-negative integer, got {self.max_retries!r}")
+
+    def start(self):
+        """The ``ray`` module, initialised: joined to ``address``, or a local Ray of ``workers``
+        CPUs, or the one already running."""
+        try:
+            import ray
+        except ImportError:
+            raise ImportError("backend='ray' needs Ray: pip install 'safe-gym-reach[ray]'") from None
+        if not ray.is_initialized():
+            if self.address is not None:
+                ray.init(address=self.address, log_to_driver=False)
+            else:
+                ray.init(num_cpus=self.workers, include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)
+        return ray
+
+    def run(self, fn: Callable, shards: list[tuple], shared: tuple = ()) -> Iterator[tuple[int, object]]:
+        """Yield (shard index, fn(*shared, *shard)) as shards finish. ``shared``: arguments
+        every shard takes, put in Ray's object store once."""
+        ray = self.start()
+        refs = [ray.put(a) for a in shared]
+        task = ray.remote(num_cpus=1, max_retries=self.max_retries)(_one_thread_call)
+        pending = {task.remote(fn, *refs, *shard): i for i, shard in enumerate(shards)}
+        try:
+            while pending:
+                done, _ = ray.wait(list(pending), num_returns=1)
+                for ref in done:
+                    yield pending.pop(ref), ray.get(ref)
+        finally:
+            for ref in pending:  # stopped early: the rest is not wanted
+                ray.cancel(ref, force=True)
+
+
+def _one_thread_call(fn, *args):
+    """A shard in a worker of one CPU: torch on one thread, as the task's resources say."""
+    import torch
+
+    torch.set_num_threads(1)
+    return fn(*args)
+
+
+def as_executor(backend) -> Ray | None:
+    """None (this process) for "local", a ``Ray`` for "ray" (2 workers) or a Ray given."""
+    if isinstance(backend, Ray):
+        return backend
+    if backend == "local" or backend is None:
+        return None
+    if backend == "ray":
+        return Ray()
+    raise ValueError(f"backend must be one of {BACKENDS} or a reach.parallel.Ray(...), got {backend!r}")
+
+
+def run_shards(executor: Ray | None, fn: Callable, shards: Iterable[tuple],
+               shared: tuple = ()) -> Iterator[tuple[int, object]]:
+    """(index, fn(*shared, *shard)) for each shard: in order here, as finished on Ray."""
+    shards = list(shards)
+    if executor is None:
+        for i, shard in enumerate(shards):
+            yield i, fn(*shared, *shard)
+    else:
+        yield from executor.run(fn, shards, shared)

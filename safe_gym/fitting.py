@@ -1,0 +1,187 @@
+"""What the learned estimators do before and around the solve: Ham-NN's rounds (collect,
+train, solve, augment), MB's ensemble, and learning from visited transitions on envs whose
+states cannot be drawn. ``safe_gym.estimators`` calls these through a ``Run``."""
+
+from __future__ import annotations
+
+import contextlib
+import tempfile
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import gymnasium as gym
+
+from reach import ReachProblem
+from reach.blackbox import flow
+from reach.dataset import collect
+from reach.ensemble import EnsembleSettings, RobustHamiltonian, fit_ensemble, transitions
+from reach.ham_nn import (
+    HamNNSettings,
+    augmentation_data,
+    control_from_transitions,
+    learn_control,
+    learn_from_transitions,
+    learn_hamiltonian,
+)
+from safe_gym.blackbox import EnvBlackBox
+
+__all__ = ["Fitted", "Run"]
+
+
+@dataclass
+class Run:
+    """One compute_certificate call as the estimators see it: the env and its black box, the
+    problem to solve (horizon applied), the solver, and where and how to work."""
+
+    env: gym.Env
+    box: EnvBlackBox
+    problem: ReachProblem
+    solver: object  # a safe_gym.solvers object, prepared for the problem
+    seed: int = 0
+    work_dir: Path | None = None
+    progress: bool = True
+    device: object = None
+    visited: object = None  # the env's visited-transition collector, where its states cannot be drawn
+
+    def solve(self, hamiltonian, times=None, tag=None):
+        """V for ``hamiltonian`` on the problem's own box (DeepReach widens it itself)."""
+        return self.solver.solve(self.problem, hamiltonian, times=times, tag=tag, device=self.device,
+                                 progress=self.progress, flows=self.flows)
+
+    def flows(self, x, u):  # the black box's flows, for DeepReach's FVI and D-FVI objectives
+        return flow(self.box, self.problem, x.double(), u.double()).to(x.dtype)
+
+    def domain(self) -> ReachProblem:
+        """Where a learned estimator must hold: the solver's box (DeepReach may widen it)."""
+        widen = self.solver.widen
+        return self.problem if widen is None else replace(self.problem.widened(widen), horizon=self.problem.horizon)
+
+    def quarters(self) -> list[float]:
+        """The times-to-go besides t = 0 at which u_psi learns the value's gradients."""
+        return [self.problem.horizon * k / 4 for k in (1, 2, 3)]
+
+    @contextlib.contextmanager
+    def folder(self):
+        """work_dir, made; or a temporary folder removed afterwards."""
+        if self.work_dir is not None:
+            Path(self.work_dir).mkdir(parents=True, exist_ok=True)
+            yield Path(self.work_dir)
+        else:
+            with tempfile.TemporaryDirectory() as wd:
+                yield Path(wd)
+
+
+@dataclass
+class Fitted:
+    """What an estimator hands back: the solved value, the learned estimator the certificate
+    keeps (None for black-box corners), provenance, and the certificate's safe policy."""
+
+    value: object
+    learned: object = None
+    info: dict | None = None
+    policy: dict | None = None
+    options: dict | None = None
+
+
+def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
+    """Ham-NN (or Ham-CA's corners) learned from transitions the env's own runs visited."""
+    if getattr(run.solver, "checkpoint", None) is not None:
+        raise ValueError(f"{type(run.env.unwrapped).__name__} learns from visited states and solves after it: "
+                         "pass work_dir=, not a solver checkpoint")
+    tag = "ham-ca" if corners_only else "ham-nn"
+    with run.folder() as wd:
+        t0 = time.perf_counter()
+        data = run.visited(wd / "transitions", seed=run.seed, progress=run.progress)
+        # the env's own count of its collection, where it keeps one, survives a resumed run
+        collect_s = data.pop("seconds", None) or time.perf_counter() - t0
+        learned, info = learn_from_transitions(data, run.problem, hs, work_dir=wd, corners_only=corners_only,
+                                               seed=run.seed, progress=run.progress)
+        info.update(settings=_jsonable(hs.to_json()), collect_seconds=collect_s)
+        t0 = time.perf_counter()
+        value = run.solve(learned, tag=wd / f"value_{tag}")
+        info["solve_seconds"] = time.perf_counter() - t0
+        if hs.control_data == "gradients":  # u_psi where the safe policy asks it, as for drawn states
+            # the labels leave out what DeepReach was told to keep V flat along (its gradient penalty)
+            penalty = getattr(getattr(run.solver, "settings", None), "gradient_penalty", None) or ()
+            flat = tuple(i for i, w in enumerate(penalty) if w > 0)
+            learned, u_info = control_from_transitions(learned, data, run.problem, value, hs, work_dir=wd,
+                                                       corners_only=corners_only, times=(0.0, *run.quarters()),
+                                                       ignore=flat, progress=run.progress)
+            info.update(u_info)
+    return Fitted(value, learned, info)
+
+
+def ham_nn_rounds(run: Run, hs: HamNNSettings, compile) -> Fitted:
+    """Collect, train, solve; then each augmentation round: label at the solved gradients,
+    retrain on everything so far, solve again. u_psi is trained once, on the final data."""
+    if getattr(run.solver, "checkpoint", None) is not None:
+        raise ValueError("a solver checkpoint resumes one solve; method='ham-nn' solves per round: pass work_dir=")
+    problem = run.domain()  # H_nu must hold wherever the solver asks it: on a widened DeepReach box, learn there
+    with run.folder() as wd:
+        return _rounds(run, problem, hs, compile, wd)
+
+
+def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, wd: Path) -> Fitted:
+    started, box = time.perf_counter(), run.box
+    # Compiling the query kernel costs ~20 s once; worth it from some 1e8 queries.
+    compile = compile is True or (compile == "auto" and hs.n_states * hs.n_controls >= 10 ** 8)
+    data = collect(box, problem, hs.n_states, hs.n_controls, run.seed, out_dir=wd / "data",
+                   chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, face_fraction=hs.face_fraction,
+                   compile=compile, progress=run.progress)
+    # what the data cost: this call's wall time, or the labelling's own clock where a resumed collection makes it more
+    seconds = max(time.perf_counter() - started, data.info.get("seconds_total", 0.0))
+    info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}
+    value, times = None, (0.0, *run.quarters())  # the gradients' times
+    for r in range(hs.augment_rounds + 1):
+        last = r == hs.augment_rounds
+        if r > 0:
+            t0 = time.perf_counter()
+            extra = augmentation_data(box, problem, value, hs, run.seed + r, out_dir=wd / f"augment_{r}",
+                                      times=times, progress=run.progress, compile=compile)
+            data = data.merged(extra)
+            info["rounds"][-1]["augment_seconds"] = max(time.perf_counter() - t0, extra.info.get("seconds_total", 0.0))
+        estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=wd, tag=str(r),
+                                                with_control=last and hs.control_data == "dataset", blackbox=box,
+                                                progress=run.progress)
+        t0 = time.perf_counter()
+        needs_times = not last or hs.control_data == "gradients"
+        value = run.solve(estimator, run.quarters() if needs_times else None, tag=wd / f"value_{r}")
+        info["rounds"].append(dict(fit_info, samples=len(data), solve_seconds=time.perf_counter() - t0))
+    if hs.control_data == "gradients":  # u_psi learns where the safe policy will ask it: at the value's gradients
+        t0 = time.perf_counter()
+        # A grid classifier relabels every sample over its grid: draw one control per state, not n_controls.
+        labelled = replace(hs, n_controls=1, refine_steps=0) if hs.control_grid else hs
+        control_data = augmentation_data(box, problem, value, labelled, run.seed + hs.augment_rounds + 1,
+                                         out_dir=wd / "control_data", times=times, progress=run.progress,
+                                         compile=compile)
+        collect_s = max(time.perf_counter() - t0, control_data.info.get("seconds_total", 0.0))
+        estimator, u_info = learn_control(estimator, control_data, problem, hs, work_dir=wd, blackbox=box,
+                                          progress=run.progress)
+        info["control"] = dict(u_info, collect_seconds=collect_s)
+    return Fitted(value, estimator, info)
+
+
+def model_based(run: Run, settings: EnsembleSettings) -> Fitted:
+    """MB: transitions drawn in the (solver's) box, the ensemble fitted, the robust
+    Hamiltonian solved. Its safe policy is the black box's own corners (METHOD.md 7.3)."""
+    problem, started = run.domain(), time.perf_counter()
+    x, u, f = transitions(run.box, problem, settings.n_samples, seed=run.seed)
+    collect_s = time.perf_counter() - started
+    work_dir = None if run.work_dir is None else Path(run.work_dir)
+    if work_dir is not None:
+        work_dir.mkdir(parents=True, exist_ok=True)
+    ensemble = fit_ensemble(x, u, f, problem, settings, seed=run.seed, work_dir=work_dir, progress=run.progress)
+    if work_dir is not None:
+        ensemble.save(work_dir)
+    t0 = time.perf_counter()
+    value = run.solve(RobustHamiltonian(ensemble, problem, settings.disturbance),
+                      tag=None if work_dir is None else work_dir / "value_mb")
+    info = dict(ensemble.info, collect_seconds=collect_s, solve_seconds=time.perf_counter() - t0)
+    return Fitted(value, None, info, policy={"method": "ham-ca", "options": {}})
+
+
+def _jsonable(x):
+    from safe_gym.certificate import _jsonable as jsonable
+
+    return jsonable(x)
