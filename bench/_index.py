@@ -49,6 +49,14 @@ def _car(d: dict) -> str:
                      for m in ("ham-nn", "ham-ca") if m in d and "joint" in d[m])
 
 
+def _scaling(d: dict) -> str:
+    def ratio(rows):
+        one, two = (next(r for r in rows if r["workers"] == w) for w in (1, 2))
+        return two["per_s"] / one["per_s"]
+    return (f"2 Ray workers {ratio(d['rollouts']):.2f}x one for rollouts, {ratio(d['labels']):.2f}x for labels; "
+            f"the same delta and dataset: {all(r['same'] for r in d['rollouts'] + d['labels'])}")
+
+
 def _table_one(d: dict) -> str:
     return "; ".join(f"{r['name']} {_pct(r['mu']['0.01'])} / {_pct(r['mu']['0.001'])}" for r in d["rows"])
 
@@ -62,6 +70,7 @@ HEADLINES = {
     "deepreach_bicycle": lambda d: "MSE " + ", ".join(f"{r['mse']:.2g}" for r in d["rows"].values())
                                    + f" (target {d['target_mse']:g})",
     "car_table": _car,
+    "scaling": _scaling,
     "quadruped_throughput": lambda d: ", ".join(f"{r['per_s_best']:.0f}/s with {r['workers']} worker(s)"
                                                 for r in d["rows"]),
     "grid_boundaries": lambda d: "; ".join(f"{k}: MSE {r['mse']:.2g}" for k, r in d["rows"].items()),
