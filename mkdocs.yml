@@ -10,6 +10,7 @@ nav:
   - The filter: filter.md
   - Training under the filter: training.md
   - Verification and evaluation: verification.md
+  - Past one process (Ray): parallel.md
   - Certificate files: certificates.md
   - The method: method.md
   - The systems: systems.md

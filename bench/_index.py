@@ -53,8 +53,12 @@ def _scaling(d: dict) -> str:
     def ratio(rows):
         one, two = (next(r for r in rows if r["workers"] == w) for w in (1, 2))
         return two["per_s"] / one["per_s"]
-    return (f"2 Ray workers {ratio(d['rollouts']):.2f}x one for rollouts, {ratio(d['labels']):.2f}x for labels; "
-            f"the same delta and dataset: {all(r['same'] for r in d['rollouts'] + d['labels'])}")
+    runs = d["rollouts"] if isinstance(d["rollouts"][0], list) else [d["rollouts"]]
+    same = all(r["same"] for r in [*sum(runs, []), *d["labels"]])
+    return ("2 Ray workers against one: rollouts " + ", ".join(f"{ratio(rows):.2f}x (N = {rows[0]['n']:,})"
+                                                             for rows in runs)
+            + f", labels {ratio(d['labels']):.2f}x; the same delta and dataset as in process: "
+            + ("yes" if same else "NO"))
 
 
 def _table_one(d: dict) -> str:

@@ -49,6 +49,7 @@ from reach._digest import tensor_digest
 from reach._files import replace_atomically
 from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
+from reach.parallel import Ray
 from reach.problem import ReachProblem
 
 __all__ = ["Dataset", "collect", "label_transitions", "toward_faces"]
@@ -119,7 +120,11 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
     backend:    "local" (one process, batched queries; ``compile`` runs them
                 through torch.compile) or "process" (``workers`` processes,
                 one chunk each at a time, for black boxes that step one state
-                at a time; the black box must pickle).
+                at a time; the black box must pickle), or "ray" / a
+                ``reach.parallel.Ray``: each chunk a Ray task (``workers`` at once).
+                Every backend labels the same chunks from the same seeds: the
+                dataset is the same bit for bit, and a chunk whose worker died
+                is labelled again.
     Raises ValueError if ``out_dir`` holds a collection made with other arguments.
     """
     n = problem.state_dim
@@ -128,8 +133,8 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
     if not (0.0 <= face_fraction <= 1.0 and 0.0 < face_depth <= 0.5):
         raise ValueError(f"face_fraction must be in [0, 1] and face_depth in (0, 0.5], got {face_fraction}, "
                          f"{face_depth}")
-    if backend not in ("local", "process"):
-        raise ValueError(f"backend must be 'local' or 'process', got {backend!r}")
+    if not isinstance(backend, Ray) and backend not in ("local", "process", "ray"):
+        raise ValueError(f"backend must be 'local', 'process', 'ray' or a reach.parallel.Ray, got {backend!r}")
     for name, given in (("states", states), ("gradients", gradients)):
         if given is not None and tuple(as_batch(name, given, n).shape) != (n_states, n):
             raise ValueError(f"{name} must have shape [{n_states}, {n}], got {tuple(given.shape)}")
@@ -185,11 +190,12 @@ class _Job:
     _kernel: ProjectedFlowMax | None = None
 
     def label_chunk(self, i: int, states, gradients, rows: int) -> int:
-        tensors = self.samples(i, states, gradients, rows)
-        path = _chunk_path(self.out, i)
-        meta = {"fingerprint": self.fingerprint, "index": str(i)}
-        replace_atomically(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+        self.save_chunk(i, self.samples(i, states, gradients, rows))
         return rows
+
+    def save_chunk(self, i: int, tensors: dict) -> None:
+        meta = {"fingerprint": self.fingerprint, "index": str(i)}
+        replace_atomically(_chunk_path(self.out, i), lambda tmp: save_file(tensors, str(tmp), metadata=meta))
 
     def samples(self, i: int, states, gradients, rows: int) -> dict:
         """Chunk i's samples; its random numbers come from (seed, i) alone."""
@@ -298,17 +304,29 @@ def _draw_controls(problem: ReachProblem, rows: int, k: int, gen: torch.Generato
     return u.reshape(m, rows, k).permute(1, 2, 0)
 
 
-def _run(job: _Job, tasks: list, backend: str, workers: int):
+def _run(job: _Job, tasks: list, backend, workers: int):
     """Yield (chunk index, rows) as chunks finish (in order for "local")."""
     if backend == "local" or not tasks:
         for task in tasks:
             yield task[0], job.label_chunk(*task)
+        return
+    if backend == "ray" or isinstance(backend, Ray):
+        # each chunk a Ray task (the job in the object store once); its samples come back and are
+        # written here, so workers on other machines need no share of this folder
+        executor = backend if isinstance(backend, Ray) else Ray(workers=workers)
+        for i, tensors in executor.run(_chunk_samples, [tuple(t) for t in tasks], (job,)):
+            job.save_chunk(tasks[i][0], tensors)
+            yield tasks[i][0], tasks[i][3]
         return
     context = multiprocessing.get_context("spawn")  # fork can deadlock once torch has started threads
     with futures.ProcessPoolExecutor(max_workers=workers, mp_context=context, initializer=_one_thread) as pool:
         pending = {pool.submit(job.label_chunk, *task): task[0] for task in tasks}
         for done in futures.as_completed(pending):
             yield pending[done], done.result()
+
+
+def _chunk_samples(job: _Job, *task) -> dict:
+    return job.samples(*task)
 
 
 def _one_thread() -> None:

@@ -232,16 +232,17 @@ def control_from_transitions(estimator: NeuralHamiltonian, transitions: dict, pr
 
 
 def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings: HamNNSettings, seed: int, *,
-                      out_dir, times=(0.0,), progress: bool = True, compile: bool = False) -> Dataset:
+                      out_dir, times=(0.0,), progress: bool = True, compile: bool = False,
+                      backend="local") -> Dataset:
     """Labels at new uniform states whose costates are the solved value's gradients
     at the given times (the states split evenly among them), perturbed
     multiplicatively (METHOD.md 2.4). States where the gradient vanishes (the
-    value is flat there) are skipped: they carry no direction."""
+    value is flat there) are skipped: they carry no direction. ``backend``: collect's."""
     n = settings.augment_states or settings.n_states
     states, gradients = gradient_costates(problem, value, settings, seed, times)
     return collect(blackbox, problem, n, settings.n_controls, seed + 1, out_dir=out_dir, states=states,
                    gradients=gradients, chunk_states=settings.chunk_states, refine_steps=settings.refine_steps,
-                   compile=compile, progress=progress)
+                   compile=compile, progress=progress, backend=backend)
 
 
 def gradient_costates(problem: ReachProblem, value, settings: HamNNSettings, seed: int,

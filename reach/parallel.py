@@ -25,9 +25,9 @@ BACKENDS = ("local", "ray")
 
 @dataclass(frozen=True)
 class Ray:
-    """Run shards as Ray tasks. workers: the CPUs of the local Ray this starts when none is
-    running (None: all of this machine's); address: a running cluster to join instead;
-    max_retries: reruns of a shard whose worker died."""
+    """Run shards as Ray tasks. workers: how many run at once (and the CPUs of the local Ray
+    this starts when none is running); None: as many as the cluster takes. address: a running
+    cluster to join instead; max_retries: reruns of a shard whose worker died."""
 
     workers: int | None = 2
     address: str | None = None
@@ -60,9 +60,13 @@ class Ray:
         ray = self.start()
         refs = [ray.put(a) for a in shared]
         task = ray.remote(num_cpus=1, max_retries=self.max_retries)(_one_thread_call)
-        pending = {task.remote(fn, *refs, *shard): i for i, shard in enumerate(shards)}
+        waiting, pending = list(enumerate(shards))[::-1], {}
+        at_once = self.workers or len(shards)
         try:
-            while pending:
+            while waiting or pending:
+                while waiting and len(pending) < at_once:  # at most `workers` shards in flight
+                    i, shard = waiting.pop()
+                    pending[task.remote(fn, *refs, *shard)] = i
                 done, _ = ray.wait(list(pending), num_returns=1)
                 for ref in done:
                     yield pending.pop(ref), ray.get(ref)

@@ -119,17 +119,20 @@ class Analytic(_Queried):
 class HamNN:
     """Ham-NN: a network trained on Algorithm 1's black-box labels (``reach.ham_nn``), with
     Remark 1's augmentation rounds and u_psi as the safe policy. compile: the labelling's
-    query kernel through torch.compile ("auto": from 1e8 queries)."""
+    query kernel through torch.compile ("auto": from 1e8 queries); backend: where the labels
+    are computed ("local", "process", "ray" or a ``reach.parallel.Ray``: the same dataset on
+    each)."""
 
     settings: HamNNSettings = field(default_factory=HamNNSettings)
     compile: bool | str = "auto"
+    backend: object = "local"
     name = "ham-nn"
     learns = True
 
     def certify(self, run: Run) -> Fitted:
         if run.visited is not None:
             return learn_visited(run, self.settings, corners_only=False)
-        return ham_nn_rounds(run, self.settings, self.compile)
+        return ham_nn_rounds(run, self.settings, self.compile, self.backend)
 
 
 @dataclass(frozen=True)

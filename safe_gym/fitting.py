@@ -112,23 +112,23 @@ def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
     return Fitted(value, learned, info)
 
 
-def ham_nn_rounds(run: Run, hs: HamNNSettings, compile) -> Fitted:
+def ham_nn_rounds(run: Run, hs: HamNNSettings, compile, backend="local") -> Fitted:
     """Collect, train, solve; then each augmentation round: label at the solved gradients,
     retrain on everything so far, solve again. u_psi is trained once, on the final data."""
     if getattr(run.solver, "checkpoint", None) is not None:
         raise ValueError("a solver checkpoint resumes one solve; method='ham-nn' solves per round: pass work_dir=")
     problem = run.domain()  # H_nu must hold wherever the solver asks it: on a widened DeepReach box, learn there
     with run.folder() as wd:
-        return _rounds(run, problem, hs, compile, wd)
+        return _rounds(run, problem, hs, compile, backend, wd)
 
 
-def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, wd: Path) -> Fitted:
+def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, backend, wd: Path) -> Fitted:
     started, box = time.perf_counter(), run.box
     # Compiling the query kernel costs ~20 s once; worth it from some 1e8 queries.
     compile = compile is True or (compile == "auto" and hs.n_states * hs.n_controls >= 10 ** 8)
     data = collect(box, problem, hs.n_states, hs.n_controls, run.seed, out_dir=wd / "data",
                    chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, face_fraction=hs.face_fraction,
-                   compile=compile, progress=run.progress)
+                   compile=compile, progress=run.progress, backend=backend)
     # what the data cost: this call's wall time, or the labelling's own clock where a resumed collection makes it more
     seconds = max(time.perf_counter() - started, data.info.get("seconds_total", 0.0))
     info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}
@@ -138,7 +138,7 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, wd: Pat
         if r > 0:
             t0 = time.perf_counter()
             extra = augmentation_data(box, problem, value, hs, run.seed + r, out_dir=wd / f"augment_{r}",
-                                      times=times, progress=run.progress, compile=compile)
+                                      times=times, progress=run.progress, compile=compile, backend=backend)
             data = data.merged(extra)
             info["rounds"][-1]["augment_seconds"] = max(time.perf_counter() - t0, extra.info.get("seconds_total", 0.0))
         estimator, fit_info = learn_hamiltonian(data, problem, hs, work_dir=wd, tag=str(r),
@@ -154,7 +154,7 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, wd: Pat
         labelled = replace(hs, n_controls=1, refine_steps=0) if hs.control_grid else hs
         control_data = augmentation_data(box, problem, value, labelled, run.seed + hs.augment_rounds + 1,
                                          out_dir=wd / "control_data", times=times, progress=run.progress,
-                                         compile=compile)
+                                         compile=compile, backend=backend)
         collect_s = max(time.perf_counter() - t0, control_data.info.get("seconds_total", 0.0))
         estimator, u_info = learn_control(estimator, control_data, problem, hs, work_dir=wd, blackbox=box,
                                           progress=run.progress)
