@@ -119,9 +119,11 @@ class Analytic(_Queried):
 class HamNN:
     """Ham-NN: a network trained on Algorithm 1's black-box labels (``reach.ham_nn``), with
     Remark 1's augmentation rounds and u_psi as the safe policy. compile: the labelling's
-    query kernel through torch.compile ("auto": from 1e8 queries); backend: where the labels
-    are computed ("local", "process", "ray" or a ``reach.parallel.Ray``: the same dataset on
-    each)."""
+    query kernel through torch.compile ("auto": from 1e8 queries; in this process only);
+    backend: where the labels are computed ("local", "process", "ray" or a
+    ``reach.parallel.Ray``). Uncompiled, every backend labels the same dataset bit for bit; a
+    compiled kernel may round differently in the last bits. On an env of visited states (the
+    quadruped) the data are the env's own runs: neither applies."""
 
     settings: HamNNSettings = field(default_factory=HamNNSettings)
     compile: bool | str = "auto"
@@ -164,12 +166,13 @@ METHODS = {
 }
 _BY_NAME = {"ham-ca": HamCA, "ham-ca-axis": lambda: HamCA(axis=True), "sampled": Sampled, "grid": ControlGrid,
             "ham-nn": HamNN, "mb": ModelBased, "analytic": Analytic}
+SEEDED = ("sampled",)  # a name whose estimator draws with compute_certificate's seed
 ESTIMATORS = (HamCA, Sampled, ControlGrid, Analytic, HamNN, ModelBased)
 
 
-def as_estimator(method):
-    """An estimator object from a name of METHODS, a settings object (HamNNSettings,
-    EnsembleSettings) or an estimator object."""
+def as_estimator(method, seed: int = 0):
+    """An estimator object from a name of METHODS (``seed``: what a drawing one draws with), a
+    settings object (HamNNSettings, EnsembleSettings) or an estimator object."""
     if isinstance(method, ESTIMATORS):
         return method
     if isinstance(method, HamNNSettings):
@@ -177,7 +180,7 @@ def as_estimator(method):
     if isinstance(method, EnsembleSettings):
         return ModelBased(method)
     if isinstance(method, str) and method in _BY_NAME:
-        return _BY_NAME[method]()
+        return _BY_NAME[method](seed=seed) if method in SEEDED else _BY_NAME[method]()
     raise ValueError(f"unknown method {method!r}; available: {', '.join(METHODS)}, or an estimator object "
                      "(safe_gym.estimators)")
 

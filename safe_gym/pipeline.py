@@ -59,7 +59,7 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
     """
     _check_arguments(env, horizon, seed, verify)
     method, solver, hooks = _legacy(method, solver, seed, problem_overrides)
-    estimator, solver = as_estimator(method), as_solver(solver)
+    estimator, solver = as_estimator(method, seed=seed), as_solver(solver)
     _warn_hooks(env, hooks, problem_overrides)
     started = time.perf_counter()
     if horizon is not None and getattr(env.unwrapped, "horizon", None) is None:
@@ -116,13 +116,13 @@ def _legacy(method, solver, seed, kwargs: dict):
         method = Sampled(n_controls=old["n_controls"], seed=seed)
     elif "n_controls" in old:
         integer("n_controls", old["n_controls"], low=1)
-    if "ham_nn" in old or "augment_rounds" in old:
+    if {"ham_nn", "augment_rounds", "compile"} & set(old):
         hs = old.get("ham_nn") or HamNNSettings()
         if "augment_rounds" in old:
             hs = replace(hs, augment_rounds=integer("augment_rounds", old["augment_rounds"], low=0))
-        if name == "ham-nn":
+        if name == "ham-nn":  # compile= went to the labels' kernel and the grid's steps alike
             method = HamNN(hs, compile=old.get("compile", "auto"))
-        elif name == "ham-ca":
+        elif name == "ham-ca" and "ham_nn" in old:
             method = HamCA(settings=hs)
     if solver == "deepreach":
         solver = DeepReachSolver(old.get("deepreach") or DeepReachSettings(), checkpoint=old.get("checkpoint"))

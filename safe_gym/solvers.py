@@ -79,8 +79,8 @@ class GridSolver:
 class DeepReachSolver:
     """DeepReach's neural solver (``reach.deepreach``), for state spaces too large for a grid.
     settings: its ``DeepReachSettings`` (network, sampling, curriculum, objective);
-    checkpoint: a file the training resumes from (with method="ham-nn" the training
-    checkpoints go to compute_certificate's ``work_dir`` instead)."""
+    checkpoint: a file the training resumes from (a learned estimator solves more than once:
+    give compute_certificate a ``work_dir`` instead, where each solve keeps its own)."""
 
     settings: DeepReachSettings = field(default_factory=DeepReachSettings)
     checkpoint: str | os.PathLike | None = None

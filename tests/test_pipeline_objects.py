@@ -46,6 +46,19 @@ def test_the_keywords_of_earlier_versions_warn_and_mean_the_same(bicycle):
     assert old.method_options == new.method_options == {"seed": 3, "n_controls": 40}
 
 
+def test_a_drawing_estimator_by_name_draws_with_the_calls_seed(bicycle):
+    cert = safe_gym.compute_certificate(bicycle, "sampled", GridSolver(SHAPE), seed=5, verify=False, progress=False)
+    assert cert.method_options == {"seed": 5, "n_controls": 1000}
+
+
+def test_an_old_compile_keyword_reaches_ham_nn_and_the_grid():
+    from safe_gym.pipeline import _legacy
+
+    with pytest.warns(DeprecationWarning, match=r"compute_certificate\(compile=\)"):
+        method, solver, hooks = _legacy("ham-nn", "grid", 0, {"compile": False})
+    assert method == HamNN(compile=False) and solver == GridSolver(compile=False) and hooks == {}
+
+
 def test_a_sampled_certificate_rebuilds_its_policy_from_its_options(bicycle, tmp_path):
     cert = safe_gym.compute_certificate(bicycle, Sampled(n_controls=30, seed=2), GridSolver(SHAPE), verify=False,
                                         progress=False)
