@@ -182,7 +182,7 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
     todo = [k for k in range(len(jobs)) if k not in done]
     if progress is not None and done:
         progress(sum(len(p["cost"]) for p in done.values()))
-    pool = None
+    pool, threads = None, torch.get_num_threads()  # run in process, the batches take one thread: given back after
     if not todo:
         results = iter(())
     elif isinstance(workers, Ray):  # as they finish, each kept at once: (position in todo, result)
@@ -209,6 +209,7 @@ def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int,
             log.flush()  # also when stopped: what finished is kept
         if pool is not None:
             pool.shutdown(cancel_futures=True)
+        torch.set_num_threads(threads)
     ordered = [done[k] for k in range(len(jobs))]
     return (torch.from_numpy(np.concatenate([p["start"] for p in ordered])),
             _by_rule(np.concatenate([p["cost"] for p in ordered]), np.concatenate([p["fell"] for p in ordered]),

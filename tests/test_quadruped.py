@@ -300,7 +300,9 @@ def test_verification_rollouts_run_through_env_copies(small_env):
     starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0],
                            [-1.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     margin = small_env.failure_margin
+    threads = torch.get_num_threads()
     x0, cost = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=1, batch=2)
+    assert torch.get_num_threads() == threads  # run in this process on one thread, the caller's given back
     x0_pool, cost_pool = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=2, batch=2)
     assert torch.equal(x0, x0_pool) and torch.equal(cost, cost_pool)
     np.testing.assert_allclose(x0[:, :6].numpy(), starts[:, :6].numpy(), atol=1e-6)
