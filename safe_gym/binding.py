@@ -21,6 +21,7 @@ from reach.policy import ValueGradientPolicy
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.estimators import make_estimator
 from safe_gym.problem import problem_from_env
+from safe_gym.validate import jsonable
 
 __all__ = ["NOT_DYNAMICS", "Binding", "env_parameters", "problem_data"]
 
@@ -142,11 +143,5 @@ def problem_data(problem) -> dict:
 
 def env_parameters(env: gym.Env) -> dict:
     """The env's make() keywords the guarantee depends on (JSON-able): all but NOT_DYNAMICS."""
-    kwargs = _jsonable(env.spec.kwargs) if env.spec else {}
+    kwargs = jsonable(env.spec.kwargs) if env.spec else {}
     return {k: v for k, v in kwargs.items() if k not in NOT_DYNAMICS}
-
-
-def _jsonable(obj):
-    import json
-
-    return json.loads(json.dumps(obj, default=repr))

@@ -32,6 +32,7 @@ from safe_gym.binding import Binding
 from safe_gym.blackbox import GetState, SetState
 from safe_gym.estimators import METHODS
 from safe_gym.validate import integer
+from safe_gym.validate import jsonable as _jsonable  # noqa: F401 (the older import path)
 
 __all__ = ["Certificate"]
 
@@ -333,10 +334,6 @@ class Certificate:
 def _batch(x) -> torch.Tensor:
     x = torch.as_tensor(np.asarray(x, dtype=np.float64) if not isinstance(x, torch.Tensor) else x)
     return x[None] if x.ndim == 1 else x
-
-
-def _jsonable(obj):
-    return json.loads(json.dumps(obj, default=repr))
 
 
 def _content_sha256(path: Path) -> str:

@@ -27,10 +27,11 @@ import gymnasium as gym
 
 from reach.deepreach import DeepReachSettings
 from reach.ham_nn import HamNNSettings
-from safe_gym.certificate import Certificate, _jsonable
+from safe_gym.certificate import Certificate
 from safe_gym.estimators import HamNN, as_estimator
 from safe_gym.pipeline import compute_certificate
 from safe_gym.solvers import DeepReachSolver
+from safe_gym.validate import jsonable
 from safe_gym.verification import VerifySettings, verify
 
 __all__ = ["TABLE_I", "Approach", "compare"]
@@ -101,7 +102,7 @@ def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, 
     shared = ham_nn is not None and isinstance(approach.method, str) and isinstance(estimator, HamNN)
     if shared:  # a Ham-NN row by name takes compare's Ham-NN settings
         estimator = HamNN(ham_nn)
-    settings = _jsonable({"approach": approach.to_json(), "deepreach": asdict(deepreach),
+    settings = jsonable({"approach": approach.to_json(), "deepreach": asdict(deepreach),
                           "ham_nn": ham_nn.to_json() if shared else None})
     saved = None if folder is None else folder / "certificate"
     if saved is not None and (saved / "manifest.json").exists():

@@ -25,6 +25,7 @@ from reach.ham_nn import (
     learn_hamiltonian,
 )
 from safe_gym.blackbox import EnvBlackBox
+from safe_gym.validate import jsonable
 
 __all__ = ["Fitted", "Run"]
 
@@ -97,7 +98,7 @@ def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
         collect_s = data.pop("seconds", None) or time.perf_counter() - t0
         learned, info = learn_from_transitions(data, run.problem, hs, work_dir=wd, corners_only=corners_only,
                                                seed=run.seed, progress=run.progress)
-        info.update(settings=_jsonable(hs.to_json()), collect_seconds=collect_s)
+        info.update(settings=jsonable(hs.to_json()), collect_seconds=collect_s)
         t0 = time.perf_counter()
         value = run.solve(learned, tag=wd / f"value_{tag}")
         info["solve_seconds"] = time.perf_counter() - t0
@@ -131,7 +132,7 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, backend
                    compile=compile, progress=run.progress, backend=backend)
     # what the data cost: this call's wall time, or the labelling's own clock where a resumed collection makes it more
     seconds = max(time.perf_counter() - started, data.info.get("seconds_total", 0.0))
-    info = {"settings": _jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}
+    info = {"settings": jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}
     value, times = None, (0.0, *run.quarters())  # the gradients' times
     for r in range(hs.augment_rounds + 1):
         last = r == hs.augment_rounds
@@ -179,9 +180,3 @@ def model_based(run: Run, settings: EnsembleSettings) -> Fitted:
                       tag=None if work_dir is None else work_dir / "value_mb")
     info = dict(ensemble.info, collect_seconds=collect_s, solve_seconds=time.perf_counter() - t0)
     return Fitted(value, None, info, policy={"method": "ham-ca", "options": {}})
-
-
-def _jsonable(x):
-    from safe_gym.certificate import _jsonable as jsonable
-
-    return jsonable(x)

@@ -16,13 +16,13 @@ from reach.ham_nn import HamNNSettings
 from safe_gym._version import __version__
 from safe_gym.binding import env_parameters, problem_data
 from safe_gym.blackbox import EnvBlackBox
-from safe_gym.certificate import Certificate, _jsonable
+from safe_gym.certificate import Certificate
 from safe_gym.contract import missing_problem, visited_transitions
 from safe_gym.estimators import HamCA, HamNN, Sampled, as_estimator
 from safe_gym.fitting import Run
 from safe_gym.problem import problem_from_env
 from safe_gym.solvers import DeepReachSolver, GridSolver, as_solver
-from safe_gym.validate import env_instance, integer, number
+from safe_gym.validate import env_instance, integer, jsonable, number
 from safe_gym.verification import VerifySettings
 from safe_gym.verification import verify as verified_copy
 
@@ -82,7 +82,7 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
         **({"env_identity": env.unwrapped.black_box_identity()}
            if hasattr(env.unwrapped, "black_box_identity") else {}),
         "method": estimator.name, **solver.provenance(), "horizon": horizon,
-        "solver_info": _jsonable(fitted.value.info), "seed": seed,
+        "solver_info": jsonable(fitted.value.info), "seed": seed,
         "ham_nn": fitted.info if estimator.name != "mb" else None,
         **({"mb": fitted.info} if estimator.name == "mb" else {}), "package_version": __version__,
         "torch_version": torch.__version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),

@@ -24,7 +24,7 @@ import torch
 from reach import ReachProblem
 from reach.deepreach import DeepReachSettings, train_value
 from reach.grid import Grid, SolverSettings, solve
-from safe_gym.validate import integer
+from safe_gym.validate import integer, jsonable
 
 __all__ = ["SOLVERS", "DeepReachSolver", "GridSolver", "as_solver"]
 
@@ -54,6 +54,8 @@ class GridSolver:
             for i, n in enumerate(self.shape):
                 integer(f"grid_shape[{i}] (nodes)", n, low=3)
             object.__setattr__(self, "shape", tuple(int(n) for n in self.shape))
+        if self.settings is None:
+            SolverSettings.with_accuracy(self.accuracy)  # an unknown accuracy fails here, before any query
 
     def prepare(self, env, problem: ReachProblem) -> GridSolver:
         """This solver with its shape resolved for ``problem`` and its memory checked."""
@@ -108,9 +110,7 @@ class DeepReachSolver:
                            flows=flows)
 
     def provenance(self) -> dict:
-        from safe_gym.certificate import _jsonable
-
-        return {"solver": "deepreach", "grid_shape": None, "deepreach": _jsonable(self.settings.__dict__)}
+        return {"solver": "deepreach", "grid_shape": None, "deepreach": jsonable(self.settings.__dict__)}
 
 
 SOLVERS = {"grid": GridSolver, "deepreach": DeepReachSolver}

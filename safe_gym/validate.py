@@ -7,6 +7,7 @@ number is refused in one line instead of failing, or silently doing nothing, lat
 
 from __future__ import annotations
 
+import json
 import math
 import numbers
 
@@ -71,3 +72,8 @@ def _interval(low, high, low_open, high_open) -> str:
     if low is None:
         return f"{'<' if high_open else '<='} {high}"
     return f"in {'(' if low_open else '['}{low}, {high}{')' if high_open else ']'}"
+
+
+def jsonable(obj):
+    """obj as plain JSON data (what json.dumps cannot write, by its repr)."""
+    return json.loads(json.dumps(obj, default=repr))

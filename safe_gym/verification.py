@@ -342,6 +342,8 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
         raise TypeError(f"settings must be a VerifySettings, got {type(settings).__name__}")
     if not isinstance(cert, Certificate):
         raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
+    env_instance("env", env)
+    as_executor(backend)  # an unknown backend fails before the binding and the rollouts
     cert = cert.copy(env)  # verified as a copy bound to env: the caller's certificate stays as it was
     n_samples, epsilons, beta, rule, seed, hold, falls, guard = (
         settings.n_samples, settings.epsilons, settings.beta, settings.rule, settings.seed, settings.hold,

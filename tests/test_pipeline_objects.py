@@ -80,6 +80,14 @@ def test_objects_are_refused_with_what_is_available():
         Sampled(n_controls=0)
     with pytest.raises(TypeError, match="DeepReachSettings"):
         DeepReachSolver({"width": 64})
+    with pytest.raises(ValueError, match="accuracy must be one of"):
+        GridSolver(SHAPE, accuracy="extreme")  # when made: not after a learned estimator's data
+
+
+def test_verify_refuses_an_unknown_backend_before_any_rollout(bicycle):
+    cert = safe_gym.compute_certificate(bicycle, solver=GridSolver(SHAPE), verify=False, progress=False)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        safe_gym.verify(cert, bicycle, safe_gym.VerifySettings(n_samples=30_000), backend="threads", progress=False)
 
 
 def test_settings_stand_for_their_objects():
