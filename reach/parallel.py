@@ -34,7 +34,8 @@ class Ray:
     max_retries: int = 3
 
     def __post_init__(self):
-        if self.workers is not None and (not isinstance(self.workers, int) or self.workers < 1):
+        if self.workers is not None and (isinstance(self.workers, bool) or not isinstance(self.workers, int)
+                                         or self.workers < 1):
             raise ValueError(f"workers must be a positive integer or None, got {self.workers!r}")
         if not isinstance(self.max_retries, int) or self.max_retries < 0:
             raise ValueError(f"max_retries must be a non-negative integer, got {self.max_retries!r}")

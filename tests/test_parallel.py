@@ -113,5 +113,6 @@ def test_shards_run_in_process_in_order_and_backends_are_named():
     assert as_executor("local") is None and as_executor("ray") == Ray()
     with pytest.raises(ValueError, match="backend must be one of"):
         as_executor("threads")
-    with pytest.raises(ValueError, match="workers must be a positive integer"):
-        Ray(workers=0)
+    for bad in (0, True, 1.5):  # a bool is an int to Python, not a count of workers
+        with pytest.raises(ValueError, match="workers must be a positive integer"):
+            Ray(workers=bad)
