@@ -11,7 +11,8 @@ further down their tail. For each grid: ``compute_certificate`` (Ham-CA, unverif
 largest N's rollouts once (seed 0, the safe action held one 50 ms control period), and delta and
 mu from their first N for every N asked; beside them the share of the env's starts from which a
 full-lock turning circle keeps 2.5 m + delta from the obstacle's centre (``bench/filter.py``'s
-bound on the goals of any filter that keeps V >= delta).
+bound on the goals of any filter that keeps V >= delta). An N too small to certify an epsilon at all
+(23,015 at 1e-3) reads delta = inf there: nothing certified.
 """
 
 from __future__ import annotations
@@ -81,6 +82,8 @@ def main() -> None:
     ap.add_argument("--samples", nargs="+", type=int, default=[30_000, 100_000, 300_000])
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if min(args.samples) < 1:
+        ap.error(f"--samples must be positive counts, got {args.samples}")
     torch.set_num_threads(args.threads)
     result = [one(tuple(int(n) for n in g.split("x")), sorted(args.samples)) for g in args.grids]
     meta = dict(command=_report.command(), machine=_report.machine())

@@ -92,6 +92,8 @@ def main() -> None:
     ap.add_argument("--work-dir", default=None)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
+    if args.episodes < 1 or args.depth < 1:
+        ap.error("--episodes and --depth must be positive")
     torch.set_num_threads(args.threads)
     grid = tuple(int(n) for n in args.grid.split("x"))
     env = gym.make("safe_gym/Bicycle-v0", max_episode_steps=600)  # 30 s
