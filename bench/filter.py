@@ -87,7 +87,8 @@ def pursue(env, agent, episodes, label):
             goals += 1
             times.append(n * env.unwrapped.dt)
     return {"label": label, "episodes": episodes, "failures": failures, "goal_rate": goals / episodes,
-            "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps}
+            "goal_seconds": float(np.mean(times)) if times else None, "interventions_per_step": interventions / steps,
+            "steps": steps}
 
 
 def circle_clear(x, y, heading, clearance: float) -> np.ndarray:

@@ -1,21 +1,20 @@
-"""What an obstacle-blind pursuer needs besides safety: a study of the bicycle's goals under a filter.
+"""The goals of an obstacle-blind pursuer under the bicycle's filter, against the generic rules.
 
-    python bench/pursuit_liveness.py --episodes 20
-    python bench/pursuit_liveness.py --grid 11x11x11x11x11 --samples 30000 --episodes 20
+    python bench/pursuit_liveness.py
+    python bench/pursuit_liveness.py --episodes 20 --work-dir runs/liveness
 
-The default filter admits the pursuer until only braking keeps V >= delta; a car with no reverse
-gear that brakes in front of the obstacle stays there (bench/filter.py: 0 % goals). This study
-tries the opposite order on the same certificate, as an experiment, not a package rule:
+The generic rules (``Lookahead(depth=2)``, ``NearestAdmissible()``: what an env without a
+preset gets) admit the pursuer until only braking keeps V >= delta; a car with no reverse gear
+that brakes in front of the obstacle stays there (0 % goals). The bicycle's preset
+(``safe_gym.filters.PRESETS["safe_gym/Bicycle-v0"]``, what ``SafetyFilterWrapper(env, cert)``
+uses on it) refuses the pursuer while a full-lock turn held for the next 2 m still keeps V >=
+delta (``KeepsMoving``) and turns rather than brakes (``NearestAdmissible(weights=(10, 1))``).
 
-- admission by a look-ahead whose continuations are full-lock steering holds at constant speed
-  (``Lookahead(depth, candidates=[[0, -2], [0, 2]])``): the agent's action is refused as soon as
-  steering alone, held ``depth`` periods, would leave V >= delta, which is earlier than braking;
-- an intervention that changes the throttle only where no steering does (``SteerFirst`` below:
-  the agent's throttle with the steering rates nearest the agent's first, then throttles further
-  from the agent's, the certificate's action where none is admitted).
-
-The certificate: Ham-CA on ``--grid``, verified with ``--samples`` rollouts (delta at 1e-3,
-bench/delta_samples.py). ``--work-dir`` keeps it, so that a rerun reads it back.
+Two certificates: ``compute_certificate(env)`` on its defaults (Ham-CA, 11^5, verified with
+30,000 rollouts), and Ham-CA on ``--grid`` verified with ``--samples`` rollouts (the lower
+delta that bench/delta_samples.py measures). ``--work-dir`` keeps the second, so that a rerun
+reads it back. The share of starts that can get round at all (a full-lock circle clear of the
+obstacle by delta, bench/filter.py's ``feasible_share``) is beside each.
 """
 
 from __future__ import annotations
@@ -25,42 +24,9 @@ import time
 from pathlib import Path
 
 import _report
-import numpy as np
 import torch
 
 SPEEDS = (2.0, 4.0)
-
-
-class SteerFirst:
-    """An intervention rule (safe_gym.filters' protocol) for a car: throttle changes dearer
-    than any steering change, so the filter turns before it brakes."""
-
-    predicts = True
-
-    def __init__(self, nodes: int = 9) -> None:
-        self.nodes = nodes
-
-    def check(self, look) -> None:
-        from safe_gym.filters import CertificateAction
-
-        self.fallback = CertificateAction()
-        space = look.env.action_space
-        self._low, self._high = space.low.astype(np.float64), space.high.astype(np.float64)
-
-    def action(self, look, moment) -> np.ndarray:
-        agent = moment.agent.astype(np.float64)
-        a = np.unique(np.append(np.linspace(self._low[0], self._high[0], self.nodes), agent[0]))
-        w = np.unique(np.append(np.linspace(self._low[1], self._high[1], self.nodes), agent[1]))
-        grid = np.stack([g.ravel() for g in np.meshgrid(a, w, indexing="ij")], 1)
-        grid = grid[np.lexsort((np.abs(grid[:, 1] - agent[1]), np.round(np.abs(grid[:, 0] - agent[0]), 9)))]
-        k = look.admit.first_admitted(look, moment, grid)
-        return grid[k].copy() if k is not None else self.fallback.action(look, moment)
-
-    def reset(self) -> None:
-        pass
-
-    def passed(self) -> None:
-        pass
 
 
 def certificate(env, grid, samples, work_dir):
@@ -77,53 +43,80 @@ def certificate(env, grid, samples, work_dir):
     return cert, time.perf_counter() - start
 
 
-def main() -> None:
+RULES = ("generic rules", "the bicycle's preset")
+
+
+def row(job) -> dict:
+    """One row, in a worker: the pursuer at ``speed`` through ``rules`` on the certificate at ``path``."""
     import gymnasium as gym
-    from filter import pursue, pursuer
+    from filter import feasible_share, pursue, pursuer
 
     import safe_gym
-    from safe_gym.filters import Lookahead
+    from safe_gym.filters import Lookahead, NearestAdmissible
+
+    path, cert_name, speed, rules, episodes = job
+    torch.set_num_threads(1)
+    env = gym.make("safe_gym/Bicycle-v0", max_episode_steps=600)  # 30 s
+    cert = safe_gym.Certificate.load(path, env)
+    kw = {"admit": Lookahead(), "intervene": NearestAdmissible()} if rules == RULES[0] else {}
+    start = time.perf_counter()
+    filtered = safe_gym.SafetyFilterWrapper(env, cert, **kw)
+    out = pursue(filtered, pursuer(env, speed), episodes, f"{speed:g} m/s, {rules}")
+    return dict(out, certificate=cert_name, threshold=cert.threshold, feasible=feasible_share(cert.threshold),
+                seconds=time.perf_counter() - start)
+
+
+def main() -> None:
+    import tempfile
+    from concurrent.futures import ProcessPoolExecutor
+
+    import gymnasium as gym
+
+    import safe_gym
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", default="21x21x11x21x7")
     ap.add_argument("--samples", type=int, default=300_000)
-    ap.add_argument("--depth", type=int, default=20, help="control periods of the steering holds")
-    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--work-dir", default=None)
-    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--processes", type=int, default=2, help="rows run side by side, one thread each")
     args = ap.parse_args()
-    if args.episodes < 1 or args.depth < 1:
-        ap.error("--episodes and --depth must be positive")
-    torch.set_num_threads(args.threads)
+    if args.episodes < 1 or args.samples < 1 or args.processes < 1:
+        ap.error("--episodes, --samples and --processes must be positive")
+    torch.set_num_threads(args.processes)
     grid = tuple(int(n) for n in args.grid.split("x"))
-    env = gym.make("safe_gym/Bicycle-v0", max_episode_steps=600)  # 30 s
-    cert, certify_s = certificate(env, grid, args.samples, args.work_dir)
-    holds = [[0.0, float(env.action_space.low[1])], [0.0, float(env.action_space.high[1])]]
-    rules = {"defaults": {}, f"steer first, {args.depth}-period steering holds":
-             {"admit": Lookahead(depth=args.depth, candidates=holds), "intervene": SteerFirst()}}
-    rows = []
-    for speed in SPEEDS:
-        for name, kw in rules.items():
-            start = time.perf_counter()
-            row = pursue(safe_gym.SafetyFilterWrapper(env, cert, **kw), pursuer(env, speed), args.episodes,
-                         f"pursuit at {speed:g} m/s, {name}")
-            rows.append(dict(row, seconds=time.perf_counter() - start))
-            print(rows[-1], flush=True)
+    env = gym.make("safe_gym/Bicycle-v0", max_episode_steps=600)
+    start = time.perf_counter()
+    default = safe_gym.compute_certificate(env, progress=False)
+    certs = {"compute_certificate(env)": (default, time.perf_counter() - start),
+             f"{args.grid}, {args.samples:,} rollouts": certificate(env, grid, args.samples, args.work_dir)}
+    with tempfile.TemporaryDirectory() as tmp:
+        paths = {}
+        for i, (name, (cert, _)) in enumerate(certs.items()):
+            paths[name] = Path(tmp) / f"cert{i}"
+            cert.save(paths[name])
+        jobs = [(str(paths[name]), name, speed, rules, args.episodes)
+                for name in certs for speed in SPEEDS for rules in RULES]
+        with ProcessPoolExecutor(args.processes) as pool:
+            rows = []
+            for r in pool.map(row, jobs):
+                rows.append(r)
+                print(r, flush=True)
     meta = dict(command=_report.command(), machine=_report.machine())
-    lines = ["## Goals of an obstacle-blind pursuer: the default filter against a steer-first experiment", "",
-             f"`{meta['command']}`, {meta['machine']['date']} ({meta['machine']['cpu']}, "
-             f"{meta['machine']['torch_threads']} threads). Certificate: Ham-CA on {args.grid}, verified with "
-             f"{args.samples:,} rollouts: delta(1e-3) = {cert.threshold:.4f} ({certify_s:.0f} s; 0: read back). "
-             f"The env's starts, seeds 0 to {args.episodes - 1}, 30 s at most.", "",
-             "| agent, filter | failures | goals | time to goal (s) | interventions / step | run (s) |",
-             "|---|---|---|---|---|---|"]
+    lines = ["## Goals of an obstacle-blind pursuer: the bicycle's filter against the generic rules", "",
+             f"`{meta['command']}`, {meta['machine']['date']} ({meta['machine']['cpu']}, {args.processes} rows "
+             f"side by side, one thread each). The env's starts, seeds 0 to {args.episodes - 1}, 30 s at most. "
+             "Certificates: " + "; ".join(f"{k}: delta(1e-3) = {c.threshold:.4f} ({s:.0f} s; 0: read back)"
+                                          for k, (c, s) in certs.items()) + ".", "",
+             "| certificate | pursuer, filter | failures | goals | starts that can get round | time to goal (s) | "
+             "interventions / step | ms / step | run (s) |", "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         goal_s = "" if r["goal_seconds"] is None else f"{r['goal_seconds']:.1f}"
-        lines.append(f"| {r['label']} | {r['failures']} | {100 * r['goal_rate']:.0f} % | {goal_s} | "
-                     f"{r['interventions_per_step']:.3f} | {r['seconds']:.0f} |")
+        lines.append(f"| {r['certificate']} | {r['label']} | {r['failures']} | {100 * r['goal_rate']:.0f} % | "
+                     f"{100 * r['feasible']:.0f} % | {goal_s} | {r['interventions_per_step']:.3f} | "
+                     f"{1000 * r['seconds'] / max(1, r['steps']):.1f} | {r['seconds']:.0f} |")
     page = "\n".join(lines + [""])
-    _report.write("pursuit_liveness", dict(meta, grid=args.grid, samples=args.samples, depth=args.depth,
-                                           threshold=cert.threshold, rows=rows), page)
+    _report.write("pursuit_liveness", dict(meta, grid=args.grid, samples=args.samples, rows=rows), page)
     print(page)
 
 

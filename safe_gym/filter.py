@@ -32,7 +32,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     the certificate's own safe action only where none is. Where it cannot predict, it
     intervenes when V now is below the threshold (``ValueCheck``) with the certificate's
     action. An env with a preset uses it: its own ``filter_preset`` (an adapted env's) or the one
-    ``safe_gym.filters.PRESETS`` holds for its id (the quadruped's, the parking lot's).
+    ``safe_gym.filters.PRESETS`` holds for its id (the bicycle's, the quadruped's, the parking lot's).
 
     threshold:  default: the certificate's verified delta. An unverified certificate gets an
                 ``UnverifiedCertificateWarning`` and ``UNVERIFIED_MARGIN`` in its place.

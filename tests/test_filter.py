@@ -12,6 +12,7 @@ from safe_gym.filters import (
     UNVERIFIED_MARGIN,
     CertificateAction,
     InterventionPenalty,
+    KeepsMoving,
     Lookahead,
     NearestAdmissible,
     OutsideBox,
@@ -27,7 +28,8 @@ VALUE = {"admit": ValueCheck(), "intervene": CertificateAction()}  # the paper's
 
 
 def wrapped(cert, **kw):
-    return SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, **kw)
+    """The bicycle without its id, so without its preset: the rules any env gets by default."""
+    return SafetyFilterWrapper(gym.wrappers.TimeLimit(BicycleEnv(), 200), cert, **kw)
 
 
 def v_at(cert, x):
@@ -121,12 +123,14 @@ def test_value_check_replaces_actions_below_the_threshold(small_certificate):
 
 def test_nearest_admissible_is_the_admissible_action_nearest_to_the_agents(small_certificate):
     """Brute force through the equations, depth 1: the applied action keeps V ahead at the
-    threshold, no grid control that does is nearer the agent's than the grid's nearest, and the
-    applied one lies on the segment from the agent's action to it, nearer."""
+    threshold, no grid control that does (5 per axis, and the agent's own value on each axis)
+    is nearer the agent's than the grid's nearest, and the applied one lies on the segment
+    from the agent's action to it, nearer."""
     cert = small_certificate
     state, agent = np.array([-3.3, -0.6, 2.0, 0.1, 0.0]), np.array([2.0, 0.3])
     threshold = v_at(cert, simulate(state, agent, 0.05)) + 0.02  # the agent is refused by 2 cm
-    grid = np.array([[a, w] for a in np.linspace(-2, 2, 5) for w in np.linspace(-2, 2, 5)])
+    axes = [np.union1d(np.linspace(-2, 2, 5), [a]) for a in agent.astype(np.float32).astype(np.float64)]
+    grid = np.array([[a, w] for a in axes[0] for w in axes[1]])
     ok = [u for u in grid if v_at(cert, simulate(state, u, 0.05)) >= threshold]
     assert ok and len(ok) < len(grid)
     nearest = min(ok, key=lambda u: np.linalg.norm((u - agent) / 4.0))
@@ -591,9 +595,11 @@ def test_an_envs_preset_is_its_default_and_any_rule_given_turns_it_off(small_cer
     from safe_gym.filters import PRESETS
 
     assert set(PRESETS["safe_gym/Quadruped-v0"]()) == {"admit", "intervene", "outside"}
+    own = SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate)
+    assert isinstance(own.admit, KeepsMoving) and own.intervene.weights == (10.0, 1.0)  # the bicycle's own
     monkeypatch.setitem(PRESETS, "safe_gym/Bicycle-v0", lambda: {"admit": Lookahead(3, "any"),
                                                                  "intervene": SafestHold(), "outside": "pass"})
-    env = wrapped(small_certificate)
+    env = SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), small_certificate)
     assert (env.admit.depth, env.admit.continuations, env.outside.rule) == (3, "any", "pass")
     assert isinstance(env.intervene, SafestHold)
     mine = wrapped(small_certificate, admit=Lookahead(1))
@@ -606,3 +612,97 @@ def test_a_rule_that_is_not_a_rule_is_refused_by_name(small_certificate):
         SafetyFilterWrapper(env, small_certificate, admit="lookahead")
     with pytest.raises(TypeError, match=r"intervene= takes a rule of safe_gym.filters"):
         SafetyFilterWrapper(env, small_certificate, intervene=lambda look: None)
+
+
+HOLDS = [[0.0, -2.0], [0.0, 2.0]]  # full-lock turns at constant speed
+
+
+def way_out(cert, x, periods):
+    """The best of the two full-lock holds' worst V over ``periods`` periods, through the equations."""
+    return max(worst_held(cert, x, u, periods) for u in HOLDS)
+
+
+def test_keeps_moving_scores_the_best_holds_worst_value_after_the_step(small_certificate):
+    cert = small_certificate
+    state, agent = np.array([-4.2, 0.3, 2.0, 0.0, 0.0]), np.array([1.0, 0.0])
+    ahead = simulate(state, agent, 0.05)
+    expected = min(v_at(cert, ahead), way_out(cert, ahead, 10))  # 0.5 s: 10 periods
+    threshold = expected - 0.01
+    env = wrapped(cert, threshold=threshold, admit=KeepsMoving(HOLDS, seconds=0.5))
+    env.reset(options={"state": state})
+    info = env.step(agent.astype(np.float32))[4]["safety"]
+    assert not info["intervened"]
+    env.reset(options={"state": state})
+    assert env.admit.score(env.look, moment_at(env, state, agent), agent)[0] == pytest.approx(expected, abs=1e-5)
+    strict = wrapped(cert, threshold=expected + 0.01, admit=KeepsMoving(HOLDS, seconds=0.5))
+    strict.reset(options={"state": state})
+    assert strict.step(agent.astype(np.float32))[4]["safety"]["intervened"]  # 1 cm short of a way out: refused
+
+
+def moment_at(env, state, agent):
+    from safe_gym.filters.foresight import Moment
+
+    x = np.asarray(state, dtype=np.float64)
+    return Moment(x, x, env.certificate.value_at(x), x, np.asarray(agent, dtype=np.float32))
+
+
+def test_keeps_moving_is_stricter_than_its_safety_rule_and_its_hold_lasts_its_seconds(small_certificate):
+    cert = small_certificate
+    state, agent = np.array([-3.9, 0.0, 2.0, 0.0, 0.0]), np.array([2.0, 0.0])
+    seconds = lambda x: 2.0 / max(float(x[2]), 0.5)  # noqa: E731 - 2 m of road: 20 periods at 2 m/s
+    rule = KeepsMoving(HOLDS, seconds=seconds)
+    env = wrapped(cert, admit=rule, threshold=0.2)
+    env.reset(options={"state": state})
+    score, _ = env.admit.score(env.look, moment_at(env, state, agent), agent)
+    safety, _ = env.admit.safety.score(env.look, moment_at(env, state, agent), agent)
+    ahead = simulate(state, agent, 0.05)
+    assert score == pytest.approx(min(safety, way_out(cert, ahead, 20)), abs=1e-5) and score <= safety
+
+
+def test_the_bicycles_filter_turns_before_it_brakes(small_certificate):
+    """Heading for the obstacle, refused because no turn would keep a way out after the agent's
+    step: the filter keeps the agent's throttle and changes the steering, where a turn does."""
+    cert = small_certificate
+    env = SafetyFilterWrapper(gym.make("safe_gym/Bicycle-v0"), cert, threshold=0.2)
+    for x in np.linspace(-4.5, -3.0, 16):
+        env.reset(options={"state": [x, 0.2, 2.0, 0.0, 0.0]})
+        info = env.step(np.float32([1.0, 0.0]))[4]["safety"]
+        if info["intervened"]:
+            break
+    assert info["intervened"], "the agent drove on to the obstacle unrefused"
+    applied = info["applied_action"]
+    assert applied[0] == pytest.approx(1.0) and abs(applied[1]) > 0  # the throttle kept, a turn
+    env.reset(options={"state": [x, 0.2, 2.0, 0.0, 0.0]})
+    assert env.admit.score(env.look, moment_at(env, env.unwrapped.state, applied), applied)[0] >= 0.2
+
+
+def test_a_fallback_that_judges_by_its_own_rule_tries_the_agents_action_first(small_certificate):
+    """Where nothing keeps a way out, the fallback (the safety rule alone) lets the agent's
+    action through if that rule admits it."""
+    cert = small_certificate
+    state, agent = np.array([-3.9, 0.0, 2.0, 0.0, 0.0]), np.float32([1.0, 0.0])
+    rule = KeepsMoving(HOLDS, seconds=3.0)
+    safety = Lookahead()
+    env = wrapped(cert, threshold=0.05, admit=rule,
+                  intervene=NearestAdmissible(candidates=[[0.0, 0.0]], fallback=NearestAdmissible(
+                      candidates=[[-2.0, 0.0]], admit=safety)))
+    env.reset(options={"state": state})
+    m = moment_at(env, state, agent)
+    assert env.admit.first_admitted(env.look, m, np.array([[0.0, 0.0]])) is None  # no way out
+    assert safety.score(env.look, m, agent)[0] >= 0.05  # and yet safe
+    info = env.step(agent)[4]["safety"]
+    assert info["intervened"] and np.array_equal(info["applied_action"], agent)
+
+
+def test_bad_liveness_rules_and_weights(small_certificate):
+    with pytest.raises(ValueError, match="holds must be"):
+        KeepsMoving([0.0, 2.0], seconds=1.0)
+    with pytest.raises(ValueError, match="seconds must be"):
+        KeepsMoving(HOLDS, seconds=-1.0)
+    with pytest.raises(ValueError, match="safety= takes a Lookahead"):
+        KeepsMoving(HOLDS, seconds=1.0, safety=ValueCheck())
+    with pytest.raises(ValueError, match="admit= takes a rule that predicts"):
+        NearestAdmissible(admit=ValueCheck())
+    for weights in ([1.0], [1.0, 0.0], [1.0, math.nan]):
+        with pytest.raises(ValueError, match="weights must be 2 positive numbers"):
+            wrapped(small_certificate, intervene=NearestAdmissible(weights=weights))

@@ -7,6 +7,7 @@ import warnings
 
 from safe_gym.filters.admit import Lookahead, ValueCheck
 from safe_gym.filters.intervene import CertificateAction, NearestAdmissible
+from safe_gym.filters.liveness import KeepsMoving
 from safe_gym.filters.prefer import PreferredHold
 
 __all__ = ["PRESETS", "UNVERIFIED_MARGIN", "UnverifiedCertificateWarning", "completed", "default_threshold",
@@ -45,6 +46,27 @@ def _quadruped() -> dict:
             "outside": "clip"}
 
 
+def _two_metres(state) -> float:
+    """Seconds the bicycle's speed takes to drive 2 m (4 s at most, below 0.5 m/s)."""
+    return min(4.0, 2.0 / max(float(state[2]), 0.5))
+
+
+def _bicycle() -> dict:
+    """The bicycle's filter: a car with no reverse gear that brakes to a stop facing the obstacle
+    is stuck there, so the agent is refused while a full-lock turn at constant speed, held for
+    the next 2 m, still keeps V at the threshold (``KeepsMoving``; 2 m: over 4 m the turn does
+    not fit between the obstacle and the box's edge, and the car is pushed out of the arena),
+    and the filter then turns rather than brakes (a throttle change weighs ten times a steering
+    change). Where no turn keeps a way out, the nearest action the default look-ahead admits,
+    the agent's own first. bench/pursuit_liveness.py measures it against the defaults."""
+    holds = [[0.0, -2.0], [0.0, 2.0]]
+    safety = Lookahead()
+    return {"admit": KeepsMoving(holds, seconds=_two_metres, safety=safety),
+            "intervene": NearestAdmissible(per_axis=9, refine=0, weights=(10.0, 1.0),
+                                           fallback=NearestAdmissible(per_axis=9, refine=0, weights=(10.0, 1.0),
+                                                                      admit=safety))}
+
+
 def _parking() -> dict:
     """highway-env's parking lot: a 3-period look-ahead. Its control period is 0.2 s, in which
     full throttle changes the speed by 1 m/s; two periods notice too late that a car reversing
@@ -54,7 +76,7 @@ def _parking() -> dict:
 
 
 # env id -> a function returning its rules {"admit", "intervene", "outside"}.
-PRESETS = {"safe_gym/Quadruped-v0": _quadruped, "safe_gym/Parking-v0": _parking}
+PRESETS = {"safe_gym/Quadruped-v0": _quadruped, "safe_gym/Parking-v0": _parking, "safe_gym/Bicycle-v0": _bicycle}
 
 
 def preset(env) -> dict:

@@ -63,6 +63,12 @@ class Foresight:
             self.path = "copies" if self._box is not None else None
 
     @property
+    def period(self) -> float:
+        """Seconds of one control period (the env's ``dt``, else the black box's step)."""
+        dt = getattr(self.env.unwrapped, "dt", None)
+        return float(dt if dt is not None else getattr(self._box, "dt", None) or 1.0)
+
+    @property
     def can_predict(self) -> bool:
         return self.path is not None
 

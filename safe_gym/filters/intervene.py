@@ -58,14 +58,17 @@ class CertificateAction:
 class NearestAdmissible:
     """The admissible action nearest to the agent's: the least the filter can change.
 
-    Admissible: the admission rule scores it at the bar (for a look-ahead, V ahead stays
-    at the threshold). Among ``candidates`` (default: ``per_axis`` points on each axis of
-    the control box, its corners and centre among them, and the certificate's own
-    candidates) the admissible one nearest to the agent's action (Euclidean distance, each
-    control coordinate over the box's width), then along the segment from the agent's
-    action to it the admissible point nearest to the agent's (``refine`` points, one
-    batched prediction). Where no candidate is admissible: ``fallback`` (default: the
-    certificate's action).
+    Admissible: the admission rule (``admit``, default: the filter's own) scores it at the
+    bar (for a look-ahead, V ahead stays at the threshold). Among ``candidates`` (default:
+    ``per_axis`` points on each axis of the control box, its corners and centre among them,
+    the agent's own value on each axis, and the certificate's own candidates) the admissible
+    one nearest to the agent's action (Euclidean distance, each control coordinate over the
+    box's width and times its ``weights``: a weight of 10 on a car's throttle makes the filter
+    turn before it brakes), then along the segment from the agent's action to it the
+    admissible point nearest to the agent's (``refine`` points, one batched prediction). Where
+    no candidate is admissible: ``fallback`` (default: the certificate's action). Given its
+    own ``admit``, the rule tries the agent's action first (a fallback that judges by a
+    weaker rule than the filter's may let it through).
 
     Ties (a goal straight behind the obstacle, where turning left and right are equally
     far from driving straight on) go to the candidate nearest the control this rule applied
@@ -75,10 +78,14 @@ class NearestAdmissible:
 
     predicts = True
 
-    def __init__(self, candidates=None, per_axis: int = 5, refine: int = 8, fallback=None) -> None:
+    def __init__(self, candidates=None, per_axis: int = 5, refine: int = 8, fallback=None, weights=None,
+                 admit=None) -> None:
         self.given, self.per_axis = candidates, integer("per_axis", per_axis, low=2)
         self.refine = integer("refine (points on the segment)", refine, low=0)
         self.fallback = fallback or CertificateAction()
+        self.weights, self.admit = weights, admit
+        if admit is not None and not getattr(admit, "predicts", False):
+            raise ValueError("admit= takes a rule that predicts (a Lookahead): the candidates are judged ahead")
         self._last = None
 
     def check(self, look) -> None:
@@ -94,20 +101,25 @@ class NearestAdmissible:
             grid = np.array(list(itertools.product(*axes)))
             if look.candidates is not None:
                 grid = np.unique(np.concatenate([grid, look.candidates]), axis=0)
-        self._grid, self._scale = grid, np.where(high > low, high - low, 1.0)
+        weights = np.ones(space.shape) if self.weights is None else np.asarray(self.weights, dtype=np.float64)
+        if weights.shape != space.shape or not np.isfinite(weights).all() or (weights <= 0).any():
+            raise ValueError(f"weights must be {space.shape[0]} positive numbers, one per control, got "
+                             f"{self.weights!r}")
+        self._grid, self._scale = grid, np.where(high > low, high - low, 1.0) / weights
+        self._axes = None if self.given is not None else axes
         self.fallback.check(look)
 
     def action(self, look, moment) -> np.ndarray:
-        admit, agent = look.admit, moment.agent.astype(np.float64)
-        distance = np.round(np.linalg.norm((self._grid - agent) / self._scale, axis=1), 9)
-        side = np.zeros(len(self._grid)) if self._last is None else \
-            np.linalg.norm((self._grid - self._last) / self._scale, axis=1)
-        order = np.lexsort((np.arange(len(self._grid)), side, distance))  # nearest, then the side taken, then first
-        k = admit.first_admitted(look, moment, self._grid[order])
+        admit, agent = self.admit or look.admit, moment.agent.astype(np.float64)
+        grid = self._candidates(agent)
+        distance = np.round(np.linalg.norm((grid - agent) / self._scale, axis=1), 9)
+        side = np.zeros(len(grid)) if self._last is None else np.linalg.norm((grid - self._last) / self._scale, axis=1)
+        order = np.lexsort((np.arange(len(grid)), side, distance))  # nearest, then the side taken, then first
+        k = admit.first_admitted(look, moment, grid[order])
         if k is None:
             self._last = None
             return self.fallback.action(look, moment)
-        target = self._grid[order[k]]
+        target = grid[order[k]]
         if self.refine:
             t = np.arange(1, self.refine + 1) / (self.refine + 1)
             points = agent + t[:, None] * (target - agent)
@@ -117,6 +129,16 @@ class NearestAdmissible:
         self._last = target
         return target.copy()
 
+    def _candidates(self, agent: np.ndarray) -> np.ndarray:
+        """The candidates, the default grid's axes through the agent's own values: its own
+        action first where this rule judges by its own ``admit``, else left out (refused)."""
+        grid = self._grid
+        if self._axes is not None:
+            axes = [np.unique(np.append(axis, a)) for axis, a in zip(self._axes, agent)]
+            grid = np.unique(np.concatenate([np.array(list(itertools.product(*axes))), self._grid]), axis=0)
+            grid = grid[(grid != agent).any(1)]
+        return np.concatenate([agent[None], grid]) if self.admit is not None else grid
+
     def reset(self) -> None:
         self._last = None
         self.fallback.reset()
@@ -125,4 +147,7 @@ class NearestAdmissible:
         pass
 
     def __repr__(self) -> str:
-        return f"NearestAdmissible(per_axis={self.per_axis}, refine={self.refine}, fallback={self.fallback!r})"
+        weights = "" if self.weights is None else f", weights={list(self.weights)}"
+        admit = "" if self.admit is None else f", admit={self.admit!r}"
+        return (f"NearestAdmissible(per_axis={self.per_axis}, refine={self.refine}{weights}{admit}, "
+                f"fallback={self.fallback!r})")

@@ -1,0 +1,93 @@
+"""Admission that keeps a way round the obstacle open, not only a way to stop.
+
+A least-restrictive filter admits an agent that ignores the obstacle until only braking
+keeps V at the threshold. A car that brakes to a stop facing the obstacle, with no reverse
+gear, has no admissible way forward left: safe, and stuck for good (bench/filter.py: 0 %
+goals). ``KeepsMoving`` refuses the agent earlier, while a *way out* (a hold of one of
+``holds``, the bicycle's full-lock turns at constant speed) still keeps V at the threshold,
+so that the nearest admissible action is a turn and the car slides round the obstacle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from safe_gym.filters.admit import Lookahead
+
+__all__ = ["KeepsMoving"]
+
+
+class KeepsMoving:
+    """Admit an action when ``safety`` admits it (default ``Lookahead()``, the filter's
+    default rule, whose guarantee it keeps) and, one period after it, one of ``holds``
+    [K, m] held for ``seconds`` keeps V >= the threshold at the end of each control period.
+
+    ``seconds``: a number, or a function of the state now (the bicycle's preset: the time
+    its speed takes to drive 2 m, so that the way out is judged over the same stretch of road
+    at any speed). Where no candidate keeps a way out, an intervention that judges by
+    ``safety`` alone (``NearestAdmissible(admit=...)`` as the fallback) takes over.
+    """
+
+    predicts = True
+    candidates = None  # the continuations of ``safety`` are the certificate's own
+
+    def __init__(self, holds, seconds, safety=None) -> None:
+        self.holds = np.asarray(holds, dtype=np.float64)
+        if self.holds.ndim != 2 or not len(self.holds) or not np.isfinite(self.holds).all():
+            raise ValueError(f"holds must be [K, m] finite controls, got {holds!r}")
+        if not callable(seconds) and not (isinstance(seconds, (int, float)) and seconds > 0):
+            raise ValueError(f"seconds must be a positive number or a function of the state, got {seconds!r}")
+        self.seconds, self.safety = seconds, safety or Lookahead()
+        if not getattr(self.safety, "predicts", False):
+            raise ValueError("safety= takes a Lookahead: the way out is predicted, so is the step before it")
+        self.margin = self.safety.margin
+
+    def bar(self, look) -> float:
+        return self.safety.bar(look)
+
+    def score(self, look, moment, action: np.ndarray) -> tuple[float, float]:
+        """(the smaller of the safety rule's score and the best hold's worst V, V one period ahead)."""
+        score, value = self.safety.score(look, moment, action)
+        if score < self.bar(look):
+            return score, value
+        snaps, _, _ = look.advance_batch([moment.snapshot], np.asarray(action, dtype=np.float64)[None])
+        return min(score, float(self.way_out(look, moment, snaps)[0])), value
+
+    def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
+        """The first of ``actions`` [K, m] that keeps a way out (all of them in one batch of
+        predictions) and that the safety rule admits (checked in order, one at a time)."""
+        snaps, states, failed = look.advance_batch([moment.snapshot] * len(actions), actions)
+        bar = self.bar(look)
+        ahead = look.judge_batch(states, failed)
+        live = np.full(len(actions), -np.inf)
+        near = np.flatnonzero(ahead >= bar)
+        if len(near):
+            live[near] = self.way_out(look, moment, _take(snaps, near))
+        for i in np.flatnonzero(np.minimum(ahead, live) >= bar):
+            if self.safety.first_admitted(look, moment, actions[i:i + 1]) is not None:
+                return int(i)
+        return None
+
+    def way_out(self, look, moment, snaps) -> np.ndarray:
+        """[B]: for each snapshot, the best over the holds of the worst V along the hold, judged
+        at the end of every control period (every one: judged at every other, the filter missed
+        the dip of V a turn passes through and let the bicycle into dead ends), in one batch."""
+        seconds = self.seconds(moment.state) if callable(self.seconds) else self.seconds
+        count, k = len(snaps), len(self.holds)
+        now = _take(snaps, np.repeat(np.arange(count), k))
+        controls = np.tile(self.holds, (count, 1))
+        states, failed = [], []
+        for _ in range(max(1, round(seconds / look.period))):
+            now, state, fail = look.advance_batch(now, controls)
+            states.append(state)
+            failed.append(fail)
+        worst = look.judge_batch(np.concatenate(states), np.concatenate(failed)).reshape(len(states), -1).min(0)
+        return worst.reshape(count, k).max(1)
+
+    def __repr__(self) -> str:
+        return f"KeepsMoving(holds={self.holds.tolist()}, seconds={self.seconds!r}, safety={self.safety!r})"
+
+
+def _take(snaps, index):
+    """Rows of a batch of snapshots: an array's, or a list's (full states)."""
+    return snaps[index] if isinstance(snaps, np.ndarray) else [snaps[i] for i in index]
