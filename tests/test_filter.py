@@ -627,13 +627,16 @@ def test_keeps_moving_scores_the_best_holds_worst_value_after_the_step(small_cer
     state, agent = np.array([-4.2, 0.3, 2.0, 0.0, 0.0]), np.array([1.0, 0.0])
     ahead = simulate(state, agent, 0.05)
     expected = min(v_at(cert, ahead), way_out(cert, ahead, 10))  # 0.5 s: 10 periods
+    first = min(v_at(cert, ahead), worst_held(cert, ahead, HOLDS[0], 10))
     threshold = expected - 0.01
     env = wrapped(cert, threshold=threshold, admit=KeepsMoving(HOLDS, seconds=0.5))
     env.reset(options={"state": state})
     info = env.step(agent.astype(np.float32))[4]["safety"]
     assert not info["intervened"]
     env.reset(options={"state": state})
-    assert env.admit.score(env.look, moment_at(env, state, agent), agent)[0] == pytest.approx(expected, abs=1e-5)
+    score = env.admit.score(env.look, moment_at(env, state, agent), agent)[0]
+    # the first hold alone where it keeps a way out (the one that did last goes first), else the best
+    assert score == pytest.approx(first if first >= threshold else expected, abs=1e-5)
     strict = wrapped(cert, threshold=expected + 0.01, admit=KeepsMoving(HOLDS, seconds=0.5))
     strict.reset(options={"state": state})
     assert strict.step(agent.astype(np.float32))[4]["safety"]["intervened"]  # 1 cm short of a way out: refused
@@ -647,16 +650,20 @@ def moment_at(env, state, agent):
 
 
 def test_keeps_moving_is_stricter_than_its_safety_rule_and_its_hold_lasts_its_seconds(small_certificate):
-    cert = small_certificate
-    state, agent = np.array([-3.9, 0.0, 2.0, 0.0, 0.0]), np.array([2.0, 0.0])
-    seconds = lambda x: 2.0 / max(float(x[2]), 0.5)  # noqa: E731 - 2 m of road: 20 periods at 2 m/s
-    rule = KeepsMoving(HOLDS, seconds=seconds)
-    env = wrapped(cert, admit=rule, threshold=0.2)
-    env.reset(options={"state": state})
-    score, _ = env.admit.score(env.look, moment_at(env, state, agent), agent)
-    safety, _ = env.admit.safety.score(env.look, moment_at(env, state, agent), agent)
+    """2 m of road at 2 m/s are 20 periods: a state whose turns keep V at 0.14 for 10 periods and
+    not for 20 is admitted over 1 m and refused over 2 m, and the safety rule alone admits it."""
+    cert, threshold = small_certificate, 0.14
+    state, agent = np.array([-4.3, 0.3, 2.0, 0.0, 0.0]), np.array([2.0, 0.0])
     ahead = simulate(state, agent, 0.05)
-    assert score == pytest.approx(min(safety, way_out(cert, ahead, 20)), abs=1e-5) and score <= safety
+    assert way_out(cert, ahead, 20) < threshold <= way_out(cert, ahead, 10)
+    for metres, refused in ((1.0, False), (2.0, True)):
+        rule = KeepsMoving(HOLDS, seconds=lambda x, m=metres: m / max(float(x[2]), 0.5))
+        env = wrapped(cert, admit=rule, threshold=threshold)
+        env.reset(options={"state": state})
+        moment = moment_at(env, state, agent)
+        score, _ = env.admit.score(env.look, moment, agent)
+        assert (score < threshold) == refused and env.admit.safety.score(env.look, moment, agent)[0] >= threshold
+        assert env.step(agent.astype(np.float32))[4]["safety"]["intervened"] == refused
 
 
 def test_the_bicycles_filter_turns_before_it_brakes(small_certificate):

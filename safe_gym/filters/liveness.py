@@ -41,6 +41,7 @@ class KeepsMoving:
         if not getattr(self.safety, "predicts", False):
             raise ValueError("safety= takes a Lookahead: the way out is predicted, so is the step before it")
         self.margin = self.safety.margin
+        self._hint = 0  # the hold that kept a way out last (tried first, alone, for the agent's action)
 
     def bar(self, look) -> float:
         return self.safety.bar(look)
@@ -51,7 +52,16 @@ class KeepsMoving:
         if score < self.bar(look):
             return score, value
         snaps, _, _ = look.advance_batch([moment.snapshot], np.asarray(action, dtype=np.float64)[None])
-        return min(score, float(self.way_out(look, moment, snaps)[0])), value
+        first = float(self.way_out(look, moment, snaps, [self._hint])[0])  # the hold that did last, alone
+        if first >= self.bar(look):
+            return min(score, first), value
+        others = [k for k in range(len(self.holds)) if k != self._hint]
+        if not others:
+            return min(score, first), value
+        best = self.way_out(look, moment, snaps, others, each=True)[0]
+        if best.max() >= self.bar(look):
+            self._hint = others[int(np.argmax(best))]
+        return min(score, max(first, float(best.max()))), value
 
     def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
         """The first of ``actions`` [K, m] that keeps a way out (all of them in one batch of
@@ -68,21 +78,23 @@ class KeepsMoving:
                 return int(i)
         return None
 
-    def way_out(self, look, moment, snaps) -> np.ndarray:
-        """[B]: for each snapshot, the best over the holds of the worst V along the hold, judged
-        at the end of every control period (every one: judged at every other, the filter missed
-        the dip of V a turn passes through and let the bicycle into dead ends), in one batch."""
+    def way_out(self, look, moment, snaps, holds=None, each: bool = False) -> np.ndarray:
+        """[B]: for each snapshot, the best over ``holds`` (indices; default all) of the worst V
+        along the hold ([B, K] each, with ``each``), judged at the end of every control period
+        (every one: judged at every other, the filter missed the dip of V a turn passes through
+        and let the bicycle into dead ends), in one batch."""
         seconds = self.seconds(moment.state) if callable(self.seconds) else self.seconds
-        count, k = len(snaps), len(self.holds)
+        chosen = self.holds if holds is None else self.holds[list(holds)]
+        count, k = len(snaps), len(chosen)
         now = _take(snaps, np.repeat(np.arange(count), k))
-        controls = np.tile(self.holds, (count, 1))
+        controls = np.tile(chosen, (count, 1))
         states, failed = [], []
         for _ in range(max(1, round(seconds / look.period))):
             now, state, fail = look.advance_batch(now, controls)
             states.append(state)
             failed.append(fail)
         worst = look.judge_batch(np.concatenate(states), np.concatenate(failed)).reshape(len(states), -1).min(0)
-        return worst.reshape(count, k).max(1)
+        return worst.reshape(count, k) if each else worst.reshape(count, k).max(1)
 
     def __repr__(self) -> str:
         return f"KeepsMoving(holds={self.holds.tolist()}, seconds={self.seconds!r}, safety={self.safety!r})"
