@@ -64,18 +64,21 @@ class KeepsMoving:
         return min(score, max(first, float(best.max()))), value
 
     def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
-        """The first of ``actions`` [K, m] that keeps a way out (all of them in one batch of
-        predictions) and that the safety rule admits (checked in order, one at a time)."""
+        """The first of ``actions`` [K, m] that keeps a way out and that the safety rule admits:
+        the first period of all of them in one prediction, then the holds of those it leaves
+        above the bar in blocks (the nearest 8, 24 more, the rest: an intervention asks this
+        of candidates nearest first, and the first block usually holds the answer), then the
+        safety rule for each that keeps a way out, in order."""
         snaps, states, failed = look.advance_batch([moment.snapshot] * len(actions), actions)
         bar = self.bar(look)
-        ahead = look.judge_batch(states, failed)
-        live = np.full(len(actions), -np.inf)
-        near = np.flatnonzero(ahead >= bar)
-        if len(near):
-            live[near] = self.way_out(look, moment, _take(snaps, near))
-        for i in np.flatnonzero(np.minimum(ahead, live) >= bar):
-            if self.safety.first_admitted(look, moment, actions[i:i + 1]) is not None:
-                return int(i)
+        near = np.flatnonzero(look.judge_batch(states, failed) >= bar)
+        for block in (near[:8], near[8:32], near[32:]):
+            if not len(block):
+                continue
+            live = block[self.way_out(look, moment, _take(snaps, block)) >= bar]
+            for i in live:
+                if self.safety.first_admitted(look, moment, actions[i:i + 1]) is not None:
+                    return int(i)
         return None
 
     def way_out(self, look, moment, snaps, holds=None, each: bool = False) -> np.ndarray:
