@@ -112,13 +112,13 @@ def feasible_share(clearance: float, draws: int = 200_000, seed: int = 0) -> flo
 
 
 def first_refusals(episodes: int) -> dict:
-    """The same circle test where the default filter first refuses the 2 m/s pursuer: a
-    least-restrictive filter lets the agent through until then, so a start with no clear circle
-    there has no way round left for any filter that acts no earlier (a later refusal, of a less
-    cautious admission rule, leaves less)."""
+    """The same circle test where the generic rules (``Lookahead()``, ``NearestAdmissible()``:
+    an env without a preset) first refuse the 2 m/s pursuer: a least-restrictive filter lets the
+    agent through until then, so a start with no clear circle there has no way round left for
+    any filter that acts no earlier (a later refusal, of a less cautious admission rule, leaves less)."""
     env = gym.make("safe_gym/Bicycle-v0")
     cert = safe_gym.compute_certificate(env, progress=False)
-    filtered = safe_gym.SafetyFilterWrapper(env, cert)
+    filtered = safe_gym.SafetyFilterWrapper(env, cert, admit=Lookahead(), intervene=NearestAdmissible())
     states = []
     for i in range(episodes):
         filtered.reset(seed=i)
@@ -245,9 +245,11 @@ def markdown(result) -> str:
         lines += ["", f"`{b['command']}`, {b['date']}. Bicycle: `compute_certificate(env)` on its defaults: "
                   f"Ham-CA on the {grid} grid, verified with "
                   f"{n:,} rollouts ({b['certify_seconds']:.0f} s in all): threshold delta(1e-3) = "
-                  f"{b['threshold']:.3g}, mu = {ver[1e-3]['mu']:.1f} %. `SafetyFilterWrapper(env, cert)` (defaults: a "
-                  "2-period look-ahead, the nearest admissible action) beside the value check (the paper's rule, "
-                  "the certificate's action) and a 1-period look-ahead.", "",
+                  f"{b['threshold']:.3g}, mu = {ver[1e-3]['mu']:.1f} %. "
+                  "`SafetyFilterWrapper(env, cert)` (defaults: the bicycle's preset, a 2-period look-ahead "
+                  "that also keeps a full-lock turn open for the next 2 m "
+                  "and turns before it brakes, docs/filter.md) beside the value check (the paper's rule, the "
+                  "certificate's action) and a 1-period look-ahead with the nearest admissible action.", "",
                   f"Random agent, {b['random'][0]['episodes']:,} starts uniform in the box with V >= delta, at most "
                   "200 steps of 0.05 s:", "",
                   "| filter | failures | interventions / step | mean return |", "|---|---|---|---|"]
@@ -271,13 +273,14 @@ def markdown(result) -> str:
         lines += [f"| {r['clearance']:.3g} m | {r['source']} | {r['share']:.1%} |" for r in f["rows"]]
         r = f.get("first_refusals")
         if r:
-            lines += ["", f"The same test where the default filter ({'x'.join(map(str, r['grid']))}, delta "
+            lines += ["", f"The same test where the generic rules ({'x'.join(map(str, r['grid']))}, delta "
                       f"{r['threshold']:.3g}) first refuses the 2 m/s pursuer, the state before that step: "
                       f"{r['refused']} of {r['episodes']} episodes are refused, and from **{r['clear']}** of those "
                       "states a full-lock circle still clears the obstacle by delta (an upper bound). A "
                       "least-restrictive filter lets an obstacle-blind agent through until then, and from the others "
                       "no filter can take it round: a pursuer's goals need a filter that steers before safety "
-                      "requires it, which a least-restrictive one does not."]
+                      "requires it, which a least-restrictive one does not (the bicycle's preset does: "
+                      "bench/results/pursuit_liveness.md)."]
     o = result.get("overhead")
     if o:
         lines += ["", f"`{o['command']}`, {o['date']}. Overhead per filtered step on the bicycle (filtered minus "

@@ -41,6 +41,8 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     set_state, get_state: hooks for an env that takes no ``reset(options={"state": x})`` or
                 has no ``state`` (see ``EnvBlackBox``); get_state also reads the live state.
 
+    ``intervened`` is whether the applied action differs from the agent's (a rule that refuses
+    the agent may fall back on a weaker one that gives its action back: not an intervention).
     Observations and rewards pass unchanged (``safe_gym.filters.InterventionPenalty`` and
     Gymnasium's ``ClipAction`` wrap around it). A NaN, infinite, wrongly shaped or
     out-of-space action raises ValueError. ``info["safety"]`` on every step: value,
@@ -118,6 +120,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
             unsafe = rule == "unsafe" or moment.score < self.admit.bar(look)
         if unsafe:
             applied = np.asarray(self.intervene.action(look, moment), dtype=np.float64).astype(agent.dtype)
+            unsafe = not np.array_equal(applied, agent)  # a fallback may give the agent's own action back
         else:
             applied = agent
             self.intervene.passed()

@@ -685,7 +685,7 @@ def test_the_bicycles_filter_turns_before_it_brakes(small_certificate):
 
 def test_a_fallback_that_judges_by_its_own_rule_tries_the_agents_action_first(small_certificate):
     """Where nothing keeps a way out, the fallback (the safety rule alone) lets the agent's
-    action through if that rule admits it."""
+    action through if that rule admits it, and the step does not count as an intervention."""
     cert = small_certificate
     state, agent = np.array([-3.9, 0.0, 2.0, 0.0, 0.0]), np.float32([1.0, 0.0])
     rule = KeepsMoving(HOLDS, seconds=3.0)
@@ -697,8 +697,8 @@ def test_a_fallback_that_judges_by_its_own_rule_tries_the_agents_action_first(sm
     m = moment_at(env, state, agent)
     assert env.admit.first_admitted(env.look, m, np.array([[0.0, 0.0]])) is None  # no way out
     assert safety.score(env.look, m, agent)[0] >= 0.05  # and yet safe
-    info = env.step(agent)[4]["safety"]
-    assert info["intervened"] and np.array_equal(info["applied_action"], agent)
+    info = env.step(agent)[4]["safety"]  # the agent's own action back: not counted as an intervention
+    assert not info["intervened"] and np.array_equal(info["applied_action"], agent)
 
 
 def test_bad_liveness_rules_and_weights(small_certificate):
