@@ -78,8 +78,9 @@ HEADLINES = {
     "delta_samples": lambda d: "; ".join(
         f"{g['grid']}: " + ", ".join(f"{r['delta']['0.001']:.3f} at N = {r['n']:,}" for r in g["rows"])
         for g in d["grids"]),
-    "pursuit_liveness": lambda d: f"delta {d['threshold']:.3f}: " + "; ".join(
-        f"{r['label']}: {r['failures']} failures, {r['goal_rate']:.0%} goals" for r in d["rows"]),
+    "pursuit_liveness": lambda d: "; ".join(
+        f"delta {r['threshold']:.3f}, {r['label']}: {r['failures']} failures, {r['goal_rate']:.0%} goals"
+        for r in d["rows"]),
     "quadruped_throughput": lambda d: ", ".join(f"{r['per_s_best']:.0f}/s with {r['workers']} worker(s)"
                                                 for r in d["rows"]),
     "grid_boundaries": lambda d: "; ".join(f"{k}: MSE {r['mse']:.2g}" for k, r in d["rows"].items()),

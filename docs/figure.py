@@ -15,7 +15,7 @@ from safe_gym.plots import brt_slice, rollout
 if __name__ == "__main__":
     env = gym.make("safe_gym/Bicycle-v0")
     cert = safe_gym.compute_certificate(env, progress=False)  # the quickstart's certificate
-    start, goal = [-4.0, 0.3, 2.0, 0.0, 0.0], as_policy("goal", env)
+    start, goal = [-4.5, 1.0, 2.0, 0.0, 0.0], as_policy("goal", env)  # a start with room to get round
     paths = [(*rollout(env, goal, start), "goal seeker, unfiltered"),
              (*rollout(safe_gym.SafetyFilterWrapper(env, cert), goal, start), "goal seeker, filtered")]
     out = Path(__file__).parent / "img" / "brt_slice.png"
