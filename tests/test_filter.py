@@ -706,6 +706,10 @@ def test_bad_liveness_rules_and_weights(small_certificate):
         KeepsMoving([0.0, 2.0], seconds=1.0)
     with pytest.raises(ValueError, match="seconds must be"):
         KeepsMoving(HOLDS, seconds=-1.0)
+    env = wrapped(small_certificate, admit=KeepsMoving(HOLDS, seconds=lambda x: math.nan))
+    env.reset(options={"state": FAR})
+    with pytest.raises(ValueError, match="positive finite number of seconds"):
+        env.step(np.zeros(2, np.float32))
     with pytest.raises(ValueError, match="safety= takes a Lookahead"):
         KeepsMoving(HOLDS, seconds=1.0, safety=ValueCheck())
     with pytest.raises(ValueError, match="admit= takes a rule that predicts"):

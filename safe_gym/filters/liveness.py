@@ -87,6 +87,9 @@ class KeepsMoving:
         (every one: judged at every other, the filter missed the dip of V a turn passes through
         and let the bicycle into dead ends), in one batch."""
         seconds = self.seconds(moment.state) if callable(self.seconds) else self.seconds
+        if not (isinstance(seconds, (int, float, np.floating)) and np.isfinite(seconds) and seconds > 0):
+            raise ValueError(f"KeepsMoving's seconds gave {seconds!r} at state {np.asarray(moment.state).tolist()}: "
+                             "it must be a positive finite number of seconds")
         chosen = self.holds if holds is None else self.holds[list(holds)]
         count, k = len(snaps), len(chosen)
         now = _take(snaps, np.repeat(np.arange(count), k))
