@@ -1,7 +1,7 @@
 """The goals of an obstacle-blind pursuer under the bicycle's filter, against the generic rules.
 
     python bench/pursuit_liveness.py
-    python bench/pursuit_liveness.py --episodes 20 --work-dir runs/liveness
+    python bench/pursuit_liveness.py --episodes 20 --work-dir runs/liveness --processes 2
 
 The generic rules (``Lookahead(depth=2)``, ``NearestAdmissible()``: what an env without a
 preset gets) admit the pursuer until only braking keeps V >= delta; a car with no reverse gear
@@ -10,11 +10,12 @@ that brakes in front of the obstacle stays there (0 % goals). The bicycle's pres
 uses on it) refuses the pursuer while a full-lock turn held for the next 2 m still keeps V >=
 delta (``KeepsMoving``) and turns rather than brakes (``NearestAdmissible(weights=(10, 1))``).
 
-Two certificates: ``compute_certificate(env)`` on its defaults (Ham-CA, 11^5, verified with
-30,000 rollouts), and Ham-CA on ``--grid`` verified with ``--samples`` rollouts (the lower
-delta that bench/delta_samples.py measures). ``--work-dir`` keeps the second, so that a rerun
-reads it back. The share of starts that can get round at all (a full-lock circle clear of the
-obstacle by delta, bench/filter.py's ``feasible_share``) is beside each.
+Two certificates: ``compute_certificate(env)`` on its defaults (Ham-CA on the bicycle's
+``grid_shape``, 21x21x11x21x7, verified with its ``verify_samples``, 300,000 rollouts), and the
+defaults before 2026-12-21 for comparison (``--grid`` 11^5, ``--samples`` 30,000: a coarser V and
+a delta 8x higher), under the preset only. ``--work-dir`` keeps the second, so that a rerun reads
+it back. The share of starts that can get round at all (a full-lock circle clear of the obstacle
+by delta, bench/filter.py's ``feasible_share``) is beside each.
 """
 
 from __future__ import annotations
@@ -75,8 +76,8 @@ def main() -> None:
     import safe_gym
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--grid", default="21x21x11x21x7")
-    ap.add_argument("--samples", type=int, default=300_000)
+    ap.add_argument("--grid", default="11x11x11x11x11", help="the comparison certificate's grid")
+    ap.add_argument("--samples", type=int, default=30_000, help="the comparison certificate's rollouts")
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--work-dir", default=None)
     ap.add_argument("--processes", type=int, default=2, help="rows run side by side, one thread each")
@@ -95,8 +96,9 @@ def main() -> None:
         for i, (name, (cert, _)) in enumerate(certs.items()):
             paths[name] = Path(tmp) / f"cert{i}"
             cert.save(paths[name])
+        first = next(iter(certs))  # the generic rules on the defaults only: they reach no goal on either
         jobs = [(str(paths[name]), name, speed, rules, args.episodes)
-                for name in certs for speed in SPEEDS for rules in RULES]
+                for name in certs for speed in SPEEDS for rules in RULES if rules == RULES[1] or name == first]
         with ProcessPoolExecutor(args.processes) as pool:
             rows = []
             for r in pool.map(row, jobs):

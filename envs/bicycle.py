@@ -167,6 +167,13 @@ def _euler_batch(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: 
     once at the end, not every step (a difference in the last bits where it crosses pi).
     A batch of candidate controls for the safety filter: some 30 times faster than the loop.
     """
+    return _euler_path(x, u, steps, h, wheelbase, speed_range, steering_lock, [steps])[:, 0]
+
+
+def _euler_path(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: float, speed_range, steering_lock,
+                at) -> np.ndarray:
+    """``_euler_batch``'s running sums over ``steps``, read after the steps listed in ``at``:
+    [B, len(at), 5] (a control held for several periods in one call)."""
     def running(start, increments):  # [B, steps + 1]: start, then the sum after each step
         return np.cumsum(np.concatenate([start[:, None], increments], 1), 1)
 
@@ -176,9 +183,20 @@ def _euler_batch(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: 
     v_now = v[:, :-1]
     phi = running(x[:, 3], h * _turn_rate(v_now, delta[:, :-1], ops, wheelbase))
     dpx, dpy = _velocity(v_now, phi[:, :-1], ops)
-    heading = (phi[:, -1] + math.pi) % (2 * math.pi) - math.pi
-    return np.stack([running(x[:, 0], h * dpx)[:, -1], running(x[:, 1], h * dpy)[:, -1], v[:, -1], heading,
-                     delta[:, -1]], axis=-1)
+    heading = (phi[:, at] + math.pi) % (2 * math.pi) - math.pi
+    return np.stack([running(x[:, 0], h * dpx)[:, at], running(x[:, 1], h * dpy)[:, at], v[:, at], heading,
+                     delta[:, at]], axis=-1)
+
+
+def simulate_held(x: np.ndarray, u: np.ndarray, dt: float, periods: int, sim_dt: float = SIM_DT,
+                  wheelbase: float = WHEELBASE, envelope: str = "box") -> np.ndarray:
+    """The states after each of ``periods`` periods of dt under constant u: x [B, 5], u [B, 2]
+    (numpy) -> [periods, B, 5], the same as ``simulate`` called ``periods`` times but in one
+    batch of running sums (the filter judges a hold at every period's end)."""
+    steps = substeps(dt, sim_dt)
+    path = _euler_path(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64), steps * int(periods), sim_dt,
+                       wheelbase, *_envelope(envelope), [steps * (k + 1) for k in range(int(periods))])
+    return path.transpose(1, 0, 2)
 
 
 def goal_seeking_action(state, goal=(4.0, 0.0), cruise_speed: float = 2.0):
@@ -248,6 +266,11 @@ class BicycleEnv(CourseEnv):
     state_high = np.array(STATE_HIGH)
     periodic_dims = (3,)
     horizon = HORIZON
+    # compute_certificate's sizes: a grid finer in position and heading than 11^5 and the paper's
+    # 300,000 verification rollouts. A car going round the obstacle needs V accurate and delta
+    # low (bench/pursuit_liveness.py: 28 % goals on 11^5 with 30,000, 84 % with these).
+    grid_shape = (21, 21, 11, 21, 7)
+    verify_samples = 300_000
     # The course (envs._course.CourseEnv).
     OBSTACLE_RADIUS, ARENA, HEADING = OBSTACLE_RADIUS, ARENA, 3
     STATE_TEXT, ACTION_TEXT = "(px, py, v, phi, delta)", "(a, omega)"
@@ -283,6 +306,10 @@ class BicycleEnv(CourseEnv):
     def simulate(self, x: torch.Tensor, u: torch.Tensor, dt: float) -> torch.Tensor:
         """Batched transitions: x [B, 5], u [B, 2] -> x after dt seconds."""
         return simulate(x, u, dt, self.sim_dt, self.wheelbase, self.envelope)
+
+    def simulate_held(self, x: np.ndarray, u: np.ndarray, dt: float, periods: int) -> np.ndarray:
+        """The states after each of ``periods`` periods of dt under constant u: [periods, B, 5]."""
+        return simulate_held(x, u, dt, periods, self.sim_dt, self.wheelbase, self.envelope)
 
     def drift(self, x: torch.Tensor) -> torch.Tensor:
         """White-box f0(x), for reference solutions only."""

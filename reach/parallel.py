@@ -1,9 +1,14 @@
-"""Where embarrassingly parallel shards run: in this process, or as Ray tasks.
+"""Where embarrassingly parallel shards run: in this process, in processes of this machine, or as Ray tasks.
 
 A shard is ``fn(*args)`` for a module-level ``fn``; its result depends on its arguments
 alone, so the same shards give the same results, bit for bit, wherever they run and in
 whatever order they finish. Callers cut their work into shards of a fixed size (never by
 the number of workers) and put the results back in shard order.
+
+``Processes(workers=2)`` runs the shards in that many processes of this machine, torch on one
+thread in each (a shard's batches are too small for two threads to share well). They are
+forked on Linux, so a script without an ``if __name__ == "__main__"`` guard works, and
+spawned elsewhere.
 
 ``Ray(workers=2)`` runs each shard as a Ray task of one CPU. It starts a local Ray of
 ``workers`` CPUs when none is running (``address=`` joins a running cluster instead:
@@ -15,12 +20,63 @@ it arrives, as they do in process.
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 
-__all__ = ["BACKENDS", "Ray", "as_executor", "run_shards"]
+__all__ = ["BACKENDS", "Processes", "Ray", "as_executor", "run_shards"]
 
-BACKENDS = ("local", "ray")
+BACKENDS = ("local", "processes", "ray")
+
+
+@dataclass(frozen=True)
+class Processes:
+    """Run shards in ``workers`` processes of this machine, torch on one thread in each (so a
+    forked child never enters the parent's thread pool). ``shared`` is pickled once per worker."""
+
+    workers: int = 2
+
+    def __post_init__(self):
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be a positive integer, got {self.workers!r}")
+
+    def run(self, fn: Callable, shards: list[tuple], shared: tuple = ()) -> Iterator[tuple[int, object]]:
+        """Yield (shard index, fn(*shared, *shard)) as shards finish."""
+        import pickle
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        from multiprocessing import get_context
+
+        workers = min(self.workers, len(shards))
+        if workers <= 1:  # one shard: a process to start would cost more than it saves
+            yield from run_shards(None, fn, shards, shared)
+            return
+        context = get_context("fork" if sys.platform == "linux" else "spawn")
+        pool = ProcessPoolExecutor(workers, mp_context=context, initializer=_keep_shared,
+                                   initargs=(pickle.dumps((fn, shared)),))
+        try:
+            futures = {pool.submit(_shared_call, *shard): i for i, shard in enumerate(shards)}
+            for future in as_completed(futures):
+                yield futures[future], future.result()
+        finally:  # stopped early or failed: the rest is not wanted
+            pool.shutdown(cancel_futures=True)
+
+
+_SHARED: tuple | None = None  # (fn, shared arguments) in a Processes worker
+
+
+def _keep_shared(payload: bytes) -> None:
+    global _SHARED
+    import pickle
+
+    import torch
+
+    torch.set_num_threads(1)
+    _SHARED = pickle.loads(payload)
+
+
+def _shared_call(*shard):
+    fn, shared = _SHARED
+    return fn(*shared, *shard)
 
 
 @dataclass(frozen=True)
@@ -84,20 +140,24 @@ def _one_thread_call(fn, *args):
     return fn(*args)
 
 
-def as_executor(backend) -> Ray | None:
-    """None (this process) for "local", a ``Ray`` for "ray" (2 workers) or a Ray given."""
-    if isinstance(backend, Ray):
+def as_executor(backend) -> Processes | Ray | None:
+    """None (this process) for "local", ``Processes()`` for "processes" (2 workers), a ``Ray``
+    for "ray" (2 workers), or the Processes or Ray given."""
+    if isinstance(backend, (Processes, Ray)):
         return backend
     if backend == "local" or backend is None:
         return None
+    if backend == "processes":
+        return Processes()
     if backend == "ray":
         return Ray()
-    raise ValueError(f"backend must be one of {BACKENDS} or a reach.parallel.Ray(...), got {backend!r}")
+    raise ValueError(f"backend must be one of {BACKENDS}, a reach.parallel.Processes(...) or a "
+                     f"reach.parallel.Ray(...), got {backend!r}")
 
 
-def run_shards(executor: Ray | None, fn: Callable, shards: Iterable[tuple],
+def run_shards(executor: Processes | Ray | None, fn: Callable, shards: Iterable[tuple],
                shared: tuple = ()) -> Iterator[tuple[int, object]]:
-    """(index, fn(*shared, *shard)) for each shard: in order here, as finished on Ray."""
+    """(index, fn(*shared, *shard)) for each shard: in order here, as finished elsewhere."""
     shards = list(shards)
     if executor is None:
         for i, shard in enumerate(shards):

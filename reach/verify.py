@@ -148,14 +148,14 @@ def rollout_costs(blackbox, problem: ReachProblem, policy, states: torch.Tensor,
     out = []
     for i in range(0, states.shape[0], batch_size):
         x = states[i:i + batch_size]
-        cost = problem.margin(x)
+        cost = problem.margin(x)  # checked once; a NaN later reaches the costs, which select_delta refuses
         t, steps = 0.0, 0
         while t < horizon - 1e-12:
             u = policy(x, t if time_varying else 0.0).to(x.dtype)
             for _ in range(hold_steps):
                 x, dt = blackbox.step(x, u)
                 x = problem.wrap_state(x)
-                cost = torch.minimum(cost, problem.margin(x))
+                cost = torch.minimum(cost, torch.as_tensor(problem.failure_margin(x)))
                 steps += 1
                 t = steps * dt
                 if t >= horizon - 1e-12:

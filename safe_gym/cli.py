@@ -16,9 +16,9 @@ from pathlib import Path
 
 import gymnasium as gym
 
-from safe_gym.cli_parser import DEMO_GRID, build_parser
+from safe_gym.cli_parser import build_parser
 
-__all__ = ["DEMO_GRID", "ENV_ALIASES", "UsageError", "build_parser", "main"]
+__all__ = ["ENV_ALIASES", "UsageError", "build_parser", "main"]
 
 ENV_ALIASES = {"bicycle": "safe_gym/Bicycle-v0", "slipcar": "safe_gym/SlipCar-v0",
                "quadruped": "safe_gym/Quadruped-v0"}
@@ -265,7 +265,7 @@ def cmd_demo(args) -> int:
     from safe_gym.demo import check_demo_folder, run_demo
 
     check_demo_folder(Path(args.out))
-    run_demo(Path(args.out), grid_shape=tuple(args.grid), episodes=args.episodes, seed=args.seed)
+    run_demo(Path(args.out), grid_shape=args.grid, episodes=args.episodes, seed=args.seed)
     return 0
 
 

@@ -8,8 +8,6 @@ import math
 
 from safe_gym._version import __version__
 
-DEMO_GRID = (21, 21, 11, 21, 7)
-
 
 def integer(low: int):
     def parse(text: str) -> int:
@@ -86,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = command("demo", "the bicycle end to end on a small grid: certify, evaluate, plot, report")
     p.add_argument("-o", "--out", "--output", dest="out", default="safe-gym-demo",
                    help="output folder (report.md, PNGs, the certificate)")
-    p.add_argument("--grid", type=integer(3), nargs=5, default=list(DEMO_GRID), help="nodes per state axis")
+    p.add_argument("--grid", type=integer(3), nargs=5, default=None,
+                   help="nodes per state axis (default: the env's grid_shape, 21 21 11 21 7)")
     p.add_argument("--episodes", type=integer(1), default=50, help="episodes per agent and filter setting")
     p.add_argument("--seed", type=integer(0), default=0, help="seed of the certificate and the episodes")
     p = command("check", "black-box Hamiltonian estimators against an env's white-box model")

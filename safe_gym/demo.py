@@ -32,7 +32,7 @@ def check_demo_folder(out: Path) -> None:
                               "another -o")
 
 
-def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed: int = 0) -> Evaluation:
+def run_demo(out: Path, grid_shape=None, episodes: int = 50, seed: int = 0) -> Evaluation:
     """Certify the bicycle with Ham-CA (verified: the filter's threshold is its delta), evaluate a
     random and a goal-seeking agent without and with the filter on its defaults, write report.md,
     a BRT slice PNG and the certificate into ``out``: a new or empty folder, or the output of an
@@ -41,8 +41,9 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
     out.mkdir(parents=True, exist_ok=True)
     env = gym.make("safe_gym/Bicycle-v0")
     start = time.perf_counter()
+    grid_shape, samples = tuple(grid_shape or env.unwrapped.grid_shape), env.unwrapped.verify_samples
     print(f"certifying safe_gym/Bicycle-v0 with Ham-CA on a {'x'.join(map(str, grid_shape))} grid, then verifying "
-          "it with 30,000 rollouts ...", flush=True)
+          f"it with {samples:,} rollouts ...", flush=True)
     cert = compute_certificate(env, "ham-ca", GridSolver(grid_shape), seed=seed)
     certify_s = time.perf_counter() - start
     cert.save(out / "bicycle.cert", overwrite=True)  # the demo's own folder
@@ -64,14 +65,15 @@ def run_demo(out: Path, grid_shape=(21, 21, 11, 21, 7), episodes: int = 50, seed
         "# safe-gym demo: the bicycle",
         "",
         f"Certificate: Ham-CA from black-box queries, grid {list(grid_shape)}, horizon 2 s, verified with "
-        f"30,000 rollouts (delta = {cert.threshold:.3g} at epsilon {cert.epsilon:g}), computed in {certify_s:.0f} s. "
-        "Saved in `bicycle.cert/`.",
+        f"{samples:,} rollouts (delta = {cert.threshold:.3g} at epsilon {cert.epsilon:g}), computed in "
+        f"{certify_s:.0f} s. Saved in `bicycle.cert/`.",
         "",
         f"{episodes} episodes per row from the env's start distribution (west of the obstacle), the same seeds in "
-        "every row; the filter on its defaults: it admits the agent's action when the state a control period "
-        "ahead (and one held candidate's period after it) keeps V at the verified threshold, and otherwise "
-        "applies the admissible action nearest to the agent's. The goal-seeking agent ignores the obstacle, "
-        "which sits between it and the goal.",
+        "every row; the filter on its defaults, the bicycle's preset: it admits the agent's action when the "
+        "states a control period ahead and two after keep V at the verified threshold and a full-lock turn "
+        "held for the next 2 m still would, and otherwise applies the admissible action nearest to the "
+        "agent's, turning before braking. The goal-seeking agent ignores the obstacle, which sits between "
+        "it and the goal.",
         "",
         evaluation.to_markdown(),
         "",

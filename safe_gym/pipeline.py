@@ -28,8 +28,11 @@ from safe_gym.verification import verify as verified_copy
 
 __all__ = ["VERIFY_SAMPLES", "compute_certificate"]
 
-# Rollouts of compute_certificate's own verification (eps 1e-2 and 1e-3, beta 1e-10): with
-# 30,000 the delta at 1e-3 is the third largest V among the failing rollouts.
+# Rollouts of compute_certificate's own verification (eps 1e-2 and 1e-3, beta 1e-10) for an env
+# that states none (``verify_samples``): with 30,000 the delta at 1e-3 is the third largest V
+# among the failing rollouts. The bicycle states the paper's 300,000 (the 197th: a delta 4x
+# lower, 0.0705 against 0.314 on its grid, which lets its filter lead a car round the obstacle);
+# on the slip car they would take some 6 minutes.
 VERIFY_SAMPLES = 30_000
 
 
@@ -45,10 +48,11 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
               large for a grid), or an object of ``safe_gym.solvers`` with its settings
               (``GridSolver((21, 21, 11, 21, 7))``, ``DeepReachSolver(DeepReachSettings(...))``).
     horizon:  seconds (default: the env's).
-    verify:   "auto" (the default): verify with ``VERIFY_SAMPLES`` rollouts where they are
-              cheap (an env with its own batched ``simulate``: seconds on the bicycle), so
-              that the certificate carries a verified threshold; True: verify whatever the
-              env; False: leave it unverified (threshold 0; the filter then warns).
+    verify:   "auto" (the default): verify where rollouts are cheap (an env with its own
+              batched ``simulate``), so that the certificate carries a verified threshold; True:
+              verify whatever the env; False: leave it unverified (threshold 0; the filter then
+              warns). As many rollouts as the env's ``verify_samples`` (the bicycle: 300,000, 50 s
+              on 2 cores) or ``VERIFY_SAMPLES`` (30,000), in 2 worker processes.
     work_dir: where a learned estimator's data and training checkpoints go (a run given the
               same work_dir resumes; default: a temporary folder, removed afterwards).
     An env that does not describe its problem goes through ``safe_gym.adapt`` (docs/envs.md). The
@@ -93,7 +97,8 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
     cert.bind(env, **hooks, **problem_overrides)
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
     if verify is True or (verify == "auto" and cheap):
-        cert = verified_copy(cert, env, VerifySettings(n_samples=VERIFY_SAMPLES), progress=progress)
+        samples = getattr(env.unwrapped, "verify_samples", None) or VERIFY_SAMPLES
+        cert = verified_copy(cert, env, VerifySettings(n_samples=samples), progress=progress, backend="processes")
     return cert
 
 

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from reach.parallel import Ray, as_executor, run_shards
+from reach.parallel import Processes, Ray, as_executor, run_shards
 from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta, zero_violation_samples
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
@@ -88,7 +88,7 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
             starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
-                                         workers=executor or 2,
+                                         workers=executor.workers if isinstance(executor, Processes) else executor or 2,
                                          falls=falls, guard=guard, candidates=candidates, checkpoint=checkpoint,
                                          key=cert.policy_digest() if checkpoint is not None else None)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()

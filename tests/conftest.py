@@ -3,6 +3,16 @@ import pytest
 import torch
 
 import safe_gym
+from envs.bicycle import BicycleEnv
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _test_sized_verification():
+    """compute_certificate verifies the bicycle with 30,000 rollouts in the tests, not its 300,000
+    (a minute each): the tests check what verification does, not its size."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(BicycleEnv, "verify_samples", 30_000)
+        yield
 
 
 @pytest.fixture

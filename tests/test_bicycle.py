@@ -188,6 +188,25 @@ def test_a_numpy_batch_takes_every_step_at_once_and_agrees_with_the_loop():
     assert -math.pi <= batch[8, 3] < 0  # crossed pi, wrapped
 
 
+def test_a_held_control_gives_the_states_of_simulate_period_by_period():
+    """simulate_held (the filter's judge of a hold at every period's end) in one batch: the
+    states simulate reaches called once per period, limits and the heading's wrap included."""
+    rng = np.random.default_rng(1)
+    x = np.column_stack([rng.uniform(-5, 5, 40), rng.uniform(-5, 5, 40), rng.uniform(0, 5, 40),
+                         rng.uniform(-math.pi, math.pi, 40), rng.uniform(-0.52, 0.52, 40)])
+    u = rng.uniform(-2, 2, (40, 2))
+    x[:4, 2], u[:4] = 4.0, 2.0  # into the speed and steering limits
+    path = BicycleEnv().simulate_held(x, u, 0.05, 30)
+    assert path.shape == (30, 40, 5)
+    now = x
+    for k in range(30):
+        now = bicycle.simulate(now, u, 0.05)
+        diff = path[k] - now
+        diff[:, 3] = (diff[:, 3] + math.pi) % (2 * math.pi) - math.pi
+        assert np.abs(diff).max() < 1e-12
+    assert (path[-1, :4, 2] == 5.0).all() and (np.abs(path[:, :, 3]) <= math.pi).all()
+
+
 def test_the_fused_one_state_loop_gives_the_generic_loops_numbers():
     b = bicycle
     rng = np.random.default_rng(3)

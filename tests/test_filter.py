@@ -46,7 +46,8 @@ def worst_held(cert, x, u, periods):
 
 def test_defaults_are_a_look_ahead_at_the_verified_threshold(small_certificate):
     cert = small_certificate
-    assert cert.epsilon == 1e-3 and cert.provenance["verification"]["n_samples"] == 30_000  # compute verifies
+    assert cert.epsilon == 1e-3  # compute verifies, with the env's verify_samples
+    assert cert.provenance["verification"]["n_samples"] == BicycleEnv.verify_samples
     env = wrapped(cert)
     assert env.threshold == cert.threshold
     assert isinstance(env.admit, Lookahead) and env.admit.depth == 2 and isinstance(env.intervene, NearestAdmissible)

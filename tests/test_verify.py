@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from reach import Box, ReachProblem
+from reach.parallel import Processes, as_executor, run_shards
 from reach.verify import epsilon_bound, max_violations, rollout_costs, select_delta, zero_violation_samples
 
 
@@ -193,3 +194,39 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
     env.unwrapped.partial_state = True
     with pytest.raises(ValueError, match="closed-form"):
         rollout_samples(cert, env, 5, hold="paper", progress=False)
+
+
+def test_processes_give_the_rollouts_of_this_process_bit_for_bit(small_certificate, monkeypatch):
+    """backend="processes" (compute_certificate's own verification): the same shards in two
+    forked workers, so the same delta and mu to the bit; a shard that fails fails the call."""
+    import gymnasium as gym
+
+    import safe_gym
+
+    monkeypatch.setattr(safe_gym.verification, "SHARD", 2500)  # four shards for two workers
+    env = gym.make("safe_gym/Bicycle-v0")
+    settings = safe_gym.VerifySettings(n_samples=10_000, epsilons=(1e-2,), beta=1e-2)
+    here = safe_gym.verify(small_certificate, env, settings, progress=False)
+    there = safe_gym.verify(small_certificate, env, settings, progress=False, backend="processes")
+    assert [(r.delta, r.mu, r.k) for r in here.verification] == [(r.delta, r.mu, r.k) for r in there.verification]
+    assert np.isfinite(here.threshold) and here.threshold == there.threshold
+    assert run_shards_of(Processes(workers=2), [(1,), (2,), (3,)]) == [2, 4, 6]
+    with pytest.raises(ZeroDivisionError):
+        run_shards_of(Processes(workers=2), [(1,), (0,), (3,)], inverse=True)
+    for bad in (0, 1.5, True):
+        with pytest.raises(ValueError, match="workers must be a positive integer"):
+            Processes(workers=bad)
+    assert as_executor("processes") == Processes(workers=2)
+
+
+def _double(x):
+    return 2 * x
+
+
+def _inverse(x):
+    return 1 / x
+
+
+def run_shards_of(executor, shards, inverse=False):
+    out = dict(run_shards(executor, _inverse if inverse else _double, shards))
+    return [out[i] for i in range(len(shards))]

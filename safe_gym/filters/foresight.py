@@ -115,6 +115,25 @@ class Foresight:
         return (np.stack(snaps) if not self.full else snaps, np.stack([o[1] for o in out]),
                 np.array([o[2] for o in out]))
 
+    def advance_held(self, snapshots, actions: np.ndarray, periods: int):
+        """``actions`` [B, m] held for ``periods`` control periods from B snapshots: (states
+        [periods, B, n], failed [periods, B]) at the end of each period. One call of the env's
+        ``simulate_held`` where it has one (the bicycle), else ``advance_batch`` period by period."""
+        base = self.env.unwrapped
+        if self.path == "simulate" and hasattr(base, "simulate_held"):
+            states = np.asarray(base.simulate_held(np.asarray(snapshots, dtype=np.float64),
+                                                   np.asarray(actions, dtype=np.float64), self._box.dt, periods))
+            if states.shape[:2] != (periods, len(actions)):
+                raise ValueError(f"simulate_held returned shape {states.shape} for {len(actions)} states held "
+                                 f"{periods} periods; it must return [periods, B, n]")
+            return states, np.zeros(states.shape[:2], dtype=bool)
+        now, states, failed = snapshots, [], []
+        for _ in range(periods):
+            now, state, fail = self.advance_batch(now, actions)
+            states.append(state)
+            failed.append(fail)
+        return np.stack(states), np.stack(failed)
+
     # -- judging a state -----------------------------------------------------------------
 
     def judge(self, state: np.ndarray, failed: bool) -> float:

@@ -94,12 +94,9 @@ class KeepsMoving:
         count, k = len(snaps), len(chosen)
         now = _take(snaps, np.repeat(np.arange(count), k))
         controls = np.tile(chosen, (count, 1))
-        states, failed = [], []
-        for _ in range(max(1, round(seconds / look.period))):
-            now, state, fail = look.advance_batch(now, controls)
-            states.append(state)
-            failed.append(fail)
-        worst = look.judge_batch(np.concatenate(states), np.concatenate(failed)).reshape(len(states), -1).min(0)
+        states, failed = look.advance_held(now, controls, max(1, round(seconds / look.period)))
+        worst = look.judge_batch(states.reshape(-1, states.shape[-1]), failed.reshape(-1)).reshape(len(states), -1)
+        worst = worst.min(0)
         return worst.reshape(count, k) if each else worst.reshape(count, k).max(1)
 
     def __repr__(self) -> str:
