@@ -97,7 +97,7 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
     cert.bind(env, **hooks, **problem_overrides)
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
     if verify is True or (verify == "auto" and cheap):
-        samples = getattr(env.unwrapped, "verify_samples", None) or VERIFY_SAMPLES
+        samples = int(getattr(env.unwrapped, "verify_samples", None) or VERIFY_SAMPLES)
         cert = verified_copy(cert, env, VerifySettings(n_samples=samples), progress=progress, backend="processes")
     return cert
 
@@ -149,6 +149,9 @@ def _check_arguments(env, horizon, seed, verify) -> None:
     if horizon is not None:
         number("horizon (seconds)", horizon, low=0, low_open=True)
     integer("seed", seed, low=0)
+    samples = getattr(env.unwrapped, "verify_samples", None)
+    if samples is not None:
+        integer(f"{type(env.unwrapped).__name__}.verify_samples (verification rollouts)", samples, low=1)
 
 
 def _warn_hooks(env, hooks: dict, overrides) -> None:

@@ -103,6 +103,13 @@ def test_a_grid_of_the_wrong_rank_is_refused_before_any_query(bicycle):
         safe_gym.compute_certificate(bicycle, solver=GridSolver((7, 7)), progress=False)
 
 
+def test_an_env_stating_no_whole_number_of_verification_rollouts_is_refused_before_any_query(bicycle):
+    for bad, error in ((0, ValueError), (2.5, ValueError), ("many", TypeError)):
+        bicycle.unwrapped.verify_samples = bad
+        with pytest.raises(error, match=r"BicycleEnv.verify_samples \(verification rollouts\) must be an integer"):
+            safe_gym.compute_certificate(bicycle, solver=GridSolver((7, 7)), progress=False)
+
+
 def test_trained_estimators_are_not_built(bicycle):
     problem = safe_gym.problem_from_env(bicycle)
     for name in ("ham-nn", "mb"):
