@@ -193,6 +193,8 @@ def simulate_held(x: np.ndarray, u: np.ndarray, dt: float, periods: int, sim_dt:
     """The states after each of ``periods`` periods of dt under constant u: x [B, 5], u [B, 2]
     (numpy) -> [periods, B, 5], the same as ``simulate`` called ``periods`` times but in one
     batch of running sums (the filter judges a hold at every period's end)."""
+    if isinstance(periods, bool) or int(periods) != periods or periods < 1:
+        raise ValueError(f"periods must be a whole number >= 1, got {periods!r}")
     steps = substeps(dt, sim_dt)
     path = _euler_path(np.asarray(x, dtype=np.float64), np.asarray(u, dtype=np.float64), steps * int(periods), sim_dt,
                        wheelbase, *_envelope(envelope), [steps * (k + 1) for k in range(int(periods))])

@@ -98,7 +98,9 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
     if verify is True or (verify == "auto" and cheap):
         samples = int(getattr(env.unwrapped, "verify_samples", None) or VERIFY_SAMPLES)
-        cert = verified_copy(cert, env, VerifySettings(n_samples=samples), progress=progress, backend="processes")
+        # worker processes for the env's own simulator; env copies (verify=True elsewhere) stay in process
+        cert = verified_copy(cert, env, VerifySettings(n_samples=samples), progress=progress,
+                             backend="processes" if cheap else "local")
     return cert
 
 

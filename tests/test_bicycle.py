@@ -205,6 +205,9 @@ def test_a_held_control_gives_the_states_of_simulate_period_by_period():
         diff[:, 3] = (diff[:, 3] + math.pi) % (2 * math.pi) - math.pi
         assert np.abs(diff).max() < 1e-12
     assert (path[-1, :4, 2] == 5.0).all() and (np.abs(path[:, :, 3]) <= math.pi).all()
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="periods must be a whole number"):
+            BicycleEnv().simulate_held(x, u, 0.05, bad)
 
 
 def test_the_fused_one_state_loop_gives_the_generic_loops_numbers():
