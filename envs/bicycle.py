@@ -160,11 +160,10 @@ def _euler_batch(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: 
     """``steps`` Euler steps of a numpy batch [B, 5] under u [B, 2], all steps at once.
 
     Speed and steering do not depend on the rest of the state, so under a constant
-    control their whole sequences are running sums (clipped: with a constant sign of
-    change, clipping each step and clipping the sum agree); the heading is then a
-    running sum of its rates, and the position a sum. The same additions in the same
-    order as ``_euler``'s loop, so the same numbers, except that the heading is wrapped
-    once at the end, not every step (a difference in the last bits where it crosses pi).
+    control their whole sequences are known at once (clipped: with a constant sign of
+    change, clipping each step and clipping the line agree); the heading is then a
+    running sum of its rates, and the position a sum (``_euler_path``). The loop's numbers
+    to rounding (the heading is wrapped once, at the end, not every step; tested to 1e-12).
     A batch of candidate controls for the safety filter: some 30 times faster than the loop.
     """
     return _euler_path(x, u, steps, h, wheelbase, speed_range, steering_lock, [steps])[:, 0]
@@ -173,19 +172,58 @@ def _euler_batch(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: 
 def _euler_path(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: float, speed_range, steering_lock,
                 at) -> np.ndarray:
     """``_euler_batch``'s running sums over ``steps``, read after the steps listed in ``at``:
-    [B, len(at), 5] (a control held for several periods in one call)."""
-    def running(start, increments):  # [B, steps + 1]: start, then the sum after each step
+    [B, len(at), 5] (a control held for several periods in one call).
+
+    Step by step only while the speed or the steering still changes (``_ramp``); from then on
+    the heading grows by the same angle c each step, so the position's Euler sums are sums of
+    cosines and sines of an arithmetic sequence, read in closed form at the steps asked for:
+    sum_{j<m} cos(a + j c) = cos(a + (m - 1) c / 2) sin(m c / 2) / sin(c / 2). The same numbers
+    to rounding (tested against the step-by-step loop over 4,000 steps), and the safety
+    filter's 4 s hold costs what its quarter-second steering ramp does."""
+    def running(start, increments):  # [B, ramp + 1]: start, then the sum after each step
         return np.cumsum(np.concatenate([start[:, None], increments], 1), 1)
 
-    ops, ones = ops_for(x), np.ones((1, steps))
-    v = np.clip(running(x[:, 2], h * u[:, :1] * ones), *speed_range)
-    delta = np.clip(running(x[:, 4], h * u[:, 1:] * ones), -steering_lock, steering_lock)
-    v_now = v[:, :-1]
-    phi = running(x[:, 3], h * _turn_rate(v_now, delta[:, :-1], ops, wheelbase))
-    dpx, dpy = _velocity(v_now, phi[:, :-1], ops)
-    heading = (phi[:, at] + math.pi) % (2 * math.pi) - math.pi
-    return np.stack([running(x[:, 0], h * dpx)[:, at], running(x[:, 1], h * dpy)[:, at], v[:, at], heading,
-                     delta[:, at]], axis=-1)
+    at = np.asarray(at)
+    ramp = _ramp(x, u, int(at.max()), h, speed_range, steering_lock)
+    ops, taken, (low, high) = ops_for(x), np.arange(ramp + 1), speed_range
+    # Speed and steering change linearly until their limits: start + k h rate (the loop's sums
+    # to the last bits, and two running sums fewer, the slowest numpy calls here).
+    v = np.minimum(np.maximum(x[:, 2:3] + (h * u[:, :1]) * taken, low), high)
+    delta = np.minimum(np.maximum(x[:, 4:5] + (h * u[:, 1:]) * taken, -steering_lock), steering_lock)
+    phi = running(x[:, 3], h * _turn_rate(v[:, :-1], delta[:, :-1], ops, wheelbase))
+    # v (cos, sin) from one tangent of the half angle: numpy's float64 cos and sin each cost
+    # some five times its tan (they have no vector code on most CPUs); the same to 2 ulp.
+    half = np.tan(0.5 * phi[:, :-1])
+    scale = v[:, :-1] / (1.0 + half * half)
+    cols = [running(x[:, 0], h * (1.0 - half * half) * scale), running(x[:, 1], h * 2.0 * half * scale), v, phi, delta]
+    out = np.stack([c[:, np.minimum(at, ramp)] for c in cols], axis=-1)  # past the ramp: from its end, below
+    tail = at > ramp
+    if tail.any():
+        m = (at[tail] - ramp).astype(np.float64)
+        px, py, speed, heading, steer = (c[:, -1:] for c in cols)  # [B, 1] each: the ramp's end
+        turn = h * _turn_rate(speed, steer, ops, wheelbase)  # the heading's step from then on
+        half = np.where(turn == 0, 1.0, turn / 2)
+        count = np.where(turn == 0, m, np.sin(m * half) / np.sin(half))  # the sums' m terms, weighted
+        middle = heading + (m - 1) * half
+        out[:, tail, 0] = px + h * speed * count * np.cos(middle)
+        out[:, tail, 1] = py + h * speed * count * np.sin(middle)
+        out[:, tail, 3] = heading + m * turn
+    out[..., 3] = (out[..., 3] + math.pi) % (2 * math.pi) - math.pi
+    return out
+
+
+def _ramp(x: np.ndarray, u: np.ndarray, steps: int, h: float, speed_range, steering_lock) -> int:
+    """Steps (``steps`` at most) after which no row's speed or steering changes any more: each
+    stays where it is (a zero rate) or at the limit its rate runs into; two steps more for the
+    rounding of the loop's sums. A NaN or an endless ramp: all ``steps``."""
+    rate = h * u
+    moving = rate != 0
+    if not moving.any():
+        return 0
+    limit = np.where(rate > 0, [speed_range[1], steering_lock], [speed_range[0], -steering_lock])
+    k = (limit[moving] - x[:, [2, 4]][moving]) / rate[moving]
+    longest = float(k.max())
+    return steps if not math.isfinite(longest) else int(min(steps, max(0, math.ceil(longest) + 2)))
 
 
 def simulate_held(x: np.ndarray, u: np.ndarray, dt: float, periods: int, sim_dt: float = SIM_DT,

@@ -107,6 +107,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         agent, look, cert = self._checked(action), self.look, self.certificate
+        look.forget()
         state = look.read_state()
         outside = not cert.contains_at(state)
         rule = self.outside.rule_at(cert, state) if outside else None

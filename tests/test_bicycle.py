@@ -188,6 +188,29 @@ def test_a_numpy_batch_takes_every_step_at_once_and_agrees_with_the_loop():
     assert -math.pi <= batch[8, 3] < 0  # crossed pi, wrapped
 
 
+def test_a_long_hold_in_closed_form_is_the_envs_own_steps():
+    """simulate_held steps only through the steering and speed ramps and reads the rest of a
+    hold in closed form (sums of cosines of an arithmetic sequence): over 4 s, the full-lock
+    turns of the bicycle's filter and a straight run included, the states the env's own step
+    reaches period by period, to 1e-10 m."""
+    rng = np.random.default_rng(2)
+    x = np.column_stack([rng.uniform(-3, 3, 12), rng.uniform(-3, 3, 12), rng.uniform(0.2, 5, 12),
+                         rng.uniform(-math.pi, math.pi, 12), rng.uniform(-0.5, 0.5, 12)])
+    u = np.tile([[0.0, 2.0], [0.0, -2.0]], (6, 1))
+    u[10], u[11] = [0.0, 0.0], [1.0, 2.0]  # straight on; speeding up while turning
+    assert bicycle._ramp(x[:10], u[:10], 4000, 0.001, (0.0, 5.0), math.pi / 6) < 600  # the closed form holds most
+    path = BicycleEnv().simulate_held(x, u, 0.05, 80)
+    env = BicycleEnv()
+    for i in range(12):
+        env.reset(options={"state": x[i]})
+        for k in range(80):
+            env.step(u[i].astype(np.float32))
+            diff = path[k, i] - env.state
+            diff[3] = (diff[3] + math.pi) % (2 * math.pi) - math.pi
+            assert np.abs(diff).max() < 1e-10, (i, k, diff)
+    assert bicycle._ramp(x[:1], np.full((1, 2), np.nan), 50, 0.001, (0.0, 5.0), 0.5) == 50  # NaN: step by step
+
+
 def test_a_held_control_gives_the_states_of_simulate_period_by_period():
     """simulate_held (the filter's judge of a hold at every period's end) in one batch: the
     states simulate reaches called once per period, limits and the heading's wrap included."""

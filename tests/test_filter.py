@@ -718,3 +718,37 @@ def test_bad_liveness_rules_and_weights(small_certificate):
     for weights in ([1.0], [1.0, 0.0], [1.0, math.nan]):
         with pytest.raises(ValueError, match="weights must be 2 positive numbers"):
             wrapped(small_certificate, intervene=NearestAdmissible(weights=weights))
+
+
+def test_predictions_are_remembered_within_a_step_and_only_there(small_certificate):
+    """The simulate path remembers its one-period predictions (two rules ask the agent's, an
+    intervention and its fallback the same candidates): a batch mixing remembered and new rows
+    is what the simulator gives, and each step starts with nothing remembered."""
+    env = wrapped(small_certificate)
+    look = env.look
+    env.reset(options={"state": FAR})
+    x, rng = np.array(FAR), np.random.default_rng(0)
+    first = rng.uniform(-2, 2, (5, 2))
+    look.advance_batch([x] * 5, first)
+    mixed = np.concatenate([first[2:], rng.uniform(-2, 2, (4, 2))])
+    ahead, states, failed = look.advance_batch([x] * 7, mixed)
+    np.testing.assert_array_equal(ahead, simulate(np.tile(x, (7, 1)), mixed, 0.05))
+    assert not failed.any() and look.advance(x, mixed[3])[1].tolist() == ahead[3].tolist()
+    env.step(np.array([0.5, 0.0], dtype=np.float32))
+    before = {k for seen in look._recent.values() for k in seen}
+    assert not {first[0].tobytes(), mixed[-1].tobytes()} & before  # the step forgot the calls before it
+
+
+def test_a_batch_judges_states_beyond_the_box_by_the_rule(small_certificate):
+    """judge_batch: a state outside the box scores -inf ("unsafe"), +inf ("pass"), V at the box's
+    nearest state ("clip"), as judge does one state at a time; a failed one -inf."""
+    cert = small_certificate
+    states = np.array([[5.5, 0.0, 1.0, 0.0, 0.0], [-4.0, 4.0, 1.0, 0.0, 0.0], [0.0, 5.6, 2.0, 1.0, 0.1],
+                       [-4.0, -4.0, 1.0, 0.0, 0.0]])
+    failed = np.array([False, False, False, True])
+    for rule in ("unsafe", "pass", "clip"):
+        look = wrapped(cert, admit=ValueCheck(), intervene=CertificateAction(), outside=rule).look
+        batch = look.judge_batch(states, failed)
+        np.testing.assert_allclose(batch, [look.judge(s, f) for s, f in zip(states, failed)], rtol=0, atol=1e-12)
+        assert batch[3] == -np.inf and batch[1] == pytest.approx(cert.value_at(states[1]), abs=1e-12)
+    assert wrapped(cert).look.judge_batch(states, failed)[0] == -np.inf

@@ -14,9 +14,6 @@ from reach._checks import as_batch
 
 __all__ = ["Grid"]
 
-_PAIR = np.array([0, 1])  # the lower and the upper node of an axis
-
-
 class Grid:
     """Nodes of a box in R^d.
 
@@ -171,28 +168,40 @@ class Grid:
     def interpolate_many(self, values: np.ndarray, x: np.ndarray) -> np.ndarray:
         """``interpolate`` for a small batch in numpy: values [*shape], x [B, d] -> [B].
 
-        The same clamping rule; the 2^d corners' flat indices and weights grow one
-        axis at a time, and one gather reads them all, so a safety filter's dozens of
-        candidate states cost a few times what one state does.
+        The same clamping rule in a fixed dozen numpy calls whatever d is (the filter asks
+        it of a few states to a hundred, where each call's cost, not the arithmetic, is
+        the time): the lower node of every axis at once; the 2^d corners' weights as the
+        product over axes of a gather from the [2d, B] table of (1 - w, w); their flat
+        indices as the lower corner's plus the corners' bits times each axis's step to its
+        upper node (back to node 0 across a periodic seam). Arrays keep the batch as their
+        inner axis: numpy broadcasts slowly over a short one.
         """
         x = np.asarray(x, dtype=np.float64)
-        index = np.zeros((len(x), 1), dtype=np.int64)
-        weight = np.ones((len(x), 1))
-        for d in range(self.ndim):
-            n = self.shape[d]
-            pos = (x[:, d] - self.lo[d]) / self.spacing[d]
-            if self.is_periodic(d):
-                pos = np.mod(pos, n)
-                i0 = np.minimum(pos.astype(np.int64), n - 1)
-                i1 = (i0 + 1) % n
-            else:
-                pos = np.clip(pos, 0.0, n - 1.0)
-                i0 = np.minimum(pos.astype(np.int64), n - 2)
-                i1 = i0 + 1
-            w = (pos - i0)[:, None, None]
-            index = (index[:, :, None] * n + (i0[:, None, None] + (i1 - i0)[:, None, None] * _PAIR)).reshape(len(x), -1)
-            weight = (weight[:, :, None] * (1.0 - w + (2.0 * w - 1.0) * _PAIR)).reshape(len(x), -1)
-        return (weight * values.reshape(-1)[index]).sum(axis=1)
+        n, lo, spacing, periodic, last, strides, bits, table = self._lattice()
+        pos = (x - lo) / spacing
+        pos = np.where(periodic, np.mod(pos, n), np.minimum(np.maximum(pos, 0.0), n - 1.0))
+        i0 = np.minimum(pos.astype(np.int64), last)
+        w = (pos - i0).T
+        factors = np.empty((2 * self.ndim, len(x)))
+        factors[0::2], factors[1::2] = 1.0 - w, w
+        weight = np.prod(factors[table], axis=0)  # [2^d, B]
+        step = np.where(i0 == n - 1, 1 - n, 1) * strides  # float: one BLAS product below, exact to 2^53
+        index = (i0 @ strides.astype(np.int64))[None, :] + (bits @ step.T).astype(np.int64)
+        return (weight * values.reshape(-1)[index]).sum(axis=0)
+
+    def _lattice(self) -> tuple:
+        """``interpolate_many``'s constants: nodes, lo, spacing, the periodic mask, each axis's
+        last lower node, the C-order strides (float), the corners' bits [2^d, d] (float, the
+        first axis the most significant) and, per axis and corner, its row in (1 - w, w)."""
+        if not hasattr(self, "_lattice_arrays"):
+            n, d = np.array(self.shape, dtype=np.int64), self.ndim
+            periodic = np.array([self.is_periodic(k) for k in range(d)])
+            strides = np.array([float(np.prod(self.shape[k + 1:])) for k in range(d)])
+            bits = (np.arange(2 ** d)[:, None] >> np.arange(d - 1, -1, -1)) & 1
+            self._lattice_arrays = (n, np.array(self.lo), np.array(self.spacing), periodic,
+                                    np.where(periodic, n - 1, n - 2), strides, bits.astype(np.float64),
+                                    2 * np.arange(d)[:, None] + bits.T)
+        return self._lattice_arrays
 
     def contains_one(self, x: Sequence[float]) -> bool:
         """``contains`` for one state."""

@@ -51,6 +51,7 @@ class Foresight:
         self._get_state = get_state or (lambda e: e.state)
         self.hint, self.reward = 0, float("nan")
         self._sim = self._box = None
+        self._recent = {}  # the simulate path's predictions: state bytes -> {action bytes -> next state}
         if self.full:
             self._sim = _copy_env(env)
             self._sim.reset(seed=0)
@@ -88,7 +89,8 @@ class Foresight:
         """(snapshot, state, failed) one control period after ``snapshot`` under ``action``.
         Through a copy (full states, or the copies path) the env's failure and reward come too."""
         if self.path == "simulate":
-            ahead = self._box.step_one(snapshot, action)
+            ahead = self._simulated(np.asarray(snapshot, dtype=np.float64)[None],
+                                    np.asarray(action, dtype=np.float64)[None])[0]
             return ahead, ahead, False
         if self.path == "copies":
             box = self._box
@@ -106,14 +108,38 @@ class Foresight:
         """``advance`` for B (snapshot, action) pairs: (snapshots, states [B, n], failed [B]).
         On the simulate path one call of the env's simulator; else one copy step each."""
         if self.path == "simulate":
-            base = self.env.unwrapped
-            ahead = np.asarray(base.simulate(np.asarray(snapshots, dtype=np.float64),
-                                             np.asarray(actions, dtype=np.float64), self._box.dt))
+            ahead = self._simulated(np.asarray(snapshots, dtype=np.float64), np.asarray(actions, dtype=np.float64))
             return ahead, ahead, np.zeros(len(ahead), dtype=bool)
         out = [self.advance(s, a) for s, a in zip(snapshots, actions)]
         snaps = [o[0] for o in out]
         return (np.stack(snaps) if not self.full else snaps, np.stack([o[1] for o in out]),
                 np.array([o[2] for o in out]))
+
+    def forget(self) -> None:
+        """Drop the remembered predictions (the filter calls it each step: they serve one step)."""
+        self._recent.clear()
+
+    def _simulated(self, states: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """The env's simulator one period from [B, n] states under [B, m] actions, remembering
+        the predictions from the last few states: the rules ask the same ones more than once a
+        step (two rules the agent's action; an intervention and its fallback the same candidates).
+        Only rows it has not seen are simulated, in one call."""
+        if len(states) == 0 or not (states == states[0]).all():
+            return np.asarray(self.env.unwrapped.simulate(states, actions, self._box.dt))
+        start = states[0].tobytes()
+        seen = self._recent.setdefault(start, {})
+        if len(self._recent) > 4:
+            del self._recent[next(iter(self._recent))]
+        width = actions.shape[1] * 8
+        raw = actions.tobytes()
+        keys = [raw[i * width:(i + 1) * width] for i in range(len(actions))]
+        new = [i for i, key in enumerate(keys) if key not in seen]
+        if new:
+            ahead = self.env.unwrapped.simulate(states[new] if len(new) > 1 else states[new[0]],
+                                                actions[new] if len(new) > 1 else actions[new[0]], self._box.dt)
+            for i, row in zip(new, np.asarray(ahead, dtype=np.float64).reshape(len(new), -1)):
+                seen[keys[i]] = row
+        return np.stack([seen[key] for key in keys])
 
     def advance_held(self, snapshots, actions: np.ndarray, periods: int):
         """``actions`` [B, m] held for ``periods`` control periods from B snapshots: (states
@@ -150,7 +176,11 @@ class Foresight:
         inside = cert.contains_many(states) & ~failed
         if inside.any():
             out[inside] = cert.values_at(states[inside])
-        for i in np.flatnonzero(~inside & ~failed):
+        beyond = np.flatnonzero(~inside & ~failed)
+        if len(beyond) and self.outside.single in ("unsafe", "pass"):  # one verdict for all, at once
+            out[beyond] = -np.inf if self.outside.single == "unsafe" else np.inf
+            return out
+        for i in beyond:
             out[i] = self.outside.value_outside(cert, states[i])
         return out
 

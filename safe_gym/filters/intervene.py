@@ -114,12 +114,13 @@ class NearestAdmissible:
         grid = self._candidates(agent)
         distance = np.round(np.linalg.norm((grid - agent) / self._scale, axis=1), 9)
         side = np.zeros(len(grid)) if self._last is None else np.linalg.norm((grid - self._last) / self._scale, axis=1)
-        order = np.lexsort((np.arange(len(grid)), side, distance))  # nearest, then the side taken, then first
-        k = admit.first_admitted(look, moment, grid[order])
+        grid = grid[np.lexsort((*grid.T[::-1], side, distance))]  # nearest, the side taken, the lowest first control
+        grid = grid[np.r_[True, (grid[1:] != grid[:-1]).any(1)]]  # a candidate twice is tried once
+        k = admit.first_admitted(look, moment, grid)
         if k is None:
             self._last = None
             return self.fallback.action(look, moment)
-        target = grid[order[k]]
+        target = grid[k]
         if self.refine:
             t = np.arange(1, self.refine + 1) / (self.refine + 1)
             points = agent + t[:, None] * (target - agent)
@@ -130,12 +131,14 @@ class NearestAdmissible:
         return target.copy()
 
     def _candidates(self, agent: np.ndarray) -> np.ndarray:
-        """The candidates, the default grid's axes through the agent's own values: its own
-        action first where this rule judges by its own ``admit``, else left out (refused)."""
+        """The candidates, unsorted and possibly twice (``action`` sorts them): the default grid
+        with its axes through the agent's own values; the agent's own action first where this
+        rule judges by its own ``admit``, else left out (refused)."""
         grid = self._grid
         if self._axes is not None:
-            axes = [np.unique(np.append(axis, a)) for axis, a in zip(self._axes, agent)]
-            grid = np.unique(np.concatenate([np.array(list(itertools.product(*axes))), self._grid]), axis=0)
+            axes = [axis if (axis == a).any() else np.append(axis, a) for axis, a in zip(self._axes, agent)]
+            product = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, len(axes))
+            grid = np.concatenate([product, grid])
             grid = grid[(grid != agent).any(1)]
         return np.concatenate([agent[None], grid]) if self.admit is not None else grid
 

@@ -51,7 +51,8 @@ class KeepsMoving:
         score, value = self.safety.score(look, moment, action)
         if score < self.bar(look):
             return score, value
-        snaps, _, _ = look.advance_batch([moment.snapshot], np.asarray(action, dtype=np.float64)[None])
+        ahead, _, _ = look.advance(moment.snapshot, np.asarray(action, dtype=np.float64))  # the safety rule's
+        snaps = [ahead]
         first = float(self.way_out(look, moment, snaps, [self._hint])[0])  # the hold that did last, alone
         if first >= self.bar(look):
             return min(score, first), value

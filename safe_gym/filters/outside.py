@@ -43,6 +43,11 @@ class OutsideBox:
     def clips(self) -> bool:
         return "clip" in self._rules
 
+    @property
+    def single(self) -> str | None:
+        """The rule when every dimension has the same one, else None."""
+        return self._rules[0] if len(set(self._rules)) == 1 else None
+
     def rule_at(self, cert, state: np.ndarray) -> str:
         """The rule for ``state``, outside the box: the one rule, or by the dimensions it leaves."""
         rules = self._rules
