@@ -202,8 +202,9 @@ def _euler_path(x: np.ndarray, u: np.ndarray, steps: int, h: float, wheelbase: f
         m = (at[tail] - ramp).astype(np.float64)
         px, py, speed, heading, steer = (c[:, -1:] for c in cols)  # [B, 1] each: the ramp's end
         turn = h * _turn_rate(speed, steer, ops, wheelbase)  # the heading's step from then on
-        half = np.where(turn == 0, 1.0, turn / 2)
-        count = np.where(turn == 0, m, np.sin(m * half) / np.sin(half))  # the sums' m terms, weighted
+        half = turn / 2
+        safe = np.where(turn == 0, 1.0, half)  # straight on: m equal terms, no 0 / 0
+        count = np.where(turn == 0, m, np.sin(m * safe) / np.sin(safe))  # the sums' m terms, weighted
         middle = heading + (m - 1) * half
         out[:, tail, 0] = px + h * speed * count * np.cos(middle)
         out[:, tail, 1] = py + h * speed * count * np.sin(middle)

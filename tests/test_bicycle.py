@@ -197,8 +197,10 @@ def test_a_long_hold_in_closed_form_is_the_envs_own_steps():
     x = np.column_stack([rng.uniform(-3, 3, 12), rng.uniform(-3, 3, 12), rng.uniform(0.2, 5, 12),
                          rng.uniform(-math.pi, math.pi, 12), rng.uniform(-0.5, 0.5, 12)])
     u = np.tile([[0.0, 2.0], [0.0, -2.0]], (6, 1))
-    u[10], u[11] = [0.0, 0.0], [1.0, 2.0]  # straight on; speeding up while turning
+    u[10], u[11] = [0.0, 0.0], [1.0, 2.0]  # a held steering angle; speeding up while turning
+    x[9, 4], u[9] = 0.0, [0.0, 0.0]  # straight on: no ramp, no turn
     assert bicycle._ramp(x[:10], u[:10], 4000, 0.001, (0.0, 5.0), math.pi / 6) < 600  # the closed form holds most
+    assert bicycle._ramp(x[9:10], u[9:10], 4000, 0.001, (0.0, 5.0), math.pi / 6) == 0
     path = BicycleEnv().simulate_held(x, u, 0.05, 80)
     env = BicycleEnv()
     for i in range(12):
