@@ -14,7 +14,7 @@ from safe_gym.pipeline import compute_certificate
 from safe_gym.problem import problem_from_env, reference_hamiltonian
 from safe_gym.registration import register_envs
 from safe_gym.solvers import DeepReachSolver, GridSolver
-from safe_gym.verification import VerifySettings, verify, verify_certificate
+from safe_gym.verification import VerifySettings, verify
 
 register_envs()
 
@@ -39,5 +39,4 @@ __all__ = [
     "problem_from_env",
     "reference_hamiltonian",
     "verify",
-    "verify_certificate",
 ]

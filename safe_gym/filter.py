@@ -5,17 +5,15 @@ what happens outside the certificate's box."""
 from __future__ import annotations
 
 import copy
-import warnings
 
 import gymnasium as gym
 import numpy as np
 
 from safe_gym.certificate import Certificate
-from safe_gym.filters.defaults import UnverifiedCertificateWarning, completed, default_threshold, preset
+from safe_gym.filters.defaults import UnverifiedCertificateWarning, completed, preset, threshold_for
 from safe_gym.filters.foresight import Foresight, Moment
 from safe_gym.filters.outside import OutsideBox
 from safe_gym.guard import candidate_controls
-from safe_gym.validate import number
 
 __all__ = ["SafetyFilterWrapper", "UnverifiedCertificateWarning", "filter_inside"]
 
@@ -71,11 +69,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         if not certificate.is_bound_to(env):
             certificate.bind(env, set_state=set_state, get_state=get_state)
         self.certificate = certificate
-        self.threshold = _finite(default_threshold(certificate) if threshold is None else threshold)
-        if threshold is not None and certificate.epsilon is not None and self.threshold < certificate.threshold:
-            warnings.warn(f"threshold {self.threshold:g} is below the certificate's verified delta "
-                          f"{certificate.threshold:g}: the verification does not cover the states it admits",
-                          stacklevel=2)
+        self.threshold = threshold_for(certificate, threshold)
         rules = preset(env) if admit is None and intervene is None and outside is None else {}
         outside = rules.get("outside", outside)
         outside = copy.deepcopy(outside) if isinstance(outside, OutsideBox) else OutsideBox(outside or "unsafe")
@@ -83,13 +77,6 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         look = Foresight(env, certificate, self.threshold, self.outside, None, get_state, set_state)
         self.admit, self.intervene = completed(look, copy.deepcopy(admit or rules.get("admit")),
                                                copy.deepcopy(intervene or rules.get("intervene")))
-        if self.admit.predicts and not look.can_predict:
-            raise ValueError(f"{type(env.unwrapped).__name__} cannot be predicted (no simulate, no full_state, and a "
-                             "copy does not read back a state it is put in): use admit=ValueCheck(margin=...), or "
-                             "pass set_state=/get_state=")
-        if self.outside.clips and self.admit.predicts and not look.full:
-            raise ValueError("outside='clip' judges a state at the box's nearest one: for ValueCheck (or a look-ahead "
-                             "from full states); a look-ahead predicts from the state itself")
         look.candidates = candidate_controls(certificate, getattr(self.admit, "candidates", None), env.action_space)
         look.admit, self.look = self.admit, look
         self.intervene.check(look)
@@ -131,13 +118,10 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
         info["safety"] = {"value": moment.value, "threshold": self.threshold, "intervened": bool(unsafe),
                           "outside": outside, "agent_action": agent, "applied_action": applied,
                           "predicted_value": moment.predicted}
-        c = self._counts
-        c["steps"] += 1
-        c["interventions"] += int(unsafe)
-        c["outside"] += int(outside)
-        c["failures"] += int(failed)
+        for key, happened in (("steps", True), ("interventions", unsafe), ("outside", outside), ("failures", failed)):
+            self._counts[key] += int(happened)
         if terminated or truncated:
-            info["safety_episode"] = dict(c)
+            info["safety_episode"] = dict(self._counts)
         return obs, reward, terminated, truncated, info
 
     def _checked(self, action) -> np.ndarray:
@@ -164,8 +148,4 @@ def filter_inside(env: gym.Env) -> SafetyFilterWrapper | None:
             return env
         env = env.env
     return None
-
-
-def _finite(threshold) -> float:
-    return number("threshold (a NaN would switch the filter off)", threshold)
 

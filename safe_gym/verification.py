@@ -8,7 +8,6 @@ import copy
 import math
 import pickle
 import time
-import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from multiprocessing import get_context
@@ -19,16 +18,16 @@ import torch
 from tqdm.auto import tqdm
 
 from reach.parallel import Processes, Ray, as_executor, run_shards
-from reach.verify import RULES, Verification, max_violations, rollout_costs, select_delta, zero_violation_samples
+from reach.verify import RULES, max_violations, rollout_costs, select_delta, zero_violation_samples
 from safe_gym.certificate import Certificate
 from safe_gym.guard import candidate_controls, check_guard, guarded_action
 from safe_gym.rollout_log import RolloutLog, check_checkpoint, fingerprint, seconds_in
 from safe_gym.validate import env_instance, integer, number
 
-__all__ = ["FALLS", "VerifySettings", "env_rollouts", "rollout_samples", "verify", "verify_certificate"]
+__all__ = ["FALLS", "VerifySettings", "env_rollouts", "rollout_samples", "verify"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
-HOLDS = ("control_period", "step", "paper")  # see verify_certificate
+HOLDS = ("control_period", "step", "paper")  # see VerifySettings
 PAPER_PERIOD = 0.0025  # s: the paper's verification re-evaluates the safe action this often (METHOD.md 6.2)
 FALLS = ("violation", "margin")  # a fall is unsafe whatever V, or judged by l alone (the paper's failure set)
 
@@ -52,10 +51,10 @@ def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: in
                     checkpoint=None, backend="local") -> tuple[torch.Tensor, torch.Tensor, int]:
     """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
     V the certificate's value, J the smallest l along the safe policy's rollout
-    (see ``verify_certificate``); float64 [N] each. Both rules of ``select_delta``
+    (see ``VerifySettings``); float64 [N] each. Both rules of ``select_delta``
     read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
     set of rollouts (the rules differ only for envs that report falls). ``guard``,
-    ``checkpoint``: see ``verify_certificate``; ``backend``: see ``verify``."""
+    ``checkpoint``, ``backend``: see ``verify``."""
     executor = as_executor(backend)
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
@@ -396,29 +395,3 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
               "guard": int(guard), "seconds": time.perf_counter() - started, "results": [r.to_json() for r in results]}
     cert._verified(threshold, strictest.epsilon, beta, record)  # our own copy: no second one
     return cert
-
-
-def verify_certificate(cert: Certificate, env: gym.Env, n_samples: int = 300_000,
-                       epsilons: tuple[float, ...] = (1e-2, 1e-3), beta: float = 1e-10, *, rule: str = "joint",
-                       seed: int = 0, hold: str = "control_period", progress: bool = True,
-                       falls: str = "violation", samples: tuple | None = None,
-                       rollout_seconds: float | None = None, guard: int = 0,
-                       checkpoint=None) -> list[Verification]:
-    """The older form of ``verify``: verifies ``cert`` in place (its threshold, epsilon, beta and
-    provenance) and returns the results. Deprecated: ``cert = safe_gym.verify(cert, env,
-    VerifySettings(...))`` returns a verified copy instead."""
-    warnings.warn("verify_certificate(cert, env, ...) changes cert in place and is deprecated: "
-                  "cert = safe_gym.verify(cert, env, VerifySettings(n_samples=...)) returns a verified copy",
-                  DeprecationWarning, stacklevel=2)
-    if not isinstance(cert, Certificate):
-        raise TypeError(f"cert must be a safe_gym.Certificate, got {type(cert).__name__}")
-    if np.ndim(epsilons) != 1 or len(epsilons) == 0:
-        raise ValueError(f"epsilons must be a non-empty sequence of rates in (0, 1), got {epsilons!r}")
-    settings = VerifySettings(n_samples, tuple(epsilons), beta, rule, seed, hold, falls, guard)
-    verified = verify(cert, env, settings, checkpoint=checkpoint, samples=samples, rollout_seconds=rollout_seconds,
-                      progress=progress)
-    if not cert.is_bound_to(env):  # as the rollouts bound it before
-        cert.bind(env)
-    cert.threshold, cert.epsilon, cert.beta = verified.threshold, verified.epsilon, verified.beta
-    cert.provenance["verification"] = verified.provenance["verification"]
-    return verified.verification

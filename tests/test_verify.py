@@ -146,18 +146,6 @@ def test_verify_leaves_an_unbound_certificate_unbound_and_its_provenance_its_own
     assert "note" not in loaded.provenance["env_kwargs"]
 
 
-def test_verify_certificate_the_older_form_verifies_in_place_and_warns(small_certificate):
-    import gymnasium as gym
-
-    import safe_gym
-
-    env = gym.make("safe_gym/Bicycle-v0")
-    cert = small_certificate.bind(env)
-    with pytest.warns(DeprecationWarning, match="safe_gym.verify"):
-        (r,) = safe_gym.verify_certificate(cert, env, 3000, (1e-2,), progress=False)
-    assert cert.threshold == r.delta and cert.epsilon == 1e-2 and cert.verification == [r]
-
-
 def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch):
     """hold="paper": the safe action every 2.5 ms (in black-box steps) from V at the elapsed time;
     "control_period": once per env step, always at t = 0; a quadruped-type env refuses "paper"."""

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from safe_gym.filters.continuations import recoverable
 from safe_gym.validate import integer, number
 
 __all__ = ["CONTINUATIONS", "Lookahead", "ValueCheck"]
@@ -82,7 +83,7 @@ class Lookahead:
         score, bar = value, self.bar(look)
         if depth > 1 and look.candidates is not None and value >= bar:
             if self.continuations == "held":
-                score = min(value, look.recoverable(ahead, depth - 1, bar))
+                score = min(value, recoverable(look, ahead, depth - 1, bar))
             else:
                 score = min(value, max(self.tree(look, ahead, u, depth - 1) for u in look.candidates))
         return (score, value) if with_value else score
@@ -97,7 +98,7 @@ class Lookahead:
             if self.depth == 1 or look.candidates is None:
                 return int(i)
             if self.continuations == "held":
-                rest = look.recoverable(snaps[i], self.depth - 1, bar)
+                rest = recoverable(look, snaps[i], self.depth - 1, bar)
             else:
                 rest = max(self.tree(look, snaps[i], u, self.depth - 1) for u in look.candidates)
             if rest >= bar:

@@ -9,9 +9,10 @@ from safe_gym.filters.admit import Lookahead, ValueCheck
 from safe_gym.filters.intervene import CertificateAction, NearestAdmissible
 from safe_gym.filters.liveness import KeepsMoving
 from safe_gym.filters.prefer import PreferredHold
+from safe_gym.validate import number
 
 __all__ = ["PRESETS", "UNVERIFIED_MARGIN", "UnverifiedCertificateWarning", "completed", "default_threshold",
-           "preset"]
+           "preset", "threshold_for"]
 
 # The threshold in place of a verified delta, in V's units (l's: metres for this package's
 # systems): room for a grid's interpolation error and a held control. On the bicycle a
@@ -23,14 +24,25 @@ class UnverifiedCertificateWarning(UserWarning):
     """The filter was given a certificate no verification has given a threshold."""
 
 
-def default_threshold(cert) -> float:
+def threshold_for(cert, threshold=None) -> float:
+    """The filter's threshold: ``threshold`` (finite; a warning where it is below the verified
+    delta), else the certificate's delta (``default_threshold``)."""
+    chosen = number("threshold (a NaN would switch the filter off)",
+                    default_threshold(cert, stacklevel=4) if threshold is None else threshold)
+    if threshold is not None and cert.epsilon is not None and chosen < cert.threshold:
+        warnings.warn(f"threshold {chosen:g} is below the certificate's verified delta {cert.threshold:g}: the "
+                      "verification does not cover the states it admits", stacklevel=3)
+    return chosen
+
+
+def default_threshold(cert, stacklevel: int = 3) -> float:
     """The certificate's verified delta; for an unverified one, a warning and UNVERIFIED_MARGIN."""
     if cert.epsilon is not None:
         return float(cert.threshold)
     warnings.warn(f"this certificate is not verified: the filter keeps V >= {UNVERIFIED_MARGIN:g} "
                   "(UNVERIFIED_MARGIN) in place of a verified threshold, with no guarantee. Verify it "
                   "(safe_gym.verify, or safe-gym verify) for a threshold with one.",
-                  UnverifiedCertificateWarning, stacklevel=3)
+                  UnverifiedCertificateWarning, stacklevel=stacklevel)
     return UNVERIFIED_MARGIN
 
 
@@ -106,4 +118,11 @@ def completed(look, admit, intervene) -> tuple:
     if intervene.predicts and not admit.predicts:
         raise ValueError(f"{type(intervene).__name__} chooses among predicted actions: use it with a Lookahead, "
                          "not a ValueCheck")
+    if admit.predicts and not look.can_predict:
+        raise ValueError(f"{type(look.env.unwrapped).__name__} cannot be predicted (no simulate, no full_state, and a "
+                         "copy does not read back a state it is put in): use admit=ValueCheck(margin=...), or "
+                         "pass set_state=/get_state=")
+    if look.outside.clips and admit.predicts and not look.full:
+        raise ValueError("outside='clip' judges a state at the box's nearest one: for ValueCheck (or a look-ahead "
+                         "from full states); a look-ahead predicts from the state itself")
     return admit, intervene

@@ -184,50 +184,6 @@ class Foresight:
             out[i] = self.outside.value_outside(cert, states[i])
         return out
 
-    # -- holds ---------------------------------------------------------------------------
-
-    def held(self, snapshot, action: np.ndarray, periods: int, floor: float, end: bool = False):
-        """The worst V over ``periods`` periods with ``action`` held; it stops as soon as that
-        is below ``floor`` (the result then only says so). ``end``: (worst V, the snapshot the
-        hold ends in, the env's reward summed over the hold)."""
-        worst, reward = np.inf, 0.0
-        for _ in range(periods):
-            snapshot, state, failed = self.advance(snapshot, action)
-            worst, reward = min(worst, self.judge(state, failed)), reward + self.reward
-            if worst < floor:
-                break
-        return (worst, snapshot, reward) if end else worst
-
-    def recoverable(self, snapshot, periods: int, floor: float) -> float:
-        """The worst V of the first held candidate that keeps V >= floor for ``periods``
-        periods (tried from ``hint``, the last one that did), else the best worst V below it
-        (on the simulate path the hint alone, then the others in one batch; through copies
-        one at a time, each stopping once it is below the floor)."""
-        candidates = self.candidates
-        order = sorted(range(len(candidates)), key=lambda k: k != self.hint)
-        if self.path == "simulate" and len(order) > 1:  # the hint alone, then all the others at once
-            first = self.held(snapshot, candidates[order[0]], periods, floor=floor)
-            if first >= floor:
-                return first
-            rest = np.array(order[1:])
-            now, worst = np.repeat(np.asarray(snapshot)[None], len(rest), 0), np.full(len(rest), np.inf)
-            for _ in range(periods):
-                now, states, failed = self.advance_batch(now, candidates[rest])
-                worst = np.minimum(worst, self.judge_batch(states, failed))
-            kept = np.flatnonzero(worst >= floor)
-            if len(kept):
-                self.hint = int(rest[kept[0]])
-                return float(worst[kept[0]])
-            return float(max(first, worst.max()))
-        best = -np.inf
-        for k in order:
-            worst = self.held(snapshot, candidates[k], periods, floor=floor)
-            if worst >= floor:
-                self.hint = k
-                return worst
-            best = max(best, worst)
-        return best
-
 
 def _settable_box(env, cert, get_state, set_state) -> EnvBlackBox | None:
     """The copies black box if a copy put in a state of the certificate's box reads it back

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from safe_gym.filters.continuations import held
 from safe_gym.filters.intervene import CertificateAction
 
 __all__ = ["SafestHold"]
@@ -34,7 +35,7 @@ class SafestHold:
             return self.fallback.action(look, moment)
         if look.admit.continuations == "held":
             k = self._committed
-            if k is not None and look.held(moment.snapshot, candidates[k], depth, floor=look.threshold) \
+            if k is not None and held(look, moment.snapshot, candidates[k], depth, floor=look.threshold) \
                     >= look.threshold:
                 return candidates[k].copy()  # the manoeuvre under way is still safe: keep it
             k = self.preferred(look, moment)
@@ -43,7 +44,7 @@ class SafestHold:
                 return candidates[k].copy()
             scores, best = [], -np.inf
             for u in candidates:  # branch and bound: a hold stops once it is below the best so far
-                scores.append(look.held(moment.snapshot, u, depth, floor=best))
+                scores.append(held(look, moment.snapshot, u, depth, floor=best))
                 best = max(best, scores[-1])
         else:
             scores = [look.admit.tree(look, moment.snapshot, u, depth) for u in candidates]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from safe_gym.filters.continuations import held
 from safe_gym.filters.holds import SafestHold
 from safe_gym.validate import integer, number
 
@@ -55,7 +56,7 @@ class PreferredHold(SafestHold):
     def preferred(self, look, moment) -> int | None:
         floor, keys, hint, depth = min(look.threshold, moment.value), {}, look.hint, look.admit.depth
         for k, u in enumerate(look.candidates):
-            worst, end, reward = look.held(moment.snapshot, u, depth, floor=floor, end=True)
+            worst, end, reward = held(look, moment.snapshot, u, depth, floor=floor, end=True)
             if worst >= floor:
                 keys[k] = (reward if self.prefer == "reward" else look.admit.tree(look, end, moment.agent, depth),
                            worst)
