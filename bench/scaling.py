@@ -25,7 +25,7 @@ import torch
 from _report import command, machine, write
 
 import safe_gym
-from reach.dataset import collect
+from reach.dataset import CollectSettings, collect
 from reach.parallel import Ray
 from safe_gym.verification import SHARD
 
@@ -73,12 +73,13 @@ def rollouts(cert, env, n: int, workers: list[int], rounds: int) -> list[dict]:
 
 def labels(env, n_states: int, n_controls: int, workers: list[int], work: Path, rounds: int) -> list[dict]:
     box, problem = safe_gym.EnvBlackBox(env), safe_gym.problem_from_env(env)
-    kw = dict(n_states=n_states, n_controls=n_controls, seed=0, chunk_states=max(1, n_states // 8), progress=False)
+    labels = CollectSettings(n_states=n_states, n_controls=n_controls, seed=0, chunk_states=max(1, n_states // 8))
     queries = n_states * (n_controls + 2 * problem.control_dim * 8)  # with the 8 refinement rounds
 
     def run(w):  # a fresh folder each time: a collection finds its finished chunks and would skip them
         shutil.rmtree(work / str(w), ignore_errors=True)
-        return collect(box, problem, out_dir=work / str(w), backend=Ray(workers=w) if w else "local", **kw)
+        return collect(box, problem, labels, out_dir=work / str(w), backend=Ray(workers=w) if w else "local",
+                       progress=False)
     best = best_of(rounds, {w: (lambda w=w: run(w)) for w in [0, *workers]})
     here = best[0][1]
     return [{"backend": f"Ray, {w} worker(s)" if w else "in process (2 threads)", "workers": w, "seconds": seconds,

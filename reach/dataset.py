@@ -49,10 +49,10 @@ from reach._digest import tensor_digest
 from reach._files import replace_atomically
 from reach.blackbox import BlackBox
 from reach.hamiltonian.sampled import ProjectedFlowMax
-from reach.parallel import Ray
+from reach.parallel import Processes, Ray
 from reach.problem import ReachProblem
 
-__all__ = ["Dataset", "collect", "label_transitions", "toward_faces"]
+__all__ = ["CollectSettings", "Dataset", "collect", "label_transitions", "toward_faces"]
 
 FORMAT = "safe-gym/hamiltonian-dataset/1"
 FACE_DEPTH = 0.05
@@ -104,54 +104,71 @@ class Dataset:
         return Dataset(**data, settings={"parts": [self.settings, other.settings]})
 
 
-def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls: int, seed: int = 0, *,
-            out_dir, states: torch.Tensor | None = None, gradients: torch.Tensor | None = None,
-            chunk_states: int = 10_000, refine_steps: int = 8, face_fraction: float = 0.0,
-            face_depth: float = FACE_DEPTH, backend: str = "local", workers: int = 2, compile: bool = False,
-            progress: bool = True) -> Dataset:
-    """Run Algorithm 1 into ``out_dir`` (resuming what is there) and return the dataset.
+@dataclasses.dataclass(frozen=True)
+class CollectSettings:
+    """What Algorithm 1 labels: ``n_states`` states (uniform in the box, or given to
+    ``collect``) times ``n_controls`` sampled controls each, from ``seed``, written in chunks of
+    ``chunk_states``; refine_steps, face_fraction, face_depth: see the module's note (the face
+    share applies to drawn states only). A collection's folder is tied to these settings."""
+
+    n_states: int
+    n_controls: int
+    seed: int = 0
+    chunk_states: int = 10_000
+    refine_steps: int = 8
+    face_fraction: float = 0.0
+    face_depth: float = FACE_DEPTH
+
+
+def collect(blackbox: BlackBox, problem: ReachProblem, settings: CollectSettings, *, out_dir,
+            states: torch.Tensor | None = None, gradients: torch.Tensor | None = None, backend="local",
+            compile: bool = False, progress: bool = True) -> Dataset:
+    """Run Algorithm 1 (``settings``) into ``out_dir`` (resuming what is there) and return the dataset.
 
     states:     optional [n_states, n] states to label instead of uniform draws.
     gradients:  optional [n_states, n] costates (value gradients, say) instead of
                 uniform unit draws; normalised, their norms kept in ``p_norm``.
-    chunk_states: samples per chunk file; refine_steps, face_fraction,
-                face_depth: see the module's note (the face share applies to
-                drawn states only).
     backend:    "local" (one process, batched queries; ``compile`` runs them
-                through torch.compile) or "process" (``workers`` processes,
-                one chunk each at a time, for black boxes that step one state
-                at a time; the black box must pickle), or "ray" / a
+                through torch.compile), "process" or a ``reach.parallel.Processes(workers=)``
+                (2 or ``workers`` processes, one chunk each at a time, for black boxes that
+                step one state at a time; the black box must pickle), or "ray" / a
                 ``reach.parallel.Ray``: each chunk a Ray task (``workers`` at once).
                 Every backend labels the same chunks from the same seeds: the
                 dataset is the same bit for bit, and a chunk whose worker died
                 is labelled again.
-    Raises ValueError if ``out_dir`` holds a collection made with other arguments.
+    Raises ValueError if ``out_dir`` holds a collection made with other settings.
     """
+    if not isinstance(settings, CollectSettings):
+        raise TypeError(f"settings must be a reach.dataset.CollectSettings, got {type(settings).__name__}")
+    n_states, n_controls, seed = settings.n_states, settings.n_controls, settings.seed
+    chunk_states, refine_steps = settings.chunk_states, settings.refine_steps
+    face_fraction, face_depth = settings.face_fraction, settings.face_depth
     n = problem.state_dim
     if n_states < 1 or n_controls < 1 or chunk_states < 1 or refine_steps < 0:
         raise ValueError("n_states, n_controls and chunk_states must be positive and refine_steps >= 0")
     if not (0.0 <= face_fraction <= 1.0 and 0.0 < face_depth <= 0.5):
         raise ValueError(f"face_fraction must be in [0, 1] and face_depth in (0, 0.5], got {face_fraction}, "
                          f"{face_depth}")
-    if not isinstance(backend, Ray) and backend not in ("local", "process", "ray"):
-        raise ValueError(f"backend must be 'local', 'process', 'ray' or a reach.parallel.Ray, got {backend!r}")
+    if not isinstance(backend, (Ray, Processes)) and backend not in ("local", "process", "ray"):
+        raise ValueError("backend must be 'local', 'process', 'ray', a reach.parallel.Processes or a "
+                         f"reach.parallel.Ray, got {backend!r}")
     for name, given in (("states", states), ("gradients", gradients)):
         if given is not None and tuple(as_batch(name, given, n).shape) != (n_states, n):
             raise ValueError(f"{name} must have shape [{n_states}, {n}], got {tuple(given.shape)}")
     if gradients is not None and bool((torch.linalg.vector_norm(gradients.double(), dim=1) == 0).any()):
         raise ValueError("gradients contain a zero vector, which has no direction to label")
-    settings = {"n_states": n_states, "n_controls": n_controls, "seed": seed, "chunk_states": chunk_states,
+    recorded = {"n_states": n_states, "n_controls": n_controls, "seed": seed, "chunk_states": chunk_states,
                 "refine_steps": refine_steps, "face_fraction": face_fraction, "face_depth": face_depth,
                 "state_box": [list(problem.state_box.low), list(problem.state_box.high)],
                 "control_box": [list(problem.control_box.low), list(problem.control_box.high)],
                 "periodic_dims": list(problem.periodic_dims), "dt": getattr(blackbox, "dt", None),
                 "states": tensor_digest(states), "gradients": tensor_digest(gradients)}
-    fingerprint = hashlib.sha256(json.dumps(settings, sort_keys=True).encode()).hexdigest()
+    fingerprint = hashlib.sha256(json.dumps(recorded, sort_keys=True).encode()).hexdigest()
     out = Path(out_dir)
     n_chunks = -(-n_states // chunk_states)
-    manifest = _start(out, settings, fingerprint, n_chunks)
+    manifest = _start(out, recorded, fingerprint, n_chunks)
     todo = [i for i in range(n_chunks) if not _chunk_done(out, i, fingerprint)]
-    job = _Job(out, blackbox, _portable(problem), settings, fingerprint, compile and backend == "local")
+    job = _Job(out, blackbox, _portable(problem), recorded, fingerprint, compile and backend == "local")
 
     def inputs(i):
         sl = slice(i * chunk_states, min(n_states, (i + 1) * chunk_states))
@@ -165,7 +182,7 @@ def collect(blackbox: BlackBox, problem: ReachProblem, n_states: int, n_controls
     started, done_queries, chunks = time.perf_counter(), 0, 0
     bar = tqdm(total=n_states, initial=n_states - sum(inputs(i)[3] for i in todo),
                disable=not progress, unit="state", desc="Algorithm 1")
-    for _, rows in _run(job, [inputs(i) for i in todo], backend, workers):
+    for _, rows in _run(job, [inputs(i) for i in todo], backend):
         done_queries += rows * (n_controls + 2 * problem.control_dim * refine_steps)
         chunks += 1
         seconds = time.perf_counter() - started
@@ -304,8 +321,9 @@ def _draw_controls(problem: ReachProblem, rows: int, k: int, gen: torch.Generato
     return u.reshape(m, rows, k).permute(1, 2, 0)
 
 
-def _run(job: _Job, tasks: list, backend, workers: int):
+def _run(job: _Job, tasks: list, backend):
     """Yield (chunk index, rows) as chunks finish (in order for "local")."""
+    workers = backend.workers if isinstance(backend, (Ray, Processes)) else 2
     if backend == "local" or not tasks:
         for task in tasks:
             yield task[0], job.label_chunk(*task)

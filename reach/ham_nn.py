@@ -20,7 +20,7 @@ import torch
 
 from reach import ReachProblem
 from reach.blackbox import BlackBox
-from reach.dataset import FACE_DEPTH, Dataset, collect, label_transitions, toward_faces
+from reach.dataset import FACE_DEPTH, CollectSettings, Dataset, collect, label_transitions, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
 from reach.hamiltonian.sampled import ProjectedFlowMax, control_grid
 from reach.training import FitSettings
@@ -240,9 +240,10 @@ def augmentation_data(blackbox: BlackBox, problem: ReachProblem, value, settings
     value is flat there) are skipped: they carry no direction. ``backend``: collect's."""
     n = settings.augment_states or settings.n_states
     states, gradients = gradient_costates(problem, value, settings, seed, times)
-    return collect(blackbox, problem, n, settings.n_controls, seed + 1, out_dir=out_dir, states=states,
-                   gradients=gradients, chunk_states=settings.chunk_states, refine_steps=settings.refine_steps,
-                   compile=compile, progress=progress, backend=backend)
+    labels = CollectSettings(n, settings.n_controls, seed + 1, chunk_states=settings.chunk_states,
+                             refine_steps=settings.refine_steps)
+    return collect(blackbox, problem, labels, out_dir=out_dir, states=states, gradients=gradients, compile=compile,
+                   progress=progress, backend=backend)
 
 
 def gradient_costates(problem: ReachProblem, value, settings: HamNNSettings, seed: int,

@@ -14,7 +14,7 @@ import gymnasium as gym
 
 from reach import ReachProblem
 from reach.blackbox import flow
-from reach.dataset import collect
+from reach.dataset import CollectSettings, collect
 from reach.ensemble import EnsembleSettings, RobustHamiltonian, fit_ensemble, transitions
 from reach.ham_nn import (
     HamNNSettings,
@@ -127,9 +127,9 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, backend
     started, box = time.perf_counter(), run.box
     # Compiling the query kernel costs ~20 s once; worth it from some 1e8 queries.
     compile = compile is True or (compile == "auto" and hs.n_states * hs.n_controls >= 10 ** 8)
-    data = collect(box, problem, hs.n_states, hs.n_controls, run.seed, out_dir=wd / "data",
-                   chunk_states=hs.chunk_states, refine_steps=hs.refine_steps, face_fraction=hs.face_fraction,
-                   compile=compile, progress=run.progress, backend=backend)
+    labels = CollectSettings(hs.n_states, hs.n_controls, run.seed, chunk_states=hs.chunk_states,
+                             refine_steps=hs.refine_steps, face_fraction=hs.face_fraction)
+    data = collect(box, problem, labels, out_dir=wd / "data", compile=compile, progress=run.progress, backend=backend)
     # what the data cost: this call's wall time, or the labelling's own clock where a resumed collection makes it more
     seconds = max(time.perf_counter() - started, data.info.get("seconds_total", 0.0))
     info = {"settings": jsonable(hs.to_json()), "collect": dict(data.info, seconds=seconds), "rounds": []}

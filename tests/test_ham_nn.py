@@ -10,7 +10,7 @@ import torch
 
 import safe_gym
 from reach import Box, ReachProblem
-from reach.dataset import Dataset, collect, label_transitions
+from reach.dataset import CollectSettings, Dataset, collect, label_transitions
 from reach.ham_nn import HamNNSettings, control_grid, learn_control, learn_hamiltonian
 from reach.hamiltonian import CornerHamiltonian
 from reach.hamiltonian.neural import (
@@ -21,6 +21,7 @@ from reach.hamiltonian.neural import (
     train_hamiltonian,
     unnormalise_controls,
 )
+from reach.parallel import Processes
 from reach.training import FitSettings, fit, validation_split
 
 
@@ -47,9 +48,10 @@ def exact_h(x, p):
 
 
 def small(tmp_path, name="d", **kw):
-    args = dict(n_states=600, n_controls=50, seed=3, out_dir=tmp_path / name, chunk_states=100, progress=False)
-    args.update(kw)
-    return collect(DoubleIntegrator(), PROBLEM, **args)
+    labels = dict(n_states=600, n_controls=50, seed=3, chunk_states=100)
+    labels.update({k: kw.pop(k) for k in list(kw) if k in CollectSettings.__dataclass_fields__})
+    return collect(DoubleIntegrator(), PROBLEM, CollectSettings(**labels), out_dir=tmp_path / name,
+                   **{"progress": False, **kw})
 
 
 def same(a: Dataset, b: Dataset) -> bool:
@@ -72,8 +74,8 @@ def test_collection_labels_are_black_box_maxima(tmp_path):
 def test_collection_resumes_exactly_after_an_interrupt(tmp_path):
     whole = small(tmp_path, "whole")
     with pytest.raises(KeyboardInterrupt):  # dies inside the third chunk
-        collect(DoubleIntegrator(fail_after=2 * 9 + 3), PROBLEM, 600, 50, 3, out_dir=tmp_path / "cut",
-                chunk_states=100, progress=False)
+        collect(DoubleIntegrator(fail_after=2 * 9 + 3), PROBLEM, CollectSettings(600, 50, 3, chunk_states=100),
+                out_dir=tmp_path / "cut", progress=False)
     written = sorted(p.name for p in (tmp_path / "cut").glob("chunk_*.safetensors"))
     assert written == ["chunk_00000.safetensors", "chunk_00001.safetensors"]
     with pytest.raises(ValueError, match="missing or incomplete"):
@@ -106,7 +108,8 @@ def test_face_fraction_moves_states_towards_the_faces(tmp_path):
                                             face_fraction=0.5).x)  # seeded by (seed, chunk) like the rest
     periodic = ReachProblem(Box((-1.0, -1.0), (1.0, 1.0)), Box((-1.0,), (1.0,)), lambda x: x[:, 0], horizon=1.0,
                             periodic_dims=(1,))
-    d = collect(DoubleIntegrator(), periodic, 2000, 10, 0, out_dir=tmp_path / "p", face_fraction=1.0, progress=False)
+    d = collect(DoubleIntegrator(), periodic, CollectSettings(2000, 10, 0, face_fraction=1.0), out_dir=tmp_path / "p",
+                progress=False)
     assert abs(float(((1 - d.x[:, 1].abs()) <= 0.1).double().mean()) - 0.1) < 0.03  # a periodic axis has no faces
     with pytest.raises(ValueError, match="face_fraction"):
         small(tmp_path, "bad", face_fraction=1.5)
@@ -114,8 +117,11 @@ def test_face_fraction_moves_states_towards_the_faces(tmp_path):
 
 def test_process_pool_gives_the_same_dataset(tmp_path):
     local = small(tmp_path, "local", n_states=200)
-    pooled = small(tmp_path, "pool", n_states=200, backend="process", workers=2)
+    pooled = small(tmp_path, "pool", n_states=200, backend="process")
     assert same(local, pooled)
+    assert same(local, small(tmp_path, "three", n_states=200, backend=Processes(workers=3)))
+    with pytest.raises(TypeError, match="CollectSettings"):
+        collect(DoubleIntegrator(), PROBLEM, 200, out_dir=tmp_path / "old")  # the counts as numbers: refused by name
 
 
 def test_given_states_and_gradients_keep_their_norms(tmp_path):
@@ -244,8 +250,8 @@ class Swerve:
 def test_a_grid_classifier_picks_one_of_two_tied_controls_where_a_regression_averages(tmp_path):
     p = torch.tensor([[1.0, 0.0]], dtype=torch.float64).expand(3000, 2)
     x = PROBLEM.state_box.sample(3000, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
-    d = collect(Swerve(), PROBLEM, 3000, 20, 0, out_dir=tmp_path / "d", states=x, gradients=p, refine_steps=0,
-                progress=False)
+    d = collect(Swerve(), PROBLEM, CollectSettings(3000, 20, 0, refine_steps=0), out_dir=tmp_path / "d", states=x,
+                gradients=p, progress=False)
     assert (d.u[:, 0] > 0).float().mean().item() == pytest.approx(0.5, abs=0.05)  # the labels split
     h_net, _ = train_hamiltonian(d, PROBLEM, (8,), FitSettings(epochs=1), progress=False)
     base = NeuralHamiltonian(h_net, PROBLEM.control_box)
@@ -322,7 +328,7 @@ def test_ham_ca_dataset_matches_corners(tmp_path, paper_bicycle):
     """On the bicycle, polished labels equal Ham-CA's corner maximum (control-affine)."""
     problem = safe_gym.problem_from_env(paper_bicycle)
     box = safe_gym.EnvBlackBox(paper_bicycle)
-    d = collect(box, problem, 500, 200, 0, out_dir=tmp_path / "b", chunk_states=500, progress=False)
+    d = collect(box, problem, CollectSettings(500, 200, 0, chunk_states=500), out_dir=tmp_path / "b", progress=False)
     corners = CornerHamiltonian(box, problem)(d.x, d.p)
     assert (corners - d.h).abs().max() < 1e-3 and (corners - d.h).abs().median() < 1e-9
 

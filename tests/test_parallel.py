@@ -18,7 +18,7 @@ cloudpickle = pytest.importorskip("cloudpickle")
 
 import safe_gym  # noqa: E402
 from envs.bicycle import BicycleEnv  # noqa: E402
-from reach.dataset import collect  # noqa: E402
+from reach.dataset import CollectSettings, collect  # noqa: E402
 from reach.parallel import Ray, as_executor, run_shards  # noqa: E402
 
 # test-sized verification: beta 1e-2 lets 4,603 rollouts certify epsilon = 1e-3; shards of 2,500
@@ -86,9 +86,9 @@ def test_a_worker_killed_mid_shard_costs_only_its_rerun(cluster, tmp_path):
 def test_the_same_dataset_on_ray_as_in_process(cluster, tmp_path):
     env = gym.make("safe_gym/Bicycle-v0")
     box, problem = safe_gym.EnvBlackBox(env), safe_gym.problem_from_env(env)
-    kw = dict(n_states=1200, n_controls=16, seed=3, chunk_states=300, refine_steps=1, progress=False)
-    here = collect(box, problem, out_dir=tmp_path / "here", **kw)
-    there = collect(box, problem, out_dir=tmp_path / "ray", backend=Ray(workers=2), **kw)
+    labels = CollectSettings(n_states=1200, n_controls=16, seed=3, chunk_states=300, refine_steps=1)
+    here = collect(box, problem, labels, out_dir=tmp_path / "here", progress=False)
+    there = collect(box, problem, labels, out_dir=tmp_path / "ray", backend=Ray(workers=2), progress=False)
     for name in ("x", "p", "p_norm", "h", "u", "flow_abs_max"):
         assert torch.equal(getattr(here, name), getattr(there, name)), name
     assert len(here) == len(there) == 1200
