@@ -31,7 +31,7 @@ import torch
 from _report import command, machine, write
 
 import safe_gym
-from reach.grid import solve
+from reach.grid import RunSettings, solve
 from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from safe_gym.problem import problem_from_env
@@ -72,8 +72,8 @@ def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0, unshifted=False) -> 
         estimator.margin = 0.0
         start = time.perf_counter()
         problem = problem_from_env(env)
-        value = solve(cert.value_function.grid, estimator, problem.margin, problem.horizon, compile=True,
-                      progress=True)
+        value = solve(cert.value_function.grid, estimator, problem.margin, problem.horizon,
+                      run=RunSettings(compile=True), progress=True)
         row["unshifted"] = dict(compare(value.values, truth), solve_seconds=time.perf_counter() - start)
     return row
 

@@ -55,7 +55,7 @@ def worker(args) -> None:
         import torch
 
         import safe_gym
-        from reach.grid import Grid, SolverSettings, solve
+        from reach.grid import Grid, RunSettings, SolverSettings, solve
         from reach.hamiltonian import CornerHamiltonian
 
         # The paper's system: vehicle limits outside the box, so the black box follows
@@ -70,8 +70,8 @@ def worker(args) -> None:
         horizon = args.horizon
         start = time.perf_counter()
         settings = SolverSettings.with_accuracy("high", boundary=args.boundary)
-        result = solve(grid, ham, problem.failure_margin, horizon, settings=settings, compile=bool(args.compile),
-                       dtype=getattr(torch, args.dtype), progress=False)
+        run = RunSettings(compile=bool(args.compile), dtype=getattr(torch, args.dtype))
+        result = solve(grid, ham, problem.failure_margin, horizon, settings=settings, run=run, progress=False)
         seconds = time.perf_counter() - start
         values = result.values.numpy()
         extra = {k: result.info[k] for k in ("steps", "dt", "setup_seconds")}

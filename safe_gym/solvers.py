@@ -23,7 +23,7 @@ import torch
 
 from reach import ReachProblem
 from reach.deepreach import DeepReachSettings, train_value
-from reach.grid import Grid, SolverSettings, solve
+from reach.grid import Grid, RunSettings, SolverSettings, solve
 from safe_gym.validate import integer, jsonable
 
 __all__ = ["SOLVERS", "DeepReachSolver", "GridSolver", "as_solver"]
@@ -70,8 +70,9 @@ class GridSolver:
               flows=None):
         grid = Grid(problem.state_box.low, problem.state_box.high, self.shape, periodic_dims=problem.periodic_dims)
         settings = self.settings or SolverSettings.with_accuracy(self.accuracy)
-        return solve(grid, hamiltonian, problem.margin, problem.horizon, settings=settings, compile=self.compile,
-                     times=times, checkpoint=self.checkpoint, progress=progress, device=device, dtype=self.dtype)
+        run = RunSettings(compile=self.compile, device=device, dtype=self.dtype, checkpoint=self.checkpoint)
+        return solve(grid, hamiltonian, problem.margin, problem.horizon, settings=settings, times=times, run=run,
+                     progress=progress)
 
     def provenance(self) -> dict:
         return {"solver": "grid", "grid_shape": list(self.shape), "deepreach": None}

@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from reach import Box
-from reach.grid import Grid, GridValue, SolverSettings, solve, upwind
+from reach.grid import Grid, GridValue, RunSettings, SolverSettings, solve, upwind
 from reach.hamiltonian import ControlAffineHamiltonian, Hamiltonian
 from reach.hamiltonian.base import FrozenHamiltonian
 
@@ -151,7 +151,8 @@ class Spreading(Hamiltonian):
 
 def test_advection_1d_sweeps_the_interval():
     g = Grid((-2.0,), (4.0,), (241,))
-    v = solve(g, Advection([-1.0]), lambda x: x[:, 0].abs() - 0.5, 1.5, progress=False, dtype=torch.float64)
+    v = solve(g, Advection([-1.0]), lambda x: x[:, 0].abs() - 0.5, 1.5, progress=False,
+              run=RunSettings(dtype=torch.float64))
     x = g.states(dtype=torch.float64)[:, 0]
     # exact: min over s in [0, 1.5] of l(x - s): the interval [-0.5, 2.0]
     exact = torch.clamp(x - 2.0, min=0) + torch.clamp(-0.5 - x, min=0) - torch.where(
@@ -250,13 +251,14 @@ def test_interrupted_solve_resumes_from_its_checkpoint(tmp_path):
     whole = solve(g, Spreading(2, 0.5), disc, 1.0, progress=False, times=[0.5])
     ckpt = tmp_path / "solve.ckpt"
     with pytest.raises(KeyboardInterrupt):
-        solve(g, Interrupting(16), disc, 1.0, progress=False, times=[0.5], checkpoint=ckpt, checkpoint_every=0)
+        solve(g, Interrupting(16), disc, 1.0, progress=False, times=[0.5],
+              run=RunSettings(checkpoint=ckpt, checkpoint_every=0))
     assert ckpt.exists()
-    resumed = solve(g, Spreading(2, 0.5), disc, 1.0, progress=False, times=[0.5], checkpoint=ckpt)
+    resumed = solve(g, Spreading(2, 0.5), disc, 1.0, progress=False, times=[0.5], run=RunSettings(checkpoint=ckpt))
     assert torch.equal(resumed.values, whole.values) and torch.equal(resumed.slices, whole.slices)
     assert resumed.info["steps"] == whole.info["steps"]
     with pytest.raises(ValueError, match="belongs to another solve"):
-        solve(g, Spreading(2, 0.7), disc, 1.0, progress=False, times=[0.5], checkpoint=ckpt)
+        solve(g, Spreading(2, 0.7), disc, 1.0, progress=False, times=[0.5], run=RunSettings(checkpoint=ckpt))
 
 
 # -- GridValue -----------------------------------------------------------------

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 import safe_gym
-from reach.grid import Grid, SolverSettings, solve
+from reach.grid import Grid, RunSettings, SolverSettings, solve
 from reach.hamiltonian import CornerHamiltonian, SampledHamiltonian
 from reach.hamiltonian.base import compact_columns
 
@@ -72,7 +72,7 @@ def test_agrees_with_hj_reachability_point_by_point(bicycle, bicycle_problem):
     # decides the pads.
     shape = (15, 15, 9, 15, 7)
     ours = solve(bicycle_grid(bicycle_problem, shape), safe_gym.reference_hamiltonian(bicycle, bicycle_problem),
-                 bicycle_problem.failure_margin, 2.0, progress=False, compile=False,
+                 bicycle_problem.failure_margin, 2.0, progress=False, run=RunSettings(compile=False),
                  settings=SolverSettings(boundary="away_from_zero"))
     ref, _ = solve_bicycle(shape, horizon=2.0)
     d = np.abs(ours.values.numpy().astype(np.float64) - ref)

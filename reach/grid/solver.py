@@ -35,7 +35,7 @@ from reach.grid.upwind import BOUNDARIES, SCHEMES
 from reach.grid.value import GridValue
 from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian
 
-__all__ = ["SolverSettings", "solve", "lax_friedrichs_rate"]
+__all__ = ["RunSettings", "SolverSettings", "solve", "lax_friedrichs_rate"]
 
 COMPILE_FROM = 2 ** 20  # nodes; below this, compiling costs more than it saves
 
@@ -121,26 +121,41 @@ class _Stepper:
             return self._step(*args)
 
 
-def solve(grid: Grid, hamiltonian: Hamiltonian, initial, horizon: float, *, accuracy: str = "high",
-          settings: SolverSettings | None = None, times=None, compile: bool | str = "auto",
-          checkpoint: str | os.PathLike | None = None, checkpoint_every: float = 60.0,
-          progress: bool = True, device=None, dtype=torch.float32, chunk_size: int = 2 ** 16) -> GridValue:
+@dataclass(frozen=True)
+class RunSettings:
+    """How a solve runs, not what it computes. compile: each Runge-Kutta step through
+    torch.compile, several times faster on large grids for tens of seconds of compilation
+    once; "auto" compiles grids of COMPILE_FROM nodes or more, and where compilation fails the
+    solve warns and runs eager. device, dtype: where and in what V is stepped. chunk_size:
+    nodes per call of the Hamiltonian while freezing it. checkpoint: a file the running solve
+    is written to, atomically, every ``checkpoint_every`` seconds; a solve finding a matching
+    checkpoint resumes from it (a mismatched one raises ValueError)."""
+
+    compile: bool | str = "auto"
+    device: str | torch.device | None = None
+    dtype: torch.dtype = torch.float32
+    chunk_size: int = 2 ** 16
+    checkpoint: str | os.PathLike | None = None
+    checkpoint_every: float = 60.0
+
+
+def solve(grid: Grid, hamiltonian: Hamiltonian, initial, horizon: float, *, settings: SolverSettings | None = None,
+          times=None, run: RunSettings | None = None, progress: bool = True) -> GridValue:
     """Solve the avoid BRT backward from V(x, T) = l(x) over ``horizon`` seconds.
 
     grid:        the nodes (``Grid``); hamiltonian: any ``reach.hamiltonian`` estimator.
     initial:     l(x), a callable on [N, n] states, or a tensor of the grid's shape.
+    settings:    the scheme (default: ``SolverSettings()``, hj_reachability's "high":
+                 WENO3 and third-order TVD-RK; ``SolverSettings.with_accuracy(name)``).
     times:       optional times-to-go in (0, horizon] at which to keep V as slices
                  (the solve lands on each exactly).
-    compile:     run each Runge-Kutta step through torch.compile: several times
-                 faster on large grids, for tens of seconds of compilation once.
-                 "auto" (default) compiles grids of COMPILE_FROM nodes or more;
-                 where compilation fails the solve warns and runs eager.
-    checkpoint:  a file to write the running solve to, atomically, every
-                 ``checkpoint_every`` seconds; a solve finding a matching checkpoint
-                 resumes from it (a mismatched one raises ValueError).
+    run:         how it runs (``RunSettings``: compilation, device, dtype, checkpoints).
     Returns a GridValue whose ``values`` are V(x, 0) at t = T - horizon.
     """
-    settings = settings or SolverSettings.with_accuracy(accuracy)
+    run = run or RunSettings()
+    compile, device, dtype, chunk_size = run.compile, run.device, run.dtype, run.chunk_size
+    checkpoint, checkpoint_every = run.checkpoint, run.checkpoint_every
+    settings = settings or SolverSettings()
     if not (math.isfinite(horizon) and horizon > 0):
         raise ValueError(f"horizon must be a positive number of seconds, got {horizon}")
     if hamiltonian.state_dim != grid.ndim:
