@@ -62,7 +62,7 @@ from reach.deepreach import DeepReachSettings
 from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from reach.verify import RULES, select_delta
-from safe_gym.verification import rollout_samples
+from safe_gym.verification import VerifySettings, rollout_samples
 
 PAPER = {"ham-nn": {"mu_1e-2": 3.48, "mu_1e-3": 4.33, "hours": 1.5},
          "ham-ca": {"mu_1e-2": 3.91, "mu_1e-3": 10.30, "hours": 0.5}}
@@ -136,7 +136,7 @@ def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: list[int
 def verify(cert, env, samples: list[int], hold: str) -> dict:
     """The verification's figures for each N of ``samples`` and both rules."""
     start = time.perf_counter()
-    values, costs, hold_steps = rollout_samples(cert, env, max(samples), hold=hold)
+    values, costs, hold_steps = rollout_samples(cert, env, VerifySettings(max(samples), hold=hold))
     out = {"verification_seconds": time.perf_counter() - start, "hold": hold, "hold_steps": hold_steps,
            "verified": {}}
     # Each N is verified on the first N rollouts of one uniform draw: the smaller N's samples are

@@ -33,14 +33,14 @@ def one(grid: tuple[int, ...], sizes: list[int]) -> dict:
 
     import safe_gym
     from reach.verify import select_delta
-    from safe_gym.verification import rollout_samples
+    from safe_gym.verification import VerifySettings, rollout_samples
 
     env = gym.make("safe_gym/Bicycle-v0")
     start = time.perf_counter()
     cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), verify=False, progress=False)
     solve_s = time.perf_counter() - start
     start = time.perf_counter()
-    values, costs, _ = rollout_samples(cert, env, max(sizes), seed=0, progress=False)
+    values, costs, _ = rollout_samples(cert, env, VerifySettings(max(sizes), seed=0), progress=False)
     rollout_s = time.perf_counter() - start
     v, j = values.numpy(), costs.numpy()
     rows = []

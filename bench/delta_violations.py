@@ -28,11 +28,11 @@ def one(grid: tuple[int, ...]) -> dict:
 
     import safe_gym
     from reach.verify import rollout_costs
-    from safe_gym.verification import rollout_samples
+    from safe_gym.verification import VerifySettings, rollout_samples
 
     env = gym.make("safe_gym/Bicycle-v0")
     cert = safe_gym.compute_certificate(env, solver=safe_gym.GridSolver(grid), verify=False, progress=False).bind(env)
-    values, costs, _ = rollout_samples(cert, env, SAMPLES, seed=0, progress=False)
+    values, costs, _ = rollout_samples(cert, env, VerifySettings(SAMPLES, seed=0), progress=False)
     states = cert.problem.state_box.sample(SAMPLES, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
     v, j = values.numpy(), costs.numpy()
     failed = np.flatnonzero((j <= 0) & (v > 0))

@@ -79,7 +79,8 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
             cert = safe_gym.Certificate.load(cert.save(made), env=env)  # as a resumed run will see it
         # One set of rollouts serves both fall rules; kept as they finish, so a stopped run resumes.
         kept = path.with_name(path.name.removesuffix(".cert") + "-rollouts.safetensors")
-        values, costs, hold = rollout_samples(cert, env, samples, falls=FALLS, guard=guard, checkpoint=kept)
+        values, costs, hold = rollout_samples(cert, env, VerifySettings(samples, guard=guard), falls=FALLS,
+                                              checkpoint=kept)
         seconds = seconds_in(kept)  # every run's time on them
         by_l = safe_gym.Certificate.load(made, env=env)
         verified = []

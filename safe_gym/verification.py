@@ -46,15 +46,19 @@ def _by_rule(cost: np.ndarray, fell: np.ndarray, falls):
     return one(falls) if isinstance(falls, str) else {rule: one(rule) for rule in falls}
 
 
-def rollout_samples(cert: Certificate, env: gym.Env, n_samples: int, *, seed: int = 0, hold: str = "control_period",
-                    progress: bool = True, falls: str = "violation", guard: int = 0,
-                    checkpoint=None, backend="local") -> tuple[torch.Tensor, torch.Tensor, int]:
-    """(V, J, hold_steps) at ``n_samples`` uniform states of the certificate's box:
-    V the certificate's value, J the smallest l along the safe policy's rollout
-    (see ``VerifySettings``); float64 [N] each. Both rules of ``select_delta``
-    read the same samples; ``falls`` a tuple of fall rules: J is {rule: J} from one
-    set of rollouts (the rules differ only for envs that report falls). ``guard``,
-    ``checkpoint``, ``backend``: see ``verify``."""
+def rollout_samples(cert: Certificate, env: gym.Env, settings: VerifySettings | None = None, *, falls=None,
+                    checkpoint=None, backend="local", progress: bool = True) -> tuple[torch.Tensor, torch.Tensor, int]:
+    """(V, J, hold_steps) at ``settings.n_samples`` uniform states of the certificate's box
+    (``settings.seed``): V the certificate's value, J the smallest l along the safe policy's
+    rollout (held and guarded as ``settings`` says); float64 [N] each. Both rules of
+    ``select_delta`` read the same samples. ``falls``: in place of ``settings.falls``, a tuple of
+    fall rules (``FALLS``): J is then {rule: J} from one set of rollouts (the rules differ only
+    for envs that report falls). ``checkpoint``, ``backend``: see ``verify``."""
+    settings = settings or VerifySettings()
+    if not isinstance(settings, VerifySettings):
+        raise TypeError(f"settings must be a safe_gym.VerifySettings, got {type(settings).__name__}")
+    n_samples, seed, hold, guard = settings.n_samples, settings.seed, settings.hold, settings.guard
+    falls = settings.falls if falls is None else falls
     executor = as_executor(backend)
     if hold not in HOLDS:
         raise ValueError(f"hold must be one of {HOLDS}, got {hold!r}")
@@ -374,8 +378,8 @@ def verify(cert: Certificate, env: gym.Env, settings: VerifySettings | None = No
     if samples is not None and checkpoint is not None:
         raise ValueError("samples= are rollouts run already; checkpoint= is for rollouts this call runs: pass one")
     if samples is None:
-        values, costs, hold_steps = rollout_samples(cert, env, n_samples, seed=seed, hold=hold, progress=progress,
-                                                    falls=falls, guard=guard, checkpoint=checkpoint, backend=backend)
+        values, costs, hold_steps = rollout_samples(cert, env, settings, checkpoint=checkpoint, backend=backend,
+                                                    progress=progress)
         if checkpoint is not None:  # the time of every run that worked on these rollouts
             started = time.perf_counter() - (seconds_in(checkpoint) or 0.0)
     else:

@@ -73,9 +73,10 @@ def test_a_stopped_verification_resumes_where_it_stopped(small_certificate, tmp_
     assert verified.provenance["verification"]["seconds"] >= seconds_in(path) > 0
     with pytest.raises(ValueError, match="another verification"):  # other states
         _verify(cert, env, seed=1, progress=False, checkpoint=path)
-    from safe_gym.verification import rollout_samples
+    from safe_gym.verification import VerifySettings, rollout_samples
 
-    values, costs, hold = rollout_samples(cert, env, 3000, progress=False, checkpoint=path)  # read back too
+    values, costs, hold = rollout_samples(cert, env, VerifySettings(3000), checkpoint=path,
+                                          progress=False)  # read back too
     assert calls == [] and len(costs) == 3000
     with pytest.raises(ValueError, match="pass one"):
         _verify(cert, env, samples=(values, costs, hold), checkpoint=path)

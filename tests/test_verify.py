@@ -120,10 +120,12 @@ def test_verify_returns_a_verified_copy(small_certificate, tmp_path):
     with pytest.raises(TypeError, match="VerifySettings"):
         safe_gym.verify(cert, env, {"n_samples": 10})
     # verified again from the same rollouts: the same delta, the rollouts' time recorded
-    from safe_gym.verification import FALLS, rollout_samples
+    from safe_gym.verification import FALLS, VerifySettings, rollout_samples
 
-    values, costs, hold_steps = rollout_samples(cert, env, 3000, progress=False, falls=FALLS)
+    values, costs, hold_steps = rollout_samples(cert, env, VerifySettings(3000), falls=FALLS, progress=False)
     assert torch.equal(costs["violation"], costs["margin"])  # no falls in a closed-form black box
+    with pytest.raises(TypeError, match="VerifySettings"):
+        rollout_samples(cert, env, 3000)  # the count alone, as before: refused by name
     settings = VerifySettings(3000, (1e-2,))
     again = safe_gym.verify(cert, env, settings, samples=(values, costs["margin"], hold_steps), rollout_seconds=12.5)
     assert again.verification == verified.verification
@@ -151,7 +153,7 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
     "control_period": once per env step, always at t = 0; a quadruped-type env refuses "paper"."""
     import gymnasium as gym
 
-    from safe_gym.verification import PAPER_PERIOD, rollout_samples
+    from safe_gym.verification import PAPER_PERIOD, VerifySettings, rollout_samples
 
     env = gym.make("safe_gym/Bicycle-v0")
     cert = small_certificate.bind(env)
@@ -167,7 +169,7 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
     box_dt = cert.binding.box.dt
     for hold, period in (("paper", PAPER_PERIOD), ("control_period", env.unwrapped.dt)):
         calls.clear()
-        _, costs, hold_steps = rollout_samples(cert, env, 50, hold=hold, progress=False)
+        _, costs, hold_steps = rollout_samples(cert, env, VerifySettings(50, hold=hold), progress=False)
         assert hold_steps == max(1, round(period / box_dt)) and costs.shape == (50,)
         expected = [k * hold_steps * box_dt for k in range(len(calls))]
         assert len(calls) == math.ceil(round(cert.problem.horizon / box_dt) / hold_steps)
@@ -178,10 +180,10 @@ def test_paper_hold_reevaluates_at_the_time_to_go(small_certificate, monkeypatch
     monkeypatch.undo()
     cert.binding.policy = inner  # the tiny grid's value holds t = 0 only: refused before any rollout
     with pytest.raises(ValueError, match="every time of the horizon"):
-        rollout_samples(cert, env, 5, hold="paper", progress=False)
+        rollout_samples(cert, env, VerifySettings(5, hold="paper"), progress=False)
     env.unwrapped.partial_state = True
     with pytest.raises(ValueError, match="closed-form"):
-        rollout_samples(cert, env, 5, hold="paper", progress=False)
+        rollout_samples(cert, env, VerifySettings(5, hold="paper"), progress=False)
 
 
 def test_processes_give_the_rollouts_of_this_process_bit_for_bit(small_certificate, monkeypatch):
