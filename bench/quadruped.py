@@ -228,11 +228,13 @@ def filter_demo(cert_path: Path, runs: int, seed: int, thresholds: dict, max_ste
     for k, name in enumerate(names):
         rows = [r for part in done[k * len(done) // len(names):(k + 1) * len(done) // len(names)] for r in part]
         reached = [r["steps"] * 0.1 for r in rows if r["goal"]]
+        each = np.array([clearance(r["path"]) for r in rows])  # each run's closest pass
         out[name] = {"failures": sum(r["failed"] for r in rows), "goal_rate": sum(r["goal"] for r in rows) / runs,
                      "mean_time_to_goal": float(np.mean(reached)) if reached else None,
                      "threshold": thresholds.get(name), "falls": sum(r["fell"] for r in rows),
                      "interventions": int(sum(r["acted"].sum() for r in rows)),
-                     "closest": min(clearance(r["path"]) for r in rows), "runs": rows}
+                     "closest": float(each.min()), "closest_p5": float(np.percentile(each, 5)),
+                     "closest_median": float(np.median(each)), "runs": rows}
     return out
 
 
@@ -465,13 +467,14 @@ def main() -> None:
               + ("" if args.preset else f" with `get_state=obstacle_frame_state`, `outside={outside_text}`") + ". "
               f"Plot: `bench/results/{figure.name}`.", "",
               "| | threshold | failures (falls) | goal rate | mean time to goal (s) | filtered steps | closest to an "
-              "obstacle's surface (m) |",
-              "|---|---|---|---|---|---|---|"]
+              "obstacle's surface (m) | each run's closest pass: 5th percentile / median (m) |",
+              "|---|---|---|---|---|---|---|---|"]
     for name, d in demo.items():
         t = d["mean_time_to_goal"]
         th = "" if d["threshold"] is None else f"{d['threshold']:.3g}"
         lines.append(f"| {name} | {th} | {d['failures']} ({d['falls']}) | {d['goal_rate']:.2f} | "
-                     f"{'' if t is None else f'{t:.1f}'} | {d['interventions']} | {d['closest']:.3f} |")
+                     f"{'' if t is None else f'{t:.1f}'} | {d['interventions']} | {d['closest']:.3f} | "
+                     f"{d['closest_p5']:.3f} / {d['closest_median']:.3f} |")
     markdown = "\n".join(lines)
     print(markdown)
     if not args.quick:

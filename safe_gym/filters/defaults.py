@@ -48,12 +48,14 @@ def default_threshold(cert, stacklevel: int = 3) -> float:
 
 def _quadruped() -> dict:
     """The quadruped's filter: a 5-period look-ahead through full-state copies over nine
-    commands, the hold that earns the task most (committed, with re-entry plans where the
-    safe holds stand still), the fall-guarded certificate action as the last resort, and
-    speeds judged at the box's nearest state (its walking overshoots them beside an obstacle)."""
+    commands, the hold that earns the task most (committed, with re-entry plans of 20 periods,
+    2 s, above V = 0.05 where the safe holds stand still: with plans of 10 periods the walker
+    fell short of the goal in 12 of the bench's 100 runs, with 20 in 2), the fall-guarded certificate action as
+    the last resort, and speeds judged at the box's nearest state (its walking overshoots them
+    beside an obstacle). bench/quadruped.py --preset measures it."""
     commands = [[v, w] for v in (1.5, 0.0, 0.5) for w in (-1.0, 0.0, 1.0)]
     return {"admit": Lookahead(depth=5, continuations="held", candidates=commands),
-            "intervene": PreferredHold("reward", commit=True, reentry=10, floor=0.05,
+            "intervene": PreferredHold("reward", commit=True, reentry=20, floor=0.05,
                                        fallback=CertificateAction(guard=10)),
             "outside": "clip"}
 
