@@ -148,4 +148,3 @@ def filter_inside(env: gym.Env) -> SafetyFilterWrapper | None:
             return env
         env = env.env
     return None
-

@@ -219,6 +219,8 @@ def test_solve_rejects_bad_input():
         solve(g, h, lambda x: x[:, 0] * float("nan"), 1.0, progress=False)
     with pytest.raises(ValueError, match="times must lie"):
         solve(g, h, disc, 1.0, times=[2.0], progress=False)
+    with pytest.raises(TypeError, match="RunSettings"):
+        solve(g, h, disc, 1.0, progress=False, run={"dtype": torch.float64})  # a dict is not the settings
 
 
 class Interrupting(Spreading):

@@ -153,6 +153,9 @@ def solve(grid: Grid, hamiltonian: Hamiltonian, initial, horizon: float, *, sett
     Returns a GridValue whose ``values`` are V(x, 0) at t = T - horizon.
     """
     run = run or RunSettings()
+    if not isinstance(run, RunSettings) or not isinstance(settings or SolverSettings(), SolverSettings):
+        raise TypeError("run= takes a reach.grid.RunSettings and settings= a reach.grid.SolverSettings, got "
+                        f"{type(run).__name__} and {type(settings).__name__}")
     compile, device, dtype, chunk_size = run.compile, run.device, run.dtype, run.chunk_size
     checkpoint, checkpoint_every = run.checkpoint, run.checkpoint_every
     settings = settings or SolverSettings()
