@@ -4,6 +4,7 @@ machines (bench/results/<name>.json) read them."""
 
 from __future__ import annotations
 
+import argparse
 import json
 import os
 import platform
@@ -18,8 +19,28 @@ import torch
 BENCH = Path(__file__).resolve().parent
 
 
+def add_device(parser: argparse.ArgumentParser) -> None:
+    """--device: the torch device the benchmark computes on (the solver, DeepReach, Ham-NN's
+    networks); the figures name it (``machine()["gpu"]``)."""
+    parser.add_argument("--device", default="cpu", type=device,
+                        help="torch device to compute on: cpu (default), cuda, cuda:1, ...")
+
+
+def device(text: str) -> str:
+    """A torch device name this machine has; an argparse error otherwise."""
+    try:
+        chosen = torch.device(text)
+    except (RuntimeError, ValueError) as e:
+        raise argparse.ArgumentTypeError(f"--device {text!r}: {e}") from None
+    if chosen.type == "cuda" and not torch.cuda.is_available():
+        raise argparse.ArgumentTypeError(f"--device {text!r}: torch sees no CUDA device on this machine")
+    if chosen.type not in ("cpu", "cuda"):
+        raise argparse.ArgumentTypeError(f"--device {text!r}: the benchmarks run on cpu or cuda")
+    return str(chosen)
+
+
 def machine() -> dict:
-    """CPU model, cores, threads torch uses, versions."""
+    """CPU model, cores, threads torch uses, the GPU torch sees (None without one), versions."""
     cpu = platform.processor() or ""
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -32,6 +53,7 @@ def machine() -> dict:
         "cpu": cpu,
         "cores": os.cpu_count(),
         "torch_threads": torch.get_num_threads(),
+        "gpu": torch.cuda.get_device_name() if torch.cuda.is_available() else None,
         "python": platform.python_version(),
         "torch": torch.__version__,
         "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),

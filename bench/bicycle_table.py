@@ -28,7 +28,7 @@ import time
 
 import gymnasium as gym
 import torch
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 
 import safe_gym
 from reach.grid import RunSettings, solve
@@ -49,9 +49,12 @@ def compare(values: torch.Tensor, truth: torch.Tensor) -> dict:
             "fp_nodes": int(((v > 0) & (g <= 0)).sum())}
 
 
+DEVICE = "cpu"  # --device: where the solves and the fits run
+
+
 def certify(env, method, grid, **kw):
     start = time.perf_counter()
-    cert = safe_gym.compute_certificate(env, method, safe_gym.GridSolver(grid), progress=True, **kw)
+    cert = safe_gym.compute_certificate(env, method, safe_gym.GridSolver(grid), progress=True, device=DEVICE, **kw)
     return cert, time.perf_counter() - start
 
 
@@ -73,7 +76,7 @@ def ham_nn_row(env, grid, hs: HamNNSettings, truth, seed=0, unshifted=False) -> 
         start = time.perf_counter()
         problem = problem_from_env(env)
         value = solve(cert.value_function.grid, estimator, problem.margin, problem.horizon,
-                      run=RunSettings(compile=True), progress=True)
+                      run=RunSettings(compile=True, device=DEVICE), progress=True)
         row["unshifted"] = dict(compare(value.values, truth), solve_seconds=time.perf_counter() - start)
     return row
 
@@ -93,7 +96,10 @@ def main() -> None:
     ap.add_argument("--face-fraction", type=float, default=0.3)
     ap.add_argument("--mlp", action="store_true", help="also the paper's MLP H_nu")
     ap.add_argument("--quick", action="store_true")
+    add_device(ap)
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = args.device
     if args.quick:
         args.grid, args.states, args.controls, args.epochs = [11, 11, 7, 13, 5], 20_000, 1000, 5
     torch.set_num_threads(2)

@@ -55,7 +55,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import torch
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 
 import safe_gym
 from reach.deepreach import DeepReachSettings
@@ -82,7 +82,8 @@ HOLD_TEXT = {"control_period": "safe action held 0.05 s from V at t = 0, as the 
                       "from V at the rollout's time-to-go, as the paper's verification"}
 
 
-def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) -> tuple[safe_gym.Certificate, float]:
+def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str,
+            device: str = "cpu") -> tuple[safe_gym.Certificate, float]:
     """The method's certificate and its training seconds; a certificate saved in ``work`` by an
     earlier run with the same settings is loaded, a training cut short resumes."""
     saved = Path(work) / f"{method}.cert"
@@ -96,18 +97,18 @@ def certify(env, method, dr: DeepReachSettings, hs: HamNNSettings, work: str) ->
     start = time.perf_counter()
     extra = {"ham_nn": hs, "work_dir": f"{work}/{method}"} if method == "ham-nn" else {
         "checkpoint": f"{work}/{method}.ckpt"}
-    cert = safe_gym.compute_certificate(env, method, safe_gym.DeepReachSolver(dr), **extra)
+    cert = safe_gym.compute_certificate(env, method, safe_gym.DeepReachSolver(dr), device=device, **extra)
     cert.provenance["car_table"], cert.provenance["car_table_seconds"] = settings, time.perf_counter() - start
     cert.save(saved)
     return cert, cert.provenance["car_table_seconds"]
 
 
 def run(env, method, dr: DeepReachSettings, hs: HamNNSettings, samples: list[int], work: str,
-        hold: str, policies: list[str], nodes: int) -> dict[str, dict]:
+        hold: str, policies: list[str], nodes: int, device: str = "cpu") -> dict[str, dict]:
     """{row name: row}: the method's certificate, verified with each of ``policies``
     ("learned": its own estimator's argmax; "grid": the black-box argmax over ``nodes``
     per control axis, ``Certificate.with_policy``)."""
-    cert, wall = certify(env, method, dr, hs, work)
+    cert, wall = certify(env, method, dr, hs, work, device)
     # Training = the sum of the parts' own clocks, which run on across resumed runs (DeepReach's, the
     # fits', the collections'), so a certificate finished from an earlier run's checkpoints is counted
     # whole; wall_seconds is the invocation's that made it.
@@ -196,6 +197,7 @@ def main() -> None:
                     help="keep the data, checkpoints and certificates here (a rerun resumes or reuses them); "
                          "default: a temporary directory")
     ap.add_argument("--quick", action="store_true")
+    add_device(ap)
     args = ap.parse_args()
     if args.quick:
         args.iterations, args.points, args.states, args.controls, args.epochs = 200, 500, 5000, 100, 2
@@ -221,15 +223,16 @@ def main() -> None:
         work = args.work_dir or tmp
         for method in args.methods:
             rows.update(run(env, method, dr, hs, args.samples, work, args.hold, args.policies,
-                            args.control_grid or 15))
+                            args.control_grid or 15, args.device))
     info = machine()
     widened = WIDEN_TEXT.format(w=args.widen, f=100 * args.focus_fraction) if any(args.widen) else ""
-    result = {"machine": info, "command": command(), "deepreach": dr.__dict__,
+    result = {"machine": info, "command": command(), "device": args.device, "deepreach": dr.__dict__,
               "ham_nn": hs.to_json(), "samples": args.samples, **rows, "paper": PAPER}
     lines = [
         "## Table I, car row (slip-wheel car, DeepReach, verified)",
         "",
-        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
+        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, device {args.device}"
+        f"{' (' + info['gpu'] + ')' if args.device != 'cpu' else ''}, {info['date']}. "
         f"DeepReach: SIREN {args.layers}x{args.width}, {args.points:,} points per iteration, {args.iterations:,} "
         f"iterations ({pretrain} at tau = 0), Adam {args.lr:g} decayed x{args.decay} per iteration, c = "
         f"{args.value_scale:g}{widened}. Ham-NN: "

@@ -41,7 +41,7 @@ from pathlib import Path
 
 import gymnasium as gym
 import torch
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 from grid_boundaries import inner, solve, widened
 
 import safe_gym
@@ -111,7 +111,7 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=1e-4)
     ap.add_argument("--decay", type=float, default=0.9998)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--device", default="cpu")
+    add_device(ap)
     ap.add_argument("--work-dir", default=None,
                     help="checkpoint each row's training here (an interrupted run resumes) and save its value")
     ap.add_argument("--objectives", nargs="+", choices=OBJECTIVES, default=["hjb"],

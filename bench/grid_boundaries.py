@@ -19,7 +19,7 @@ import time
 
 import gymnasium as gym
 import torch
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 
 import safe_gym
 from safe_gym.problem import problem_from_env
@@ -27,11 +27,14 @@ from safe_gym.problem import problem_from_env
 AXES = ("p_x", "p_y", "v", "heading", "steering")
 
 
+DEVICE = "cpu"  # --device: where the solves run
+
+
 def solve(env, low, high, shape) -> tuple[torch.Tensor, float]:
     t0 = time.perf_counter()
     cert = safe_gym.compute_certificate(env, "analytic", safe_gym.GridSolver(tuple(shape)), progress=False,
-                                        state_low=low, state_high=high)
-    return cert.value_function.values.double(), time.perf_counter() - t0
+                                        device=DEVICE, state_low=low, state_high=high)
+    return cert.value_function.values.double().cpu(), time.perf_counter() - t0
 
 
 def widened(problem, base_shape, axis: int, extra: int, both_positions: bool = False):
@@ -65,7 +68,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--grid", type=int, nargs=5, default=[16, 16, 21, 51, 11])
     ap.add_argument("--threads", type=int, default=2)
+    add_device(ap)
     args = ap.parse_args()
+    global DEVICE
+    DEVICE = args.device
     torch.set_num_threads(args.threads)
     env = gym.make("safe_gym/Bicycle-v0", envelope="paper")
     problem = problem_from_env(env)

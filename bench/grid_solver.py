@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 
 HERE = Path(__file__).resolve().parent
 PAPER_GRID = (31, 31, 21, 51, 11)
@@ -70,7 +70,7 @@ def worker(args) -> None:
         horizon = args.horizon
         start = time.perf_counter()
         settings = SolverSettings.with_accuracy("high", boundary=args.boundary)
-        run = RunSettings(compile=bool(args.compile), dtype=getattr(torch, args.dtype))
+        run = RunSettings(compile=bool(args.compile), dtype=getattr(torch, args.dtype), device=args.device)
         result = solve(grid, ham, problem.failure_margin, horizon, settings=settings, run=run, progress=False)
         seconds = time.perf_counter() - start
         values = result.values.numpy()
@@ -81,11 +81,13 @@ def worker(args) -> None:
 
 
 def run(solver, shape, dtype="float32", horizon=2.0, hamiltonian="analytic", compile=True,
-        boundary="continuous", tmp=None):
+        boundary="continuous", tmp=None, device="cpu"):
     out = Path(tmp) / f"{solver}-{hamiltonian}-{'x'.join(map(str, shape))}-{dtype}-{compile}-{horizon}-{boundary}.npy"
     cmd = [sys.executable, str(HERE / "grid_solver.py"), "--worker", solver, "--shape", *map(str, shape),
            "--dtype", dtype, "--horizon", str(horizon), "--hamiltonian", hamiltonian, "--out", str(out),
            "--boundary", boundary]
+    if solver == "ours":  # hj_reachability runs on JAX's own device
+        cmd += ["--device", device]
     if compile:
         cmd.append("--compile")
     # A fresh compiler cache per solve: the times below include a cold torch.compile.
@@ -121,6 +123,7 @@ def main() -> None:
     ap.add_argument("--agreement-grid", type=int, nargs=5, default=[23, 23, 15, 31, 9])
     ap.add_argument("--eager-steps", type=int, default=4, help="steps of the eager solve to time")
     ap.add_argument("--quick", action="store_true")
+    add_device(ap)
     args = ap.parse_args()
     if args.worker:
         return worker(args)
@@ -132,13 +135,14 @@ def main() -> None:
         agreement = {}
         for dtype in ("float32", "float64"):
             ref, _ = run("hj", agree_grid, dtype, tmp=tmp)
-            ours, _ = run("ours", agree_grid, dtype, compile=False, boundary=hj_rule, tmp=tmp)
+            ours, _ = run("ours", agree_grid, dtype, compile=False, boundary=hj_rule, tmp=tmp, device=args.device)
             agreement[dtype] = compare(ours, ref)
         hj_values, hj = run("hj", paper, tmp=tmp)
-        solves = {(ham, rule): run("ours", paper, hamiltonian=ham, boundary=rule, tmp=tmp)
+        solves = {(ham, rule): run("ours", paper, hamiltonian=ham, boundary=rule, tmp=tmp, device=args.device)
                   for rule in ("continuous", hj_rule) for ham in ("analytic", "ham-ca")}
         _, ours = solves["analytic", "continuous"]
-        _, eager = run("ours", paper, compile=False, horizon=ours["dt"] * args.eager_steps, tmp=tmp)
+        _, eager = run("ours", paper, compile=False, horizon=ours["dt"] * args.eager_steps, tmp=tmp,
+                       device=args.device)
     eager_per_step = (eager["seconds"] - eager["setup_seconds"]) / eager["steps"]
     rows = {f"{ham}, {rule}": {**info, "vs_hj": compare(vals, hj_values),
                                "vs_analytic": compare(vals, solves["analytic", rule][0])}

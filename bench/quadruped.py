@@ -28,18 +28,20 @@ import argparse
 import json
 import warnings
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import replace
 from multiprocessing import get_context
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import torch
-from _report import BENCH, command, machine, write
+from _report import BENCH, add_device, command, machine, write
 
 import safe_gym
 from envs.quadruped.env import FIELD, FIELD_GOAL, OBSTACLE_RADIUS, failure_margin, obstacle_frame_state
 from envs.quadruped.policy import TRAVEL_POLICY_FILE
 from reach.deepreach import DeepReachSettings
+from reach.ensemble import EnsembleSettings
 from reach.ham_nn import HamNNSettings
 from reach.training import FitSettings
 from safe_gym.filters import CertificateAction, Lookahead, PreferredHold, SafestHold, ValueCheck
@@ -47,7 +49,24 @@ from safe_gym.rollout_log import seconds_in
 from safe_gym.verification import FALLS, VerifySettings, rollout_samples, verify
 
 PAPER = {"ham-nn": {"mu_1e-2": 6.87, "mu_1e-3": 8.36, "hours": 2.5},
-         "ham-ca": {"mu_1e-2": 16.96, "mu_1e-3": 34.01, "hours": 2.0}}
+         "ham-ca": {"mu_1e-2": 16.96, "mu_1e-3": 34.01, "hours": 2.0},
+         "fvi": {"mu_1e-2": 14.51, "mu_1e-3": 34.29, "hours": 7.0},
+         "dfvi": {"mu_1e-2": 12.27, "mu_1e-3": 30.82, "hours": 7.0},
+         "mb": {"mu_1e-2": 11.03, "mu_1e-3": 17.50, "hours": 3.0}}
+METHODS = tuple(PAPER)
+# MB on the quadruped (METHOD.md 7.2): 5 control-affine nets of width 128, the disturbance 3 sigma.
+QUADRUPED_MB = EnsembleSettings(width=128, disturbance=3.0)
+
+
+def method_parts(method: str, dr: DeepReachSettings, hs: HamNNSettings) -> tuple:
+    """(estimator, DeepReach settings) of a Table I row: FVI and D-FVI fit the value to the
+    recorded commands' Bellman target (no gradient penalty: it is a term of the HJB residual)
+    with Ham-CA's corners as the policy; MB its ensemble's robust Hamiltonian."""
+    if method in ("fvi", "dfvi"):
+        return safe_gym.HamCA(settings=hs), replace(dr, objective=method, gradient_penalty=None)
+    if method == "mb":
+        return safe_gym.ModelBased(QUADRUPED_MB), dr
+    return (safe_gym.HamNN(hs) if method == "ham-nn" else safe_gym.HamCA(settings=hs)), dr
 EPSILONS = (1e-2, 1e-3)
 # x_c = (p_x, p_y, yaw, v_x, v_y, yaw rate, z_1, z_2). Under the six commands the learned flows point both
 # ways along v_y, the yaw rate and z at most states (they swing with the gait), and without a penalty
@@ -60,7 +79,7 @@ POSITIONS_PASS = ("pass", "pass", "clip", "clip", "clip", "clip", "clip", "clip"
 
 
 def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples: int, beta: float,
-            work: Path, guard: int = 0) -> tuple:
+            work: Path, guard: int = 0, device: str = "cpu") -> tuple:
     """Certify and verify, or load the verified certificates an earlier run left in ``work``:
     one with falls as violations, a copy with falls judged by l alone (the paper's failure
     set), both from the same rollouts, kept as they finish in ``<cert>-rollouts.safetensors``
@@ -68,14 +87,16 @@ def certify(env, method: str, dr: DeepReachSettings, hs: HamNNSettings, samples:
     (``safe_gym.guard``), and the verified files are named for it; the unverified
     certificate is the same."""
     path, by_l_path = cert_paths(work, method, guard)
+    estimator, dr = method_parts(method, dr, hs)
+    hs = None if method == "mb" else hs  # MB fits no Ham-NN settings of its own
     cert, by_l = (load_verified(p, env, samples, beta, dr, hs, guard) for p in (path, by_l_path))
     if cert is None or by_l is None:
         made = work / f"{method}-unverified.cert"
         if made.exists():
             cert = _made_with(safe_gym.Certificate.load(made, env=env), dr, hs, made)
         else:
-            estimator = safe_gym.HamNN(hs) if method == "ham-nn" else safe_gym.HamCA(settings=hs)
-            cert = safe_gym.compute_certificate(env, estimator, safe_gym.DeepReachSolver(dr), work_dir=work / method)
+            cert = safe_gym.compute_certificate(env, estimator, safe_gym.DeepReachSolver(dr), work_dir=work / method,
+                                                device=device)
             cert = safe_gym.Certificate.load(cert.save(made), env=env)  # as a resumed run will see it
         # One set of rollouts serves both fall rules; kept as they finish, so a stopped run resumes.
         kept = path.with_name(path.name.removesuffix(".cert") + "-rollouts.safetensors")
@@ -147,18 +168,20 @@ def _made_with(cert, dr: DeepReachSettings, hs: HamNNSettings, path: Path):
     estimator's fits); else the run stops rather than report it as this one."""
     if cert.provenance.get("deepreach") != json.loads(json.dumps(dr.__dict__)):
         raise SystemExit(f"{path} was made with other DeepReach settings: use another --work-dir")
-    if (cert.provenance.get("ham_nn") or {}).get("settings") != json.loads(json.dumps(hs.to_json())):
+    if hs is not None and (cert.provenance.get("ham_nn") or {}).get("settings") != json.loads(json.dumps(hs.to_json())):
         raise SystemExit(f"{path} was made with other Ham-NN settings: use another --work-dir")
     return cert
 
 
 def row_of(cert) -> dict:
     """The table's figures, from what the certificate records of its making."""
-    learned, check = cert.provenance["ham_nn"], cert.provenance["verification"]
+    learned, check = cert.provenance["ham_nn"] or cert.provenance["mb"], cert.provenance["verification"]
     # Every clock here runs on across resumed runs: DeepReach's, the fits', and the visits' collection's
     # (its chunks keep their own; chunks from before they did count 0, and then the resumed run's own wall time).
     solve = cert.provenance["solver_info"]["seconds"]
-    row = {"training_seconds": learned["collect_seconds"] + learned["h_seconds"] + learned["u_seconds"] + solve,
+    ensemble = learned["seconds"] if cert.method == "mb" else 0.0  # MB's five fits
+    row = {"training_seconds": learned["collect_seconds"] + ensemble + learned["h_seconds"] + learned["u_seconds"]
+           + solve,
            "verification_seconds": check["seconds"], "solve_seconds": solve,
            **{k: learned[k] for k in ("collect_seconds", "samples", "h_seconds", "u_seconds")}}
     for r in check["results"]:
@@ -335,8 +358,9 @@ def main() -> None:
     ap.add_argument("--gradient-penalty", type=float, nargs=8, default=list(FAST_PENALTY),
                     help="DeepReach's weights on (dV/dx_i)^2 per coordinate of x_c (default: 1 on v_y, the yaw "
                          "rate, z_1, z_2; all 0 for none)")
-    ap.add_argument("--methods", nargs="+", choices=("ham-nn", "ham-ca"), default=["ham-nn", "ham-ca"],
-                    help="the certificates to make (the demo needs ham-nn)")
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=["ham-nn", "ham-ca"],
+                    help="the certificates to make (the demo needs ham-nn): Table I's five, the baselines on "
+                         "the same DeepReach budget")
     ap.add_argument("--policy", help="the low-level policy file (default: Quadruped-v0's, the shipped travel policy; "
                     "envs/quadruped/data/policy.safetensors for the walker)")
     ap.add_argument("--encoder", help="its autoencoder file (default: the shipped one); give both or neither")
@@ -346,6 +370,7 @@ def main() -> None:
     ap.add_argument("--certify-only", action="store_true",
                     help="certify and verify --methods into --work-dir, then stop: no demo, no report")
     ap.add_argument("--quick", action="store_true")
+    add_device(ap)
     args = ap.parse_args()
     if (args.policy is None) != (args.encoder is None):
         ap.error("--policy and --encoder go together: the autoencoder reads the states its policy visits")
@@ -381,7 +406,8 @@ def main() -> None:
     work = Path(args.work_dir)
     rows, certs = {}, {}
     for method in args.methods:
-        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work, args.guard)
+        certs[method], rows[method] = certify(env, method, dr, hs, args.samples, args.beta, work, args.guard,
+                                              args.device)
         print(method, rows[method], flush=True)
     if args.certify_only:
         return
@@ -450,9 +476,9 @@ def main() -> None:
     for m, r in rows.items():
         lines.append(f"| {m} | {r['mu_0.01']:.2f} % | {r['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
                      f"{r['verification_seconds']:.0f} | {r['by_l_mu_0.01']:.2f} % / {r['by_l_mu_0.001']:.2f} % |")
-    lines += ["| Ham-NN, paper (GPU) | 6.87 % | 8.36 % | 9000 | | |",
-              "| Ham-CA, paper (GPU) | 16.96 % | 34.01 % | 7200 | | |",
-              "", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
+    lines += [f"| {m}, paper (GPU) | {PAPER[m]['mu_1e-2']:.2f} % | {PAPER[m]['mu_1e-3']:.2f} % | "
+              f"{PAPER[m]['hours'] * 3600:.0f} | | |" for m in rows]
+    lines += ["", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
               + (f"with Quadruped-v0's preset, `SafetyFilterWrapper(env, cert, get_state=obstacle_frame_state)`: "

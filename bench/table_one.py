@@ -26,7 +26,7 @@ from dataclasses import replace
 
 import gymnasium as gym
 import torch
-from _report import command, machine, write
+from _report import add_device, command, machine, write
 
 from reach.deepreach import DeepReachSettings
 from reach.ensemble import EnsembleSettings
@@ -74,7 +74,8 @@ def markdown(args, rows, grid_row, deepreach, ham_nn, mb, info) -> str:
     lines = [
         f"## Table I on the {args.system} (five methods, one DeepReach budget, verified alike)",
         "",
-        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
+        f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, device {args.device}"
+        f"{' (' + info['gpu'] + ')' if args.device != 'cpu' else ''}, {info['date']}. "
         f"DeepReach for every method: SIREN {deepreach.hidden_layers}x{deepreach.width}, {deepreach.numpoints:,} "
         f"points, {deepreach.iterations:,} iterations, Adam {deepreach.lr:g}. Ham-NN: {ham_nn.n_states:,} states x "
         f"{ham_nn.n_controls:,} controls. MB: {mb.n_models} control-affine nets of width {mb.width}, "
@@ -126,6 +127,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--work-dir", default=None, help="keep certificates and rollouts here (a rerun resumes)")
     ap.add_argument("--quick", action="store_true")
+    add_device(ap)
     args = ap.parse_args()
     if args.quick:
         args.iterations, args.points, args.states, args.controls, args.epochs = 60, 200, 3000, 20, 1
@@ -136,7 +138,7 @@ def main() -> None:
     approaches = [replace(a, method=mb) if a.method == "mb" else a for a in TABLE_I if a.name in args.methods]
     with tempfile.TemporaryDirectory() as tmp:
         rows = compare(env, approaches, deepreach=deepreach, ham_nn=ham_nn, work_dir=args.work_dir or tmp,
-                       verification=VerifySettings(n_samples=args.samples, epsilons=EPSILONS))
+                       verification=VerifySettings(n_samples=args.samples, epsilons=EPSILONS), device=args.device)
     for r in rows:
         r.pop("certificate")
     grid_row = grid_reference(env, args.samples)
@@ -144,7 +146,8 @@ def main() -> None:
     page = markdown(args, rows, grid_row, deepreach, ham_nn, mb, info)
     print(page)
     if not args.quick:
-        data = {"machine": info, "command": command(), "deepreach": deepreach.__dict__, "ham_nn": ham_nn.to_json(),
+        data = {"machine": info, "command": command(), "device": args.device, "deepreach": deepreach.__dict__,
+                "ham_nn": ham_nn.to_json(),
                 "mb": mb.to_json(), "samples": args.samples,
                 "rows": [dict(r, mu={str(k): v for k, v in r["mu"].items()},
                               delta={str(k): v for k, v in r["delta"].items()}) for r in rows],

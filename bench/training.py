@@ -174,7 +174,7 @@ def run_one(job: dict) -> dict:
     goals = isinstance(env.observation_space, gym.spaces.Dict)
     her = dict(replay_buffer_class=HerReplayBuffer) if goals and job["algo"] == "sac" else {}
     start = time.perf_counter()
-    model = algo("MultiInputPolicy" if goals else "MlpPolicy", tally.wrap(env), seed=job["seed"], device="cpu",
+    model = algo("MultiInputPolicy" if goals else "MlpPolicy", tally.wrap(env), seed=job["seed"], device=job["device"],
                  verbose=0, **her)
     model.learn(job["steps"], callback=[AppliedActions()] if "applied" in pieces(job["recipe"]) else None)
     seconds = time.perf_counter() - start
@@ -200,8 +200,9 @@ def jobs(args) -> list[dict]:
             for seed in args.seeds:
                 for recipe in args.recipes:
                     name = f"{system}_{algo}_{recipe}_{seed}_{args.steps}"
+                    name += "" if args.device == "cpu" else f"_{args.device.replace(':', '')}"
                     out.append(dict(name=name, system=system, algo=algo, recipe=recipe, seed=seed,
-                                    steps=args.steps, episodes=args.episodes, certificate=cert))
+                                    steps=args.steps, episodes=args.episodes, certificate=cert, device=args.device))
     return out
 
 
@@ -286,6 +287,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=100_000)
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--workers", type=int, default=2)
+    _report.add_device(ap)
     args = ap.parse_args()
     WORK.mkdir(parents=True, exist_ok=True)
     todo = jobs(args)

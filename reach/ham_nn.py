@@ -25,8 +25,8 @@ from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_
 from reach.hamiltonian.sampled import ProjectedFlowMax, control_grid
 from reach.training import FitSettings
 
-__all__ = ["HamNNSettings", "augmentation_data", "control_from_transitions", "control_grid", "gradient_costates",
-           "learn_control", "learn_from_transitions", "learn_hamiltonian"]
+__all__ = ["GradientLabels", "HamNNSettings", "augmentation_data", "control_from_transitions", "control_grid",
+           "gradient_costates", "learn_control", "learn_from_transitions", "learn_hamiltonian"]
 
 CONTROL_DATA = ("dataset", "gradients")
 
@@ -188,20 +188,34 @@ def learn_from_transitions(transitions: dict, problem: ReachProblem, settings: H
     return estimator, info
 
 
+@dataclass(frozen=True)
+class GradientLabels:
+    """Which labels ``control_from_transitions`` makes: the value's gradient at each of ``times``
+    at every visited state, over the recorded controls (``corners_only``: Ham-CA's corners alone).
+
+    ``ignore``: coordinates whose gradient components the labels leave out (u_psi still sees
+    the whole gradient): those the value was trained flat along (a DeepReach gradient
+    penalty), where what is left of dV/dx_i is noise that their flows, the fastest of the
+    state, would turn into the label (the quadruped's yaw rate, the last command, moves 20/s
+    when the command turns about)."""
+
+    times: tuple[float, ...] = (0.0,)
+    ignore: tuple[int, ...] = ()
+    corners_only: bool = False
+
+
 def control_from_transitions(estimator: NeuralHamiltonian, transitions: dict, problem: ReachProblem, value,
-                             settings: HamNNSettings, *, work_dir, corners_only: bool = False, times=(0.0,),
-                             ignore: tuple[int, ...] = (), progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
+                             settings: HamNNSettings, labels: GradientLabels | None = None, *, work_dir,
+                             progress: bool = True) -> tuple[NeuralHamiltonian, dict]:
     """``estimator`` with u_psi trained where the safe policy asks it: at every visited
-    state, the solved value's gradient at each of ``times``, labelled with the recorded
+    state, the solved value's gradient at each of ``labels.times``, labelled with the recorded
     flows (argmax_k <grad V, f_k>: exact for the K controls; checkpoint
     ``work_dir/u_net_<tag>_gradients.ckpt``). Random unit costates, which H_nu learns
-    from, rarely point where grad V does (the positions' components dominate it).
-
-    ``ignore``: coordinates whose gradient components the labels leave out (u_psi
-    still sees the whole gradient): those the value was trained flat along (a
-    DeepReach gradient penalty), where what is left of dV/dx_i is noise that their
-    flows, the fastest of the state, would turn into the label (the quadruped's
-    yaw rate, the last command, moves 20/s when the command turns about)."""
+    from, rarely point where grad V does (the positions' components dominate it)."""
+    labels = labels or GradientLabels()
+    if not isinstance(labels, GradientLabels):
+        raise TypeError(f"labels must be a reach.ham_nn.GradientLabels, got {type(labels).__name__}")
+    times, ignore, corners_only = labels.times, labels.ignore, labels.corners_only
     started = time.perf_counter()
     Path(work_dir).mkdir(parents=True, exist_ok=True)
     controls, flows = _kept(transitions, corners_only)

@@ -3,6 +3,8 @@
 ``import safe_gym`` registers the ``safe_gym/...`` environment ids.
 """
 
+
+import safe_gym._siblings  # noqa: F401 - first: reach and envs must be this distribution's
 from safe_gym._version import __version__
 from safe_gym.adapter import AdaptedEnv, adapt
 from safe_gym.blackbox import EnvBlackBox

@@ -62,14 +62,16 @@ TABLE_I = (Approach("Ham-NN", "ham-nn"), Approach("Ham-CA", "ham-ca"), Approach(
 
 
 def compare(env: gym.Env, approaches=TABLE_I, *, deepreach: DeepReachSettings, ham_nn: HamNNSettings | None = None,
-            verification: VerifySettings | None = None, work_dir=None, progress: bool = True) -> list[dict]:
+            verification: VerifySettings | None = None, work_dir=None, progress: bool = True,
+            device=None) -> list[dict]:
     """One row per approach: {"name", "mu" {eps: %}, "delta" {eps: delta}, "training_seconds"
     (the call that made the certificate; DeepReach's own clock where that is longer, after a
     resumed training), "verification_seconds", "certificate" (its folder, with ``work_dir``)}.
 
     ``deepreach``: the network and budget all share (its ``objective`` is each approach's);
     ``ham_nn``: the data and fits of a Ham-NN row given by name (a ``HamNN`` object brings its
-    own); ``verification``: the rollouts, epsilons and beta.
+    own); ``verification``: the rollouts, epsilons and beta; ``device``: where the networks train
+    (``compute_certificate``'s).
     """
     verification = verification or VerifySettings()
     names = [a.name for a in approaches]
@@ -81,7 +83,7 @@ def compare(env: gym.Env, approaches=TABLE_I, *, deepreach: DeepReachSettings, h
             raise TypeError(f"approaches holds Approach(...) rows, got {approach!r}")
         folder = None if work_dir is None else Path(work_dir) / _slug(approach.name)
         cert, trained = _certificate(env, approach, replace(deepreach, objective=approach.objective), ham_nn, folder,
-                                     progress)
+                                     progress, device)
         started = time.perf_counter()
         checked = verify(cert, env, verification, progress=progress,
                          checkpoint=None if folder is None else folder / "rollouts.safetensors")
@@ -95,7 +97,7 @@ def compare(env: gym.Env, approaches=TABLE_I, *, deepreach: DeepReachSettings, h
     return rows
 
 
-def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, folder, progress):
+def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, folder, progress, device):
     """(the approach's unverified certificate, its training seconds); one saved in ``folder``
     with the same settings is read back, one trained with others refused."""
     estimator = as_estimator(approach.method)
@@ -119,7 +121,7 @@ def _certificate(env, approach: Approach, deepreach: DeepReachSettings, ham_nn, 
         else:
             solver = DeepReachSolver(deepreach, checkpoint=folder / "deepreach.ckpt")
     started = time.perf_counter()
-    cert = compute_certificate(env, estimator, solver, verify=False, work_dir=work, progress=progress)
+    cert = compute_certificate(env, estimator, solver, verify=False, work_dir=work, progress=progress, device=device)
     # DeepReach's own clock runs on across resumed calls: a call that finished a cut training counts it whole
     seconds = max(time.perf_counter() - started, float(cert.value_function.info.get("seconds", 0.0)))
     cert.provenance["compare"], cert.provenance["compare_seconds"] = settings, seconds

@@ -140,17 +140,15 @@ class HamNN:
 @dataclass(frozen=True)
 class ModelBased:
     """MB, the paper's model-based baseline: an ensemble of control-affine networks fitted
-    to black-box transitions, its spread charged as a disturbance (``reach.ensemble``)."""
+    to black-box transitions, its spread charged as a disturbance (``reach.ensemble``). On an
+    env of visited states (the quadruped) the transitions are its recorded branches and the
+    safe policy Ham-CA's corners learned from them (``safe_gym.fitting.model_based_visited``)."""
 
     settings: EnsembleSettings = field(default_factory=EnsembleSettings)
     name = "mb"
     learns = True
 
     def certify(self, run: Run) -> Fitted:
-        if run.visited is not None:
-            raise ValueError(f"method='mb' fits its ensemble to transitions from drawn states; "
-                             f"{type(run.env.unwrapped).__name__}'s states cannot be drawn (it learns from visited "
-                             "ones)")
         return model_based(run, self.settings)
 
 

@@ -11,12 +11,15 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import gymnasium as gym
+import torch
 
 from reach import ReachProblem
 from reach.blackbox import flow
 from reach.dataset import CollectSettings, collect
+from reach.deepreach.bellman import Recorded
 from reach.ensemble import EnsembleSettings, RobustHamiltonian, fit_ensemble, transitions
 from reach.ham_nn import (
+    GradientLabels,
     HamNNSettings,
     augmentation_data,
     control_from_transitions,
@@ -45,10 +48,11 @@ class Run:
     device: object = None
     visited: object = None  # the env's visited-transition collector, where its states cannot be drawn
 
-    def solve(self, hamiltonian, times=None, tag=None):
-        """V for ``hamiltonian`` on the problem's own box (DeepReach widens it itself)."""
+    def solve(self, hamiltonian, times=None, tag=None, recorded=None):
+        """V for ``hamiltonian`` on the problem's own box (DeepReach widens it itself); FVI and
+        D-FVI step the black box, or use ``recorded`` transitions (``reach.deepreach.bellman.Recorded``)."""
         return self.solver.solve(self.problem, hamiltonian, times=times, tag=tag, device=self.device,
-                                 progress=self.progress, flows=self.flows)
+                                 progress=self.progress, flows=recorded or self.flows)
 
     def flows(self, x, u):  # the black box's flows, for DeepReach's FVI and D-FVI objectives
         return flow(self.box, self.problem, x.double(), u.double()).to(x.dtype)
@@ -100,15 +104,18 @@ def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
                                                seed=run.seed, progress=run.progress)
         info.update(settings=jsonable(hs.to_json()), collect_seconds=collect_s)
         t0 = time.perf_counter()
-        value = run.solve(learned, tag=wd / f"value_{tag}")
+        # FVI and D-FVI (DeepReach's objective) take their targets from the recorded branches
+        recorded = Recorded(torch.as_tensor(data["x"], dtype=torch.float32),
+                            torch.as_tensor(data["flows"], dtype=torch.float32), float(run.env.unwrapped.dt))
+        value = run.solve(learned, tag=wd / f"value_{tag}", recorded=recorded)
         info["solve_seconds"] = time.perf_counter() - t0
         if hs.control_data == "gradients":  # u_psi where the safe policy asks it, as for drawn states
             # the labels leave out what DeepReach was told to keep V flat along (its gradient penalty)
             penalty = getattr(getattr(run.solver, "settings", None), "gradient_penalty", None) or ()
             flat = tuple(i for i, w in enumerate(penalty) if w > 0)
-            learned, u_info = control_from_transitions(learned, data, run.problem, value, hs, work_dir=wd,
-                                                       corners_only=corners_only, times=(0.0, *run.quarters()),
-                                                       ignore=flat, progress=run.progress)
+            labels = GradientLabels(times=(0.0, *run.quarters()), ignore=flat, corners_only=corners_only)
+            learned, u_info = control_from_transitions(learned, data, run.problem, value, hs, labels, work_dir=wd,
+                                                       progress=run.progress)
             info.update(u_info)
     return Fitted(value, learned, info)
 
@@ -166,6 +173,8 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, backend
 def model_based(run: Run, settings: EnsembleSettings) -> Fitted:
     """MB: transitions drawn in the (solver's) box, the ensemble fitted, the robust
     Hamiltonian solved. Its safe policy is the black box's own corners (METHOD.md 7.3)."""
+    if run.visited is not None:
+        return model_based_visited(run, settings)
     problem, started = run.domain(), time.perf_counter()
     x, u, f = transitions(run.box, problem, settings.n_samples, seed=run.seed)
     collect_s = time.perf_counter() - started
@@ -180,3 +189,43 @@ def model_based(run: Run, settings: EnsembleSettings) -> Fitted:
                       tag=None if work_dir is None else work_dir / "value_mb")
     info = dict(ensemble.info, collect_seconds=collect_s, solve_seconds=time.perf_counter() - t0)
     return Fitted(value, None, info, policy={"method": "ham-ca", "options": {}})
+
+
+def model_based_visited(run: Run, settings: EnsembleSettings) -> Fitted:
+    """MB where states are visited, not drawn (the quadruped): the ensemble fitted to the recorded
+    branches, each visited state under each recorded control, its positions (the coordinates the
+    env names px and py) shifted uniformly in [-2, 2] (the flows do not depend on where the body
+    is; the paper's augmentation), the robust Hamiltonian solved. The safe policy is Ham-CA's
+    corners learned from the same transitions at the solved value's gradients, as Ham-CA's on
+    such an env (``learn_visited``)."""
+    if getattr(run.solver, "checkpoint", None) is not None:
+        raise ValueError(f"{type(run.env.unwrapped).__name__} learns from visited states and solves after it: "
+                         "pass work_dir=, not a solver checkpoint")
+    hs = HamNNSettings()
+    with run.folder() as wd:
+        started = time.perf_counter()
+        data = run.visited(wd / "transitions", seed=run.seed, progress=run.progress)
+        collect_s = data.pop("seconds", None) or time.perf_counter() - started
+        x = torch.as_tensor(data["x"], dtype=torch.float64)
+        controls = torch.as_tensor(data["controls"], dtype=torch.float64)
+        xs, us = x.repeat_interleave(len(controls), 0), controls.repeat(len(x), 1)
+        names = tuple(getattr(run.env.unwrapped, "state_names", ()) or ())
+        where = [i for i, name in enumerate(names) if name in ("px", "py")]
+        gen = torch.Generator().manual_seed(run.seed)
+        shift = torch.rand(len(xs), len(where), generator=gen, dtype=torch.float64)
+        xs[:, where] += 4.0 * shift - 2.0
+        flows = torch.as_tensor(data["flows"], dtype=torch.float64).reshape(len(xs), -1)
+        ensemble = fit_ensemble(xs, us, flows, run.problem, settings, seed=run.seed, work_dir=wd,
+                                progress=run.progress)
+        ensemble.save(wd)
+        t0 = time.perf_counter()
+        value = run.solve(RobustHamiltonian(ensemble, run.problem, settings.disturbance), tag=wd / "value_mb")
+        solve_s = time.perf_counter() - t0
+        corners, h_info = learn_from_transitions(data, run.problem, hs, work_dir=wd, corners_only=True,
+                                                 seed=run.seed, progress=run.progress)
+        labels = GradientLabels(times=(0.0, *run.quarters()), corners_only=True)
+        learned, u_info = control_from_transitions(corners, data, run.problem, value, hs, labels, work_dir=wd,
+                                                   progress=run.progress)
+    info = dict(ensemble.info, collect_seconds=collect_s, solve_seconds=solve_s, policy="ham-ca corners, learned",
+                samples=h_info["samples"], h_seconds=h_info["h_seconds"], **u_info)
+    return Fitted(value, learned, info)

@@ -37,8 +37,8 @@ VERIFY_SAMPLES = 30_000
 
 
 def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon: float | None = None,
-                        verify: bool | str = "auto", seed: int = 0, work_dir=None, progress: bool = True,
-                        device=None, **problem_overrides) -> Certificate:
+                        verify: bool | str | VerifySettings = "auto", seed: int = 0, work_dir=None,
+                        progress: bool = True, device=None, **problem_overrides) -> Certificate:
     """Compute a reachability certificate for ``env`` from black-box queries.
 
     method:   the Hamiltonian estimator: a name of ``safe_gym.estimators.METHODS`` ("ham-ca",
@@ -52,7 +52,8 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
               batched ``simulate``), so that the certificate carries a verified threshold; True:
               verify whatever the env; False: leave it unverified (threshold 0; the filter then
               warns). As many rollouts as the env's ``verify_samples`` (the bicycle: 300,000, 50 s
-              on 2 cores) or ``VERIFY_SAMPLES`` (30,000), in 2 worker processes.
+              on 2 cores) or ``VERIFY_SAMPLES`` (30,000), in 2 worker processes; a
+              ``VerifySettings``: verify whatever the env, with those settings.
     work_dir: where a learned estimator's data and training checkpoints go (a run given the
               same work_dir resumes; default: a temporary folder, removed afterwards).
     An env that does not describe its problem goes through ``safe_gym.adapt`` (docs/envs.md). The
@@ -71,11 +72,7 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
     problem = problem_from_env(env, called="compute_certificate", **problem_overrides)
     horizon = float(horizon if horizon is not None else problem.horizon)
     solver = solver.prepare(env, problem)
-    visited = visited_transitions(env)
-    if visited is not None and getattr(solver, "objective", "hjb") != "hjb":
-        raise ValueError(f"objective={solver.objective!r} steps the black box from drawn states; "
-                         f"{type(env.unwrapped).__name__}'s states cannot be drawn (it learns from visited ones): "
-                         "use objective='hjb'")
+    visited = visited_transitions(env)  # FVI and D-FVI then take their targets from its recorded branches
     box = EnvBlackBox(env, **hooks)
     run = Run(env, box, replace(problem, horizon=horizon), solver, seed=seed,
               work_dir=None if work_dir is None else Path(work_dir), progress=progress, device=device, visited=visited)
@@ -96,11 +93,11 @@ def compute_certificate(env: gym.Env, method="ham-ca", solver="grid", *, horizon
                        method_options=fitted.options, learned=fitted.learned, policy=fitted.policy)
     cert.bind(env, **hooks, **problem_overrides)
     cheap = box.path == "simulate" and not getattr(env.unwrapped, "partial_state", False)
-    if verify is True or (verify == "auto" and cheap):
+    if isinstance(verify, VerifySettings) or verify is True or (verify == "auto" and cheap):
         samples = int(getattr(env.unwrapped, "verify_samples", None) or VERIFY_SAMPLES)
+        settings = verify if isinstance(verify, VerifySettings) else VerifySettings(n_samples=samples)
         # worker processes for the env's own simulator; env copies (verify=True elsewhere) stay in process
-        cert = verified_copy(cert, env, VerifySettings(n_samples=samples), progress=progress,
-                             backend="processes" if cheap else "local")
+        cert = verified_copy(cert, env, settings, progress=progress, backend="processes" if cheap else "local")
     return cert
 
 
@@ -146,8 +143,8 @@ def _legacy(method, solver, seed, kwargs: dict):
 def _check_arguments(env, horizon, seed, verify) -> None:
     """compute_certificate's own arguments, refused before any query of the env."""
     env_instance("env", env)
-    if verify not in (True, False, "auto"):
-        raise ValueError(f"verify must be True, False or 'auto', got {verify!r}")
+    if not isinstance(verify, VerifySettings) and verify not in (True, False, "auto"):
+        raise ValueError(f"verify must be True, False, 'auto' or a safe_gym.VerifySettings, got {verify!r}")
     if horizon is not None:
         number("horizon (seconds)", horizon, low=0, low_open=True)
     integer("seed", seed, low=0)

@@ -24,7 +24,7 @@ from safe_gym.guard import candidate_controls, check_guard, guarded_action
 from safe_gym.rollout_log import RolloutLog, check_checkpoint, fingerprint, seconds_in
 from safe_gym.validate import env_instance, integer, number
 
-__all__ = ["FALLS", "VerifySettings", "env_rollouts", "rollout_samples", "verify"]
+__all__ = ["FALLS", "CopyRollouts", "VerifySettings", "env_rollouts", "rollout_samples", "verify"]
 
 FELL = -1e9  # the cost of a rollout that failed outside l (a fall): a violation whatever delta
 HOLDS = ("control_period", "step", "paper")  # see VerifySettings
@@ -90,9 +90,10 @@ def rollout_samples(cert: Certificate, env: gym.Env, settings: VerifySettings | 
                              "at its control period")
         steps = max(1, round(problem.horizon / env.unwrapped.dt))
         with tqdm(total=n_samples, disable=not progress, desc="verification rollouts", unit="state") as bar:
-            starts, costs = env_rollouts(env, cert.policy, None, states, steps, seed=seed, progress=bar.update,
+            rollouts = CopyRollouts(steps, seed=seed, falls=falls, guard=guard, candidates=candidates)
+            starts, costs = env_rollouts(env, cert.policy, states, rollouts, progress=bar.update,
                                          workers=executor.workers if isinstance(executor, Processes) else executor or 2,
-                                         falls=falls, guard=guard, candidates=candidates, checkpoint=checkpoint,
+                                         checkpoint=checkpoint,
                                          key=cert.policy_digest() if checkpoint is not None else None)
         values = torch.cat([cert.value(starts[i:i + 65536]) for i in range(0, n_samples, 65536)]).double()
         return values, costs, 1
@@ -148,33 +149,46 @@ def _rollout_shard(box, problem, policy, hold_steps, time_varying, *rest) -> np.
                          time_varying=time_varying, progress=progress).double().numpy()
 
 
-def env_rollouts(env: gym.Env, policy, margin, states: torch.Tensor, steps: int, *, seed: int = 0,
-                 workers: int | Ray = 2, batch: int = 64, progress=None,
-                 falls: str = "violation", guard: int = 0, candidates: np.ndarray | None = None,
-                 checkpoint=None, key: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Closed-loop rollouts through copies of the env itself, for envs whose
-    ``state`` does not determine them (``partial_state``: the quadruped's x_c
-    leaves its legs out, so a black box set from x_c every step would redraw them).
+@dataclass(frozen=True)
+class CopyRollouts:
+    """How ``env_rollouts`` rolls out: ``steps`` env steps from each start under u = policy(x)
+    (one control per step, the filter's period); J is the min of ``margin`` along each rollout
+    (l on [B, n] tensors, picklable: it travels to the workers; None: the env's own
+    ``failure_margin``); start i is put in with ``reset(seed=seed + i, options={"state": x_i})``;
+    ``batch`` copies per worker run in lockstep, so the policy sees batches. ``falls``: where the
+    env reports ``info["fell"]``, "violation" costs such a rollout FELL, "margin" keeps the min of l
+    up to its fall (the paper's failure set); a tuple of rules gives {rule: J} from the same
+    rollouts. ``guard`` > 0: each copy's control is overruled where, held that many periods from
+    the copy's full state, it fails (``safe_gym.guard.guarded_action``, with ``candidates`` [K, m]
+    to fall back on)."""
 
-    Each start is put in with ``reset(seed=seed + i, options={"state": x_i})``,
-    then ``steps`` env steps under u = policy(x) (one control per step, the
-    filter's period). ``margin``: l on [B, n] tensors, picklable (it travels to
-    the workers), or None for the env's own ``failure_margin``. Returns (the
-    states the rollouts really started from, as
-    read after the reset [N, n]; J = min of l along each rollout [N], FELL where
-    the env reported a failure l does not see: ``info["fell"]``; with
-    ``falls="margin"`` such a rollout keeps the min of l up to its fall, the
-    paper's failure set; a tuple of rules: {rule: J} from the same rollouts).
-    ``batch`` copies per worker run in lockstep, so the policy sees batches.
+    steps: int
+    margin: object = None
+    seed: int = 0
+    batch: int = 64
+    falls: str | tuple = "violation"
+    guard: int = 0
+    candidates: np.ndarray | None = None
+
+
+def env_rollouts(env: gym.Env, policy, states: torch.Tensor, rollouts: CopyRollouts, *, workers: int | Ray = 2,
+                 checkpoint=None, key: str | None = None, progress=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Closed-loop rollouts through copies of the env itself, for envs whose ``state`` does not
+    determine them (``partial_state``: the quadruped's x_c leaves its legs out, so a black box
+    set from x_c every step would redraw them), as ``rollouts`` (a ``CopyRollouts``) says.
+
+    Returns (the states the rollouts really started from, as read after the reset [N, n]; J [N],
+    FELL where the env reported a failure l does not see, by ``rollouts.falls``).
     ``workers``: processes of this machine, or a ``reach.parallel.Ray`` (each batch a Ray task,
-    the env rebuilt in the worker from its pickled form).
-    ``guard`` > 0: each copy's control is overruled where, held that many periods
-    from the copy's full state, it fails (``safe_gym.guard.guarded_action``, with
-    ``candidates`` [K, m] to fall back on).
-    ``checkpoint``: a file that keeps the finished batches (``safe_gym.rollout_log``), so a
-    stopped run resumes where it stopped; ``key`` names the policy in its fingerprint
-    (``Certificate.policy_digest()``), needed with it, as is margin=None.
+    the env rebuilt in the worker from its pickled form). ``checkpoint``: a file that keeps the
+    finished batches (``safe_gym.rollout_log``), so a stopped run resumes where it stopped; ``key``
+    names the policy in its fingerprint (``Certificate.policy_digest()``), needed with it, as is
+    margin=None.
     """
+    if not isinstance(rollouts, CopyRollouts):
+        raise TypeError(f"rollouts must be a safe_gym.verification.CopyRollouts, got {type(rollouts).__name__}")
+    steps, margin, seed, batch = rollouts.steps, rollouts.margin, rollouts.seed, rollouts.batch
+    falls, guard, candidates = rollouts.falls, rollouts.guard, rollouts.candidates
     _check_falls(falls)
     guard = check_guard(guard, env, candidates)
     states = states.double()

@@ -45,3 +45,28 @@ def small_certificate():
     """A Ham-CA certificate of the bicycle on a tiny grid (seconds to compute)."""
     env = gym.make("safe_gym/Bicycle-v0")
     return safe_gym.compute_certificate(env, solver=safe_gym.GridSolver((9, 9, 5, 9, 5)), progress=False)
+
+
+@pytest.fixture(scope="session")
+def default_certificates():
+    """The bicycle's default certificates of this session, by compute_certificate's verify=."""
+    return {}
+
+
+@pytest.fixture
+def shared_default(default_certificates, monkeypatch):
+    """safe_gym.compute_certificate, the bicycle's default call computed once a session."""
+    real = safe_gym.compute_certificate
+
+    def compute(env, *args, **kwargs):
+        default = (not args and set(kwargs) <= {"verify", "progress"} and env.spec is not None
+                   and env.spec.id == "safe_gym/Bicycle-v0" and not env.spec.kwargs)
+        if not default:
+            return real(env, *args, **kwargs)
+        key = kwargs.get("verify", "auto")
+        if key not in default_certificates:
+            default_certificates[key] = real(env, verify=key, progress=False)
+        return default_certificates[key].copy(env)
+
+    monkeypatch.setattr(safe_gym, "compute_certificate", compute)
+    return compute

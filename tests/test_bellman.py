@@ -8,7 +8,7 @@ import torch
 
 from reach import Box, ReachProblem
 from reach.deepreach import DeepReachSettings, NeuralValue, train_value
-from reach.deepreach.bellman import BellmanObjective, bellman_target, box_projection
+from reach.deepreach.bellman import BellmanObjective, Recorded, bellman_target, box_projection, target_from_flows
 from reach.hamiltonian.sampled import control_grid
 from reach.nets import SIREN
 
@@ -62,6 +62,53 @@ def test_fvi_and_dfvi_losses_by_hand():
     dfvi = BellmanObjective(along_u, CONTROLS, dt=0.1, gamma=0.9)
     # |1.5 - (0.1 * 10.5 + 0.9 * 1.5)| = 0.9
     assert float(dfvi.loss(v, x, tau, 0.0).detach()) == pytest.approx(0.9)
+
+
+def test_the_target_from_recorded_flows_by_hand():
+    v = LineValue()
+    f = torch.tensor([[[-1.0], [1.0], [3.0]], [[-1.0], [1.0], [3.0]]], dtype=torch.float64)  # K = 3 branches each
+    y = target_from_flows(v.raw, v.failure_margin, X, f, TAU, dt=0.1)
+    # tau = 1: the best branch moves x by 0.3 to 0.8, V(0.8, 0.9) = 1.7; tau = 0.05: 0.15 to 0.65, V = 0.65
+    assert y.tolist() == pytest.approx([1.7, 0.65])
+    by_controls = bellman_target(v.raw, v.failure_margin, along_u, torch.tensor([[-1.0], [1.0], [3.0]]), X, TAU, 0.1)
+    assert torch.equal(y, by_controls)  # the black box's flows, recorded: the same target
+
+
+def test_recorded_transitions_are_what_fvi_trains_on():
+    x = torch.tensor([[0.0], [1.0], [2.0]])
+    flows = torch.stack([x * 0 - 1, x * 0 + 1], 1)  # [3, 2, 1]
+    rule = BellmanObjective(Recorded(x, flows, dt=0.1), None)
+    assert rule.draws and rule.dt == 0.1
+    drawn = rule.draw(50, torch.Generator().manual_seed(0), "cpu")
+    assert drawn.shape == (50, 1) and set(drawn[:, 0].tolist()) <= {0.0, 1.0, 2.0}
+    assert torch.equal(rule._drawn, flows[(drawn[:, 0]).long()])  # each drawn state with its own branches
+    for bad in (dict(x=x[0], flows=flows, dt=0.1), dict(x=x, flows=flows[:2], dt=0.1), dict(x=x, flows=flows, dt=0)):
+        with pytest.raises(ValueError):
+            Recorded(**bad)
+
+
+def test_fvi_trains_on_recorded_transitions_through_deepreach(tmp_path):
+    p = dubins_problem()
+    gen = torch.Generator().manual_seed(5)
+    x = p.state_box.sample(500, generator=gen)
+    turn = control_grid(p, 3)  # the branches: each state under the three turn rates
+    flows = torch.stack([torch.stack([torch.cos(x[:, 2]), torch.sin(x[:, 2]), u.expand(len(x))], 1)
+                         for u in turn[:, 0]], 1)
+    s = DeepReachSettings(width=32, hidden_layers=2, numpoints=200, pretrain_iters=10, counter_end=100,
+                          iterations=150, lr=1e-4, lr_decay=1.0, checkpoint_every=50, value_scale=50.0,
+                          objective="fvi")
+    tau = torch.rand(500, generator=gen)
+
+    def bellman_error(value):  # FVI's loss on every recorded state
+        y = target_from_flows(value.raw, p.margin, x, flows, tau, 0.05, box_projection(p))
+        return float((value.raw(x, tau) - y).abs().mean().detach())
+
+    torch.manual_seed(0)
+    before = NeuralValue(SIREN(5, 32, 2), p.state_box.low, p.state_box.high, p.horizon, 50.0, p.periodic_dims,
+                         failure_margin=p.margin)
+    v = train_value(p, None, s, progress=False, flows=Recorded(x, flows, dt=0.05))
+    assert bellman_error(v) < 0.5 * bellman_error(before)
+    assert torch.equal(v.value(x, t=1.0), p.margin(x).to(v.value(x, t=1.0).dtype))
 
 
 def test_the_discount_anneals_from_first_to_last():

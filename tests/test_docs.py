@@ -1,6 +1,6 @@
 """The README and docs/ as a user reads them: the site builds without a warning, every Python block
-parses, what it imports exists, the keywords it passes to the package's functions are theirs, and
-the README's quickstart runs and shows what the README says it shows."""
+parses, what it imports exists, and the keywords it passes to the package's functions are theirs
+(tests/test_docs_run.py runs them, the README's quickstart as written)."""
 
 import ast
 import importlib
@@ -85,16 +85,3 @@ def test_docs_site_builds_without_warnings(tmp_path):
     done = subprocess.run([str(Path(sys.executable).parent / "mkdocs"), "build", "--strict", "-q", "-d",
                            str(tmp_path / "site")], cwd=ROOT, capture_output=True, text=True)
     assert done.returncode == 0, done.stdout + done.stderr
-
-
-def test_readme_quickstart_runs_and_shows_the_filter(tmp_path, monkeypatch):
-    readme = (ROOT / "README.md").read_text()
-    quickstart = readme.split("## Quickstart", 1)[1]
-    code = python_blocks(quickstart)[0]
-    monkeypatch.chdir(tmp_path)  # it saves bicycle.cert where it runs
-    scope: dict = {}
-    exec(compile(code, "README.md quickstart", "exec"), scope)  # noqa: S102 - the README's own code
-    unfiltered, filtered = scope["result"].rows
-    assert filtered.failures == 0 < unfiltered.failures
-    assert filtered.goal_rate >= unfiltered.goal_rate  # goals kept
-    assert (tmp_path / "bicycle.cert" / "manifest.json").exists()

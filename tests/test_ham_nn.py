@@ -463,7 +463,7 @@ def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_grad
     """Visited states, three recorded flows each, a value whose gradient is (1, 1) everywhere:
     <p, f_k> is c_k + x_0 d_k over sqrt 2, so the maximiser changes with x_0 (k = 2 below 0.5,
     k = 0 above)."""
-    from reach.ham_nn import control_from_transitions
+    from reach.ham_nn import GradientLabels, control_from_transitions
 
     class Linear:
         def grad(self, x, t=0.0):
@@ -480,23 +480,27 @@ def test_u_psi_from_transitions_learns_the_recorded_maximiser_at_the_values_grad
                                  progress=False)
     base = NeuralHamiltonian(h_net, PROBLEM.control_box, control_set=controls.tolist())
     hs = HamNNSettings(control_hidden=(32, 32), control_fit=FitSettings(epochs=40, batch_size=256, patience=40))
-    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path,
-                                         times=(0.0, 0.5), progress=False)
+    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, GradientLabels(times=(0.0, 0.5)),
+                                         work_dir=tmp_path, progress=False)
     assert info["u_samples"] == 8000 and info["u_times"] == [0.0, 0.5]
     probe = torch.tensor([[-0.8, 0.0], [0.0, 0.3], [0.9, -0.5]], dtype=torch.float64)
     u = est.optimal_control(probe, torch.ones_like(probe))
     assert u[:, 0].tolist() == [1.0, 1.0, -1.0]  # k = 2 (u = 1) below x_0 = 0.5, k = 0 (u = -1) above
     # ignoring x_0's component, the labels see <p, f_k> = 0 for every k: no direction, no sample
     flows[:, :, 1] = torch.tensor([0.0, 1.0, 2.0], dtype=torch.float64)  # now coordinate 1 picks k = 2
-    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path / "ignore",
-                                         ignore=(0,), progress=False)
+    est, info = control_from_transitions(base, transitions, PROBLEM, Linear(), hs, GradientLabels(ignore=(0,)),
+                                         work_dir=tmp_path / "ignore", progress=False)
     assert info["u_ignored"] == [0]
     assert est.optimal_control(probe, torch.ones_like(probe))[:, 0].tolist() == [1.0, 1.0, 1.0]
     for bad in ((2,), (-1,), (0.5,)):
         with pytest.raises(ValueError, match="ignore must hold"):
-            control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=bad)
+            control_from_transitions(base, transitions, PROBLEM, Linear(), hs, GradientLabels(ignore=bad),
+                                     work_dir=tmp_path)
     with pytest.raises(ValueError, match="no direction"):
-        control_from_transitions(base, transitions, PROBLEM, Linear(), hs, work_dir=tmp_path, ignore=(0, 1))
+        control_from_transitions(base, transitions, PROBLEM, Linear(), hs, GradientLabels(ignore=(0, 1)),
+                                 work_dir=tmp_path)
+    with pytest.raises(TypeError, match="GradientLabels"):
+        control_from_transitions(base, transitions, PROBLEM, Linear(), hs, (0.0,), work_dir=tmp_path)
 
 
 def test_the_older_import_path_still_works():

@@ -39,3 +39,29 @@ def test_wheel_holds_no_training_scaffolding(wheel_names):
     for script in ("train_policy", "distill", "train_latent"):
         assert not [n for n in wheel_names if n.endswith(f"/{script}.py")], script
     assert not [n for n in wheel_names if n.startswith(("research/", "tests/", "bench/", "docs/"))]
+
+
+@pytest.mark.parametrize("name", ["envs", "reach"])
+def test_a_users_package_of_the_same_name_is_named_on_import_not_used(tmp_path, name):
+    (tmp_path / name).mkdir()
+    (tmp_path / name / "__init__.py").write_text("")
+    done = subprocess.run([sys.executable, "-c", "import safe_gym"], cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode != 0
+    assert f"'import {name}' finds {tmp_path / name / '__init__.py'}" in done.stderr
+    assert "rename it or run from another folder" in done.stderr
+
+
+FORBIDDEN = {"envs": {"reach", "safe_gym"}, "reach": {"gymnasium", "envs", "safe_gym"}}  # DESIGN.md's one-way rule
+
+
+@pytest.mark.parametrize("package", sorted(FORBIDDEN))
+def test_imports_run_one_way(package):
+    import ast
+
+    wrong = []
+    for path in sorted((ROOT / package).rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else []
+            wrong += [f"{path.relative_to(ROOT)}: {n}" for n in names if n.split(".")[0] in FORBIDDEN[package]]
+    assert not wrong, wrong

@@ -90,6 +90,17 @@ def test_verify_refuses_an_unknown_backend_before_any_rollout(bicycle):
         safe_gym.verify(cert, bicycle, safe_gym.VerifySettings(n_samples=30_000), backend="threads", progress=False)
 
 
+def test_verify_takes_the_settings_of_its_rollouts(bicycle):
+    settings = safe_gym.VerifySettings(n_samples=3_000, epsilons=(0.05,), seed=3)
+    cert = safe_gym.compute_certificate(bicycle, solver=GridSolver(SHAPE), verify=settings, progress=False)
+    by_hand = safe_gym.verify(safe_gym.compute_certificate(bicycle, solver=GridSolver(SHAPE), verify=False,
+                                                           progress=False), bicycle, settings, progress=False)
+    assert cert.epsilon == 0.05 and cert.threshold == by_hand.threshold
+    assert [r.samples for r in cert.verification] == [3_000]
+    with pytest.raises(ValueError, match="VerifySettings"):
+        safe_gym.compute_certificate(bicycle, solver=GridSolver(SHAPE), verify="yes", progress=False)
+
+
 def test_settings_stand_for_their_objects():
     assert as_estimator(HamNNSettings(n_states=10)) == HamNN(HamNNSettings(n_states=10))
     assert as_estimator(EnsembleSettings(n_models=2)) == ModelBased(EnsembleSettings(n_models=2))

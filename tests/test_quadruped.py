@@ -1,5 +1,7 @@
 """The quadruped's body and the env its low-level policy is trained in."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -145,13 +147,14 @@ def test_pool_transitions_equal_in_process_ones(tmp_path):
 def test_visits_resume_to_the_same_collection(tmp_path):
     from safetensors import safe_open
 
-    from envs.quadruped.visits import COMMANDS, collect_visits, collection_seconds, load_visits
+    from envs.quadruped.visits import COMMANDS, VisitSettings, collect_visits, collection_seconds, load_visits
 
     path = random_policy(tmp_path / "p.safetensors")
-    args = dict(n_chunks=2, runs_per_chunk=1, steps_per_run=4, seed=1, workers=2, policy_path=path, progress=False)
-    first = collect_visits(tmp_path / "v", **args)
+    settings = VisitSettings(n_chunks=2, runs_per_chunk=1, steps_per_run=4, seed=1)
+    args = dict(workers=2, policy_path=path, progress=False)
+    first = collect_visits(tmp_path / "v", settings, **args)
     (tmp_path / "v" / "visits_00001.safetensors").unlink()  # an interrupted collection
-    again = collect_visits(tmp_path / "v", **args)
+    again = collect_visits(tmp_path / "v", settings, **args)
     assert all(np.array_equal(first[k], again[k]) for k in first)
     chunk = [float(safe_open(str(tmp_path / "v" / f"visits_0000{c}.safetensors"), "np").metadata()["seconds"])
              for c in (0, 1)]
@@ -159,7 +162,9 @@ def test_visits_resume_to_the_same_collection(tmp_path):
     assert min(chunk) > 0 and collection_seconds(tmp_path / "v", workers=2) == pytest.approx(sum(chunk) / 2)
     assert first["next"].shape[1:] == (len(COMMANDS), FULL_DIM) and len(first["full"]) == len(first["command"])
     with pytest.raises(ValueError, match="other settings"):
-        collect_visits(tmp_path / "v", **{**args, "seed": 2})
+        collect_visits(tmp_path / "v", replace(settings, seed=2), **args)
+    with pytest.raises(TypeError, match="VisitSettings"):
+        collect_visits(tmp_path / "v", {"seed": 1}, **args)
     assert len(load_visits(tmp_path / "v")["full"]) == len(first["full"])
 
 
@@ -295,15 +300,16 @@ class ConstantCommand:
 def test_verification_rollouts_run_through_env_copies(small_env):
     import torch
 
-    from safe_gym.verification import env_rollouts
+    from safe_gym.verification import CopyRollouts, env_rollouts
 
     starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0],
                            [-1.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
     margin = small_env.failure_margin
     threads = torch.get_num_threads()
-    x0, cost = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=1, batch=2)
+    rollouts = CopyRollouts(steps=5, margin=margin, seed=4, batch=2)
+    x0, cost = env_rollouts(small_env, ConstantCommand(), starts, rollouts, workers=1)
     assert torch.get_num_threads() == threads  # run in this process on one thread, the caller's given back
-    x0_pool, cost_pool = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=5, seed=4, workers=2, batch=2)
+    x0_pool, cost_pool = env_rollouts(small_env, ConstantCommand(), starts, rollouts, workers=2)
     assert torch.equal(x0, x0_pool) and torch.equal(cost, cost_pool)
     np.testing.assert_allclose(x0[:, :6].numpy(), starts[:, :6].numpy(), atol=1e-6)
     for i, start in enumerate(starts):  # the same rollout by hand
@@ -326,51 +332,55 @@ def test_env_rollouts_resume_from_their_checkpoint(small_env, tmp_path):
     env = small_env
     starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0],
                            [-1.0, 0.1, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]], dtype=torch.float64)
-    args = dict(steps=3, seed=4, workers=1, batch=2)
-    x0, cost = verification.env_rollouts(env, ConstantCommand(), None, starts, **args)
+    rollouts = verification.CopyRollouts(steps=3, seed=4, batch=2)
+    x0, cost = verification.env_rollouts(env, ConstantCommand(), starts, rollouts, workers=1)
     path = tmp_path / "r.safetensors"
-    kept = verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, key="k", **args)
+    kept = verification.env_rollouts(env, ConstantCommand(), starts, rollouts, workers=1, checkpoint=path, key="k")
     assert torch.equal(kept[0], x0) and torch.equal(kept[1], cost)
 
     class Refusing(ConstantCommand):
         def __call__(self, x, t=0.0):
             raise AssertionError("no rollout should run: they are all kept")
 
-    back = verification.env_rollouts(env, Refusing(), None, starts, checkpoint=path, key="k", **args)
+    back = verification.env_rollouts(env, Refusing(), starts, rollouts, workers=1, checkpoint=path, key="k")
     assert torch.equal(back[0], x0) and torch.equal(back[1], cost)
     with pytest.raises(ValueError, match="another verification"):
-        verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, key="other", **args)
+        verification.env_rollouts(env, ConstantCommand(), starts, rollouts, workers=1, checkpoint=path, key="other")
     with pytest.raises(ValueError, match="key="):
-        verification.env_rollouts(env, ConstantCommand(), None, starts, checkpoint=path, **args)
+        verification.env_rollouts(env, ConstantCommand(), starts, rollouts, workers=1, checkpoint=path)
     with pytest.raises(ValueError, match="margin"):
-        verification.env_rollouts(env, ConstantCommand(), env.failure_margin, starts, checkpoint=path, key="k", **args)
+        verification.env_rollouts(env, ConstantCommand(), starts, replace(rollouts, margin=env.failure_margin),
+                                  workers=1, checkpoint=path, key="k")
+    with pytest.raises(TypeError, match="CopyRollouts"):
+        verification.env_rollouts(env, ConstantCommand(), starts, 3)
 
 
 def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):
     import torch
 
     from envs.quadruped.walker import Walker
-    from safe_gym.verification import FELL, env_rollouts
+    from safe_gym.verification import FELL, CopyRollouts, env_rollouts
 
     starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0]],
                           dtype=torch.float64)
     real_walk = Walker.walk
     monkeypatch.setattr(Walker, "walk", lambda self, c, n: real_walk(self, c, n) or True)  # every step falls
     margin = small_env.failure_margin
-    _, violation = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1)
-    _, by_l = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1, falls="margin")
+    rollouts = CopyRollouts(steps=3, margin=margin, seed=4)
+    _, violation = env_rollouts(small_env, ConstantCommand(), starts, rollouts, workers=1)
+    _, by_l = env_rollouts(small_env, ConstantCommand(), starts, replace(rollouts, falls="margin"), workers=1)
     assert (violation == FELL).all()
     for i, start in enumerate(starts):  # l at the start and after the one step that fell
         small_env.reset(seed=4 + i, options={"state": start.numpy()})
         before = float(margin(small_env.state))
         small_env.step(np.array([1.5, 0.0], np.float32))
         assert by_l[i].item() == pytest.approx(min(before, float(margin(small_env.state))))
-    _, both = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1,
-                           falls=("violation", "margin"))  # both rules from one set of rollouts
+    _, both = env_rollouts(small_env, ConstantCommand(), starts, replace(rollouts, falls=("violation", "margin")),
+                           workers=1)  # both rules from one set of rollouts
     assert torch.equal(both["violation"], violation) and torch.equal(both["margin"], by_l)
     for bad in ("ignore", (), ("margin", "ignore"), None):
         with pytest.raises(ValueError, match="falls"):
-            env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, falls=bad)
+            env_rollouts(small_env, ConstantCommand(), starts, replace(rollouts, falls=bad))
 
 
 def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monkeypatch):
@@ -380,7 +390,7 @@ def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monk
     import torch
 
     from envs.quadruped.walker import Walker
-    from safe_gym.verification import FELL, env_rollouts
+    from safe_gym.verification import FELL, CopyRollouts, env_rollouts
 
     starts = torch.tensor([[-1.2, 0.0, 0.0, 0.5, 0.0, 0.0, 0.0, 0.0], [1.5, 1.5, 2.0, 0.2, 0.0, 0.3, 0.0, 0.0]],
                           dtype=torch.float64)
@@ -388,9 +398,10 @@ def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monk
     monkeypatch.setattr(Walker, "walk", lambda self, c, n: real_walk(self, c, n) or bool(np.allclose(c, [1.5, 0.0])))
     margin = small_env.failure_margin
     candidates = np.array([[0.0, 0.0], [1.5, 0.0], [1.5, -1.0]], np.float32)
-    _, plain = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1)
-    _, guarded = env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, seed=4, workers=1, guard=2,
-                              candidates=candidates)
+    rollouts = CopyRollouts(steps=3, margin=margin, seed=4)
+    _, plain = env_rollouts(small_env, ConstantCommand(), starts, rollouts, workers=1)
+    _, guarded = env_rollouts(small_env, ConstantCommand(), starts, replace(rollouts, guard=2, candidates=candidates),
+                              workers=1)
     assert (plain == FELL).all() and (guarded > FELL).all()
     for i, start in enumerate(starts):  # the same rollout by hand, under (1.5, -1)
         small_env.reset(seed=4 + i, options={"state": start.numpy()})
@@ -400,7 +411,7 @@ def test_the_guard_replaces_a_command_that_falls_in_the_rollouts(small_env, monk
             lowest = min(lowest, float(margin(small_env.state)))
         assert guarded[i].item() == pytest.approx(lowest)
     with pytest.raises(ValueError, match="candidate"):
-        env_rollouts(small_env, ConstantCommand(), margin, starts, steps=3, guard=2)
+        env_rollouts(small_env, ConstantCommand(), starts, replace(rollouts, guard=2))
 
 
 @pytest.mark.parametrize("method, control_data", [("ham-ca", "dataset"), ("ham-nn", "dataset"),
@@ -797,3 +808,53 @@ def test_reentry_admits_a_hold_that_gets_back_above_the_threshold(small_env, tmp
     with pytest.raises(ValueError, match="reentry"):
         PreferredHold("agent", reentry=4)
 
+
+
+@pytest.mark.parametrize("objective", ["fvi", "dfvi"])
+def test_fvi_and_dfvi_certify_the_quadruped_from_its_recorded_commands(small_env, tmp_path, objective,
+                                                                       monkeypatch):
+    """Its states cannot be drawn: the Bellman targets come from the visited states' branches
+    under the six commands, held for the env's period (the paper's quadruped baselines)."""
+    import torch
+
+    import safe_gym
+    from reach.deepreach import DeepReachSettings
+    from reach.deepreach.bellman import BellmanObjective
+
+    drawn, draw = [], BellmanObjective.draw
+
+    def recorded_draw(self, n, generator, device):
+        drawn.append((self.flows.flows.shape[1], self.dt))
+        return draw(self, n, generator, device)
+
+    monkeypatch.setattr(BellmanObjective, "draw", recorded_draw)
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=4, pretrain_iters=1, counter_end=3, objective=objective)
+    cert = safe_gym.compute_certificate(small_env, "ham-ca", safe_gym.DeepReachSolver(dr), work_dir=tmp_path / "w",
+                                        verify=False, progress=False)
+    assert cert.provenance["deepreach"]["objective"] == objective and cert.method == "ham-ca"
+    assert drawn and set(drawn) == {(6, small_env.dt)}  # every iteration after pre-training: six branches
+    x = cert.problem.state_box.sample(16, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(cert.value(x)).all()
+    assert cert.safe_action(x).shape == (16, 2)  # Ham-CA's corners, learned from the same transitions
+
+
+def test_mb_certifies_the_quadruped_from_its_recorded_commands(small_env, tmp_path):
+    """MB's ensemble fitted to the visited states' branches; the safe policy Ham-CA's corners,
+    learned from the same transitions (as the quadruped's Ham-CA certificate's)."""
+    import torch
+
+    import safe_gym
+    from reach.deepreach import DeepReachSettings
+    from reach.ensemble import EnsembleSettings
+    from reach.training import FitSettings
+
+    dr = DeepReachSettings(width=8, numpoints=32, iterations=3, pretrain_iters=1, counter_end=2)
+    mb = EnsembleSettings(n_models=2, width=8, fit=FitSettings(epochs=1, batch_size=64), disturbance=3.0)
+    cert = safe_gym.compute_certificate(small_env, safe_gym.ModelBased(mb), safe_gym.DeepReachSolver(dr),
+                                        work_dir=tmp_path / "w", verify=False, progress=False)
+    assert cert.method == "mb" and cert.provenance["mb"]["settings"]["n_models"] == 2
+    assert cert.provenance["mb"]["settings"]["disturbance"] == 3.0 and "u_samples" in cert.provenance["mb"]
+    x = cert.problem.state_box.sample(16, generator=torch.Generator().manual_seed(0))
+    assert torch.isfinite(cert.value(x)).all()
+    corners = {tuple(c) for c in cert.problem.control_box.corners(dtype=torch.float64).tolist()}
+    assert {tuple(u) for u in cert.safe_action(x).double().tolist()} <= corners

@@ -199,15 +199,16 @@ class QuadrupedEnv(gym.Env):
         ``collection_seconds``). States with a fallen branch are
         left out. The collection (``envs.quadruped.visits``, sized by the env's
         ``visits=`` argument) resumes in ``out_dir``."""
-        from envs.quadruped.visits import COMMANDS, CORNERS, collect_visits, collection_seconds, condensed_visits
+        from envs.quadruped import visits as collection
+        from envs.quadruped.visits import COMMANDS, CORNERS, VisitSettings, collection_seconds, condensed_visits
 
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         policy_path = out_dir / "policy.safetensors"
         self.walker.policy.save(policy_path)  # the policy this env walks with, whatever its origin
         started = time.perf_counter()
-        visits = collect_visits(out_dir / "visits", seed=seed, dt=self.dt, policy_path=policy_path, progress=progress,
-                                **self.visit_settings)
+        settings = VisitSettings(**self.visit_settings, seed=seed, dt=self.dt)
+        visits = collection.collect_visits(out_dir / "visits", settings, policy_path=policy_path, progress=progress)
         collecting = time.perf_counter() - started
         x, x_next, ok = condensed_visits(visits, self.encoder, self.frame)
         diff = x_next - x[:, None, :]

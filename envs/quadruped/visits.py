@@ -18,6 +18,7 @@ import hashlib
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
 from multiprocessing import get_context
 from pathlib import Path
 
@@ -32,7 +33,8 @@ from envs.quadruped.locomotion import COMMAND_HIGH, COMMAND_LOW
 from envs.quadruped.policy import POLICY_FILE, LowLevelPolicy
 from envs.quadruped.walker import Walker
 
-__all__ = ["COMMANDS", "CORNERS", "collect_visits", "collection_seconds", "condensed_visits", "load_visits"]
+__all__ = ["COMMANDS", "CORNERS", "VisitSettings", "collect_visits", "collection_seconds", "condensed_visits",
+           "load_visits"]
 
 # The paper's six commands (v in {high, 0} x yaw rate in {-high, 0, high}), in our command box.
 COMMANDS = np.array([[COMMAND_HIGH[0], COMMAND_LOW[1]], [COMMAND_HIGH[0], 0.0], [COMMAND_HIGH[0], COMMAND_HIGH[1]],
@@ -82,10 +84,30 @@ def _run_chunk(args) -> tuple[int, int]:
     return chunk, len(states)
 
 
-def collect_visits(out_dir, n_chunks: int = 40, runs_per_chunk: int = 5, steps_per_run: int = 200, seed: int = 0,
-                   dt: float = 0.1, period: float = 2.0, workers: int = 2, policy_path=None,
+@dataclass(frozen=True)
+class VisitSettings:
+    """How much walking a collection records: ``n_chunks`` files of ``runs_per_chunk`` runs of
+    ``steps_per_run`` recorded states ``dt`` seconds apart, a new random command every
+    ``period`` seconds; chunk c is seeded by (``seed``, c)."""
+
+    n_chunks: int = 40
+    runs_per_chunk: int = 5
+    steps_per_run: int = 200
+    seed: int = 0
+    dt: float = 0.1
+    period: float = 2.0
+
+
+def collect_visits(out_dir, settings: VisitSettings | None = None, *, workers: int = 2, policy_path=None,
                    progress: bool = True) -> dict:
-    """Collect (or finish collecting) into ``out_dir``; returns ``load_visits(out_dir)``."""
+    """Collect (or finish collecting) into ``out_dir`` as ``settings`` (a ``VisitSettings``) say,
+    in ``workers`` processes, walking with the policy file ``policy_path`` (default: the shipped
+    one); returns ``load_visits(out_dir)``."""
+    given = settings or VisitSettings()
+    if not isinstance(given, VisitSettings):
+        raise TypeError(f"settings must be an envs.quadruped.visits.VisitSettings, got {type(given).__name__}")
+    n_chunks, runs_per_chunk, steps_per_run = given.n_chunks, given.runs_per_chunk, given.steps_per_run
+    seed, dt, period = given.seed, given.dt, given.period
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     policy = Path(policy_path or POLICY_FILE)

@@ -31,7 +31,7 @@ import torch
 from tqdm.auto import tqdm
 
 from reach._files import check_file_target
-from reach.deepreach.bellman import BellmanObjective, box_projection
+from reach.deepreach.bellman import BellmanObjective, Recorded, box_projection
 from reach.deepreach.value import NeuralValue, input_dim
 from reach.hamiltonian.base import Hamiltonian
 from reach.hamiltonian.sampled import control_grid
@@ -176,7 +176,8 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian | None, settings
     live (the estimator must accept tensors there). callback(iteration, loss), if
     given, is called after every iteration. flows(x [B, n], u [B, m]) -> [B, n]: the black
     box's flows, for ``settings.objective`` "fvi" or "dfvi" (then ``hamiltonian`` is not
-    used). Returns the NeuralValue (float32).
+    used), or ``reach.deepreach.bellman.Recorded`` transitions, whose states the network then
+    trains on (an env whose states cannot be drawn). Returns the NeuralValue (float32).
     """
     s = settings or DeepReachSettings()
     device = torch.device(device or "cpu")
@@ -212,7 +213,7 @@ def train_value(problem: ReachProblem, hamiltonian: Hamiltonian | None, settings
         k = state["iteration"]
         for group in opt.param_groups:
             group["lr"] = s.lr * s.lr_decay ** k
-        x = draw()
+        x = objective.draw(s.numpoints, gen, device) if getattr(objective, "draws", False) else draw()
         tau = _curriculum(s, k, problem.horizon, gen, device)
         if k < s.pretrain_iters:  # tau = 0: drive O(0, x) to 0 (V = l holds by construction)
             loss = net(value.features(x, tau)).abs().mean()
@@ -254,7 +255,7 @@ def _bellman(problem: ReachProblem, s: DeepReachSettings, flows, hamiltonian):
                          "the env's)")
     if s.gradient_penalty is not None:
         raise ValueError("gradient_penalty is a term of the HJB objective; FVI and D-FVI take none")
-    controls = control_grid(problem, s.bellman_nodes)
+    controls = None if isinstance(flows, Recorded) else control_grid(problem, s.bellman_nodes)
     return BellmanObjective(flows, controls, s.bellman_dt, s.gamma if s.objective == "dfvi" else None,
                             box_projection(problem))
 

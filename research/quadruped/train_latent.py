@@ -20,7 +20,7 @@ import torch
 from envs.quadruped.body import Body
 from envs.quadruped.latent import features, train_autoencoder
 from envs.quadruped.policy import LowLevelPolicy
-from envs.quadruped.visits import collect_visits
+from envs.quadruped.visits import VisitSettings, collect_visits
 from envs.quadruped.walker import Walker
 
 
@@ -39,7 +39,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(2)
     started = time.perf_counter()
-    visits = collect_visits(args.visits, args.chunks, args.runs_per_chunk, args.steps_per_run, args.seed,
+    visits = collect_visits(args.visits, VisitSettings(args.chunks, args.runs_per_chunk, args.steps_per_run, args.seed),
                             workers=args.workers, policy_path=args.policy)
     collected = time.perf_counter() - started
     body, frame = Body(), Walker(LowLevelPolicy.load(args.policy)).frame  # how the policy reads the body
