@@ -104,10 +104,7 @@ def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
                                                seed=run.seed, progress=run.progress)
         info.update(settings=jsonable(hs.to_json()), collect_seconds=collect_s)
         t0 = time.perf_counter()
-        # FVI and D-FVI (DeepReach's objective) take their targets from the recorded branches
-        recorded = Recorded(torch.as_tensor(data["x"], dtype=torch.float32),
-                            torch.as_tensor(data["flows"], dtype=torch.float32), float(run.env.unwrapped.dt))
-        value = run.solve(learned, tag=wd / f"value_{tag}", recorded=recorded)
+        value = run.solve(learned, tag=wd / f"value_{tag}", recorded=_recorded(run, data))
         info["solve_seconds"] = time.perf_counter() - t0
         if hs.control_data == "gradients":  # u_psi where the safe policy asks it, as for drawn states
             # the labels leave out what DeepReach was told to keep V flat along (its gradient penalty)
@@ -118,6 +115,19 @@ def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
                                                        progress=run.progress)
             info.update(u_info)
     return Fitted(value, learned, info)
+
+
+def _recorded(run: Run, data: dict) -> Recorded | None:
+    """The visited transitions as FVI's and D-FVI's Bellman targets (None for the HJB residual,
+    which does not use them): the recording period is the env's control period."""
+    if getattr(run.solver, "objective", "hjb") == "hjb":
+        return None
+    dt = getattr(run.env.unwrapped, "dt", None)
+    if dt is None:
+        raise ValueError(f"objective={run.solver.objective!r} steps along recorded flows: "
+                         f"{type(run.env.unwrapped).__name__} must state its control period (dt)")
+    return Recorded(torch.as_tensor(data["x"], dtype=torch.float32), torch.as_tensor(data["flows"],
+                    dtype=torch.float32), float(dt))
 
 
 def ham_nn_rounds(run: Run, hs: HamNNSettings, compile, backend="local") -> Fitted:
@@ -201,7 +211,7 @@ def model_based_visited(run: Run, settings: EnsembleSettings) -> Fitted:
     if getattr(run.solver, "checkpoint", None) is not None:
         raise ValueError(f"{type(run.env.unwrapped).__name__} learns from visited states and solves after it: "
                          "pass work_dir=, not a solver checkpoint")
-    hs = HamNNSettings()
+    hs = HamNNSettings(control_data="gradients")  # u_psi once, at the solved value's gradients
     with run.folder() as wd:
         started = time.perf_counter()
         data = run.visited(wd / "transitions", seed=run.seed, progress=run.progress)

@@ -188,6 +188,9 @@ def env_rollouts(env: gym.Env, policy, states: torch.Tensor, rollouts: CopyRollo
     if not isinstance(rollouts, CopyRollouts):
         raise TypeError(f"rollouts must be a safe_gym.verification.CopyRollouts, got {type(rollouts).__name__}")
     steps, margin, seed, batch = rollouts.steps, rollouts.margin, rollouts.seed, rollouts.batch
+    integer("steps (env steps per rollout)", steps, low=1)
+    integer("batch (copies per worker)", batch, low=1)
+    integer("seed", seed, low=0)
     falls, guard, candidates = rollouts.falls, rollouts.guard, rollouts.candidates
     _check_falls(falls)
     guard = check_guard(guard, env, candidates)

@@ -82,7 +82,10 @@ def test_recorded_transitions_are_what_fvi_trains_on():
     drawn = rule.draw(50, torch.Generator().manual_seed(0), "cpu")
     assert drawn.shape == (50, 1) and set(drawn[:, 0].tolist()) <= {0.0, 1.0, 2.0}
     assert torch.equal(rule._drawn, flows[(drawn[:, 0]).long()])  # each drawn state with its own branches
-    for bad in (dict(x=x[0], flows=flows, dt=0.1), dict(x=x, flows=flows[:2], dt=0.1), dict(x=x, flows=flows, dt=0)):
+    nan = flows.clone()
+    nan[1, 0, 0] = float("nan")
+    for bad in (dict(x=x[0], flows=flows, dt=0.1), dict(x=x, flows=flows[:2], dt=0.1), dict(x=x, flows=flows, dt=0),
+                dict(x=x, flows=nan, dt=0.1)):
         with pytest.raises(ValueError):
             Recorded(**bad)
 

@@ -17,8 +17,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 BLOCK = re.compile(r"^```python\n(.*?)^```", re.M | re.S)
-# Verification's smallest sizes: 0 violations certify epsilon only from ln(1 / beta) / epsilon
-# samples (23,026 at the default 1e-3, beta 1e-10); a page's run at a small size certifies 0.1.
+# Verification's smallest sizes: 0 violations certify epsilon only from zero_violation_samples
+# (23,015 at the default 1e-3 and beta 1e-10; 219 at 0.1): a page's run at a small size certifies 0.1.
 FEW = "n_samples=300, epsilons=(0.1,)"
 # the pendulum: a coarser grid, and FEW rollouts where verify=True takes VerifySettings' 30,000
 PENDULUM = ("GridSolver((61, 61)), verify=True)", f"GridSolver((21, 21)), verify=safe_gym.VerifySettings({FEW}))")

@@ -165,6 +165,9 @@ def test_visits_resume_to_the_same_collection(tmp_path):
         collect_visits(tmp_path / "v", replace(settings, seed=2), **args)
     with pytest.raises(TypeError, match="VisitSettings"):
         collect_visits(tmp_path / "v", {"seed": 1}, **args)
+    for bad in (dict(n_chunks=0), dict(steps_per_run=2.5), dict(seed=-1), dict(dt=0.0), dict(period=float("nan"))):
+        with pytest.raises(ValueError):
+            VisitSettings(**bad)
     assert len(load_visits(tmp_path / "v")["full"]) == len(first["full"])
 
 
@@ -353,6 +356,9 @@ def test_env_rollouts_resume_from_their_checkpoint(small_env, tmp_path):
                                   workers=1, checkpoint=path, key="k")
     with pytest.raises(TypeError, match="CopyRollouts"):
         verification.env_rollouts(env, ConstantCommand(), starts, 3)
+    for bad in (dict(steps=0), dict(batch=0), dict(steps=2.5)):
+        with pytest.raises((TypeError, ValueError), match="steps|batch"):
+            verification.env_rollouts(env, ConstantCommand(), starts, replace(rollouts, **bad), workers=1)
 
 
 def test_falls_are_violations_or_judged_by_l_alone(small_env, monkeypatch):

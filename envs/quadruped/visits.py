@@ -97,6 +97,15 @@ class VisitSettings:
     dt: float = 0.1
     period: float = 2.0
 
+    def __post_init__(self) -> None:
+        counts = (self.n_chunks, self.runs_per_chunk, self.steps_per_run)
+        if any(isinstance(n, bool) or not isinstance(n, int) or n < 1 for n in counts) or \
+                isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"n_chunks, runs_per_chunk and steps_per_run must be integers >= 1 and seed >= 0, "
+                             f"got {counts} and {self.seed!r}")
+        if not all(isinstance(s, (int, float)) and s > 0 and s != float("inf") for s in (self.dt, self.period)):
+            raise ValueError(f"dt and period must be positive finite seconds, got {self.dt!r}, {self.period!r}")
+
 
 def collect_visits(out_dir, settings: VisitSettings | None = None, *, workers: int = 2, policy_path=None,
                    progress: bool = True) -> dict:

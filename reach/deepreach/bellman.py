@@ -68,6 +68,8 @@ class Recorded:
                              f"{tuple(f.shape)}")
         if not (isinstance(self.dt, (int, float)) and self.dt > 0):
             raise ValueError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        if not (torch.isfinite(x).all() and torch.isfinite(f).all()):
+            raise ValueError("recorded transitions hold NaN or infinite states or flows")
 
 
 def bellman_target(value: Callable, margin: Callable, flows: Flows, controls: torch.Tensor, x: torch.Tensor,
