@@ -752,3 +752,27 @@ def test_a_batch_judges_states_beyond_the_box_by_the_rule(small_certificate):
         np.testing.assert_allclose(batch, [look.judge(s, f) for s, f in zip(states, failed)], rtol=0, atol=1e-12)
         assert batch[3] == -np.inf and batch[1] == pytest.approx(cert.value_at(states[1]), abs=1e-12)
     assert wrapped(cert).look.judge_batch(states, failed)[0] == -np.inf
+
+
+def test_a_holds_worst_value_is_exact_above_the_bar_and_stays_below_it_otherwise():
+    """KeepsMoving judges a hold's periods in chunks and stops judging a hold once it falls below
+    the bar: the worst V is exact for those that stay at or above it, below it for the others."""
+    from types import SimpleNamespace
+
+    from safe_gym.filters import liveness
+
+    rng = np.random.default_rng(0)
+    values = rng.uniform(0.0, 1.0, size=(40, 300))  # [periods, holds]: V is the state's first coordinate
+    values[:, :100] = np.maximum(values[:, :100], 0.3)  # a third stays above the bar throughout
+    states = np.stack([values, np.zeros_like(values)], axis=-1)
+    failed = np.zeros(values.shape, dtype=bool)
+    failed[5, 150] = True  # a failed period: -inf
+    calls = []
+    look = SimpleNamespace(judge_batch=lambda s, f: calls.append(len(s)) or np.where(f, -np.inf, s[:, 0]))
+    worst = liveness._worst_along(look, states, failed, bar=0.3)
+    exact = np.where(failed, -np.inf, values).min(0)
+    above = exact >= 0.3
+    assert above[:100].all() and not above[100:].any()
+    np.testing.assert_array_equal(worst[above], exact[above])
+    assert (worst[~above] < 0.3).all() and (worst >= exact).all()
+    assert sum(calls) < values.size  # the fallen were not judged to the end

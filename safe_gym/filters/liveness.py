@@ -16,6 +16,8 @@ from safe_gym.filters.admit import Lookahead
 
 __all__ = ["KeepsMoving"]
 
+CHUNK = 512  # states judged in one call at least (_worst_along)
+
 
 class KeepsMoving:
     """Admit an action when ``safety`` admits it (default ``Lookahead()``, the filter's
@@ -96,12 +98,31 @@ class KeepsMoving:
         now = _take(snaps, np.repeat(np.arange(count), k))
         controls = np.tile(chosen, (count, 1))
         states, failed = look.advance_held(now, controls, max(1, round(seconds / look.period)))
-        worst = look.judge_batch(states.reshape(-1, states.shape[-1]), failed.reshape(-1)).reshape(len(states), -1)
-        worst = worst.min(0)
+        worst = _worst_along(look, states, failed, self.bar(look))
         return worst.reshape(count, k) if each else worst.reshape(count, k).max(1)
 
     def __repr__(self) -> str:
         return f"KeepsMoving(holds={self.holds.tolist()}, seconds={self.seconds!r}, safety={self.safety!r})"
+
+
+def _worst_along(look, states, failed, bar: float) -> np.ndarray:
+    """[B]: the worst V over the periods of [P, B, n] predicted states, judged in chunks of
+    periods that double, each only for the holds still at or above ``bar``: a turn into a
+    dead end falls below it within a quarter of its hold (the median, a random agent's), and
+    judging is most of a way-out's cost. A chunk holds ``CHUNK`` states at least (a judging
+    call costs some 100 us whatever its size). Exact where it is >= ``bar``; below, the worst
+    V of the periods judged, still below ``bar``."""
+    periods, count = failed.shape
+    worst, alive, start, size = np.full(count, np.inf), np.arange(count), 0, 2
+    while start < periods and len(alive):
+        size = max(size, -(-CHUNK // len(alive)))
+        stop = min(periods, start + size)
+        chunk = states[start:stop, alive].reshape(-1, states.shape[-1])
+        judged = look.judge_batch(chunk, failed[start:stop, alive].reshape(-1)).reshape(stop - start, -1)
+        worst[alive] = np.minimum(worst[alive], judged.min(0))
+        alive = alive[worst[alive] >= bar]
+        start, size = stop, 2 * size
+    return worst
 
 
 def _take(snaps, index):
