@@ -117,8 +117,9 @@ class Ensemble:
     @torch.no_grad()
     def moments(self, x: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(mu, sigma) [B, n] each at x [B, n], u [B, m], in x's dtype."""
-        preds = torch.stack([net.flows(x.float(), u.float()) for net in self.nets])
-        return preds.mean(0).to(x.dtype), preds.std(0, unbiased=True).to(x.dtype)
+        on = next(self.nets[0].parameters()).device  # where they were fitted; results come back to x's
+        preds = torch.stack([net.flows(x.to(on, torch.float32), u.to(on, torch.float32)) for net in self.nets])
+        return preds.mean(0).to(x.device, x.dtype), preds.std(0, unbiased=True).to(x.device, x.dtype)
 
     def save(self, folder) -> str:
         """The models in one safetensors file in ``folder`` (written atomically); its name."""

@@ -29,7 +29,9 @@ Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (pr
 class FitSettings:
     """epochs, batch_size, lr (Adam; cosine decay to lr * final_lr_fraction),
     val_fraction (held out, never trained on), patience (epochs without a better
-    validation loss before stopping), seed."""
+    validation loss before stopping), seed; device (a torch device name, "cuda" say:
+    where the network and its data go to train; None: where the network is). The
+    device is not part of what a checkpoint belongs to: a fit resumes on another."""
 
     epochs: int = 50
     batch_size: int = 1024
@@ -38,8 +40,15 @@ class FitSettings:
     val_fraction: float = 0.05
     patience: int = 10
     seed: int = 0
+    device: str | None = None
 
     def __post_init__(self) -> None:
+        if self.device is not None:
+            try:
+                torch.device(self.device)
+            except (RuntimeError, TypeError) as err:
+                raise ValueError(f"device must name a torch device ('cpu', 'cuda', 'cuda:1'), got {self.device!r}") \
+                    from err
         if self.epochs < 1 or self.batch_size < 1 or self.patience < 1:
             raise ValueError("epochs, batch_size and patience must be positive")
         if not 0 < self.val_fraction < 1:
@@ -59,14 +68,18 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
     epoch; a fit finding one made with the same settings and data resumes.
     The history's ``seconds`` is the epochs' time over every run of the fit,
     ``resumed_seconds`` the part before this one (a resumed pipeline adds it to its clock).
+    With ``settings.device`` the model and the data move there and the model stays there.
     """
     n = inputs.shape[0]
     if targets.shape[0] != n or (weights is not None and weights.shape[0] != n):
         raise ValueError(f"inputs, targets and weights must have the same number of rows ({n})")
     if n < 2:
         raise ValueError("need at least 2 samples (one to train on, one to validate)")
+    device = torch.device(settings.device) if settings.device else next(model.parameters()).device
+    model.to(device)
     weights = torch.ones(n, dtype=inputs.dtype) if weights is None else weights
-    val, train = validation_split(n, settings)
+    inputs, targets, weights = (t.to(device) for t in (inputs, targets, weights))
+    val, train = (rows.to(device) for rows in validation_split(n, settings))
     n_val = len(val)
     opt = torch.optim.Adam(model.parameters(), lr=settings.lr)
     state = {"epoch": 0, "best": math.inf, "best_epoch": -1, "history": []}
@@ -82,7 +95,7 @@ def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Los
         for group in opt.param_groups:
             group["lr"] = _cosine(settings, epoch)
         gen = torch.Generator().manual_seed(int(np.random.SeedSequence([settings.seed, epoch]).generate_state(1)[0]))
-        shuffled = train[torch.randperm(len(train), generator=gen)]
+        shuffled = train[torch.randperm(len(train), generator=gen).to(device)]
         model.train()
         total = 0.0
         for i in range(0, len(shuffled), settings.batch_size):
@@ -133,7 +146,8 @@ def _cosine(s: FitSettings, epoch: int) -> float:
 
 def _tag(settings, inputs, targets, weights) -> str:
     digests = [tensor_digest(t) for t in (inputs, targets, weights)]
-    return json.dumps({"settings": asdict(settings), "shape": list(inputs.shape), "digests": digests},
+    kept = {k: v for k, v in asdict(settings).items() if k != "device"}  # a fit resumes on another device
+    return json.dumps({"settings": kept, "shape": list(inputs.shape), "digests": digests},
                       sort_keys=True)
 
 

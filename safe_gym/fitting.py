@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextlib
 import tempfile
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -27,6 +27,7 @@ from reach.ham_nn import (
     learn_from_transitions,
     learn_hamiltonian,
 )
+from reach.training import FitSettings
 from safe_gym.blackbox import EnvBlackBox
 from safe_gym.validate import jsonable
 
@@ -66,6 +67,15 @@ class Run:
         """The times-to-go besides t = 0 at which u_psi learns the value's gradients."""
         return [self.problem.horizon * k / 4 for k in (1, 2, 3)]
 
+    def on_device(self, settings):
+        """``settings`` (HamNNSettings, EnsembleSettings) with each of its network fits on this
+        run's device, where the fit names none of its own."""
+        if self.device is None:
+            return settings
+        fits = {f.name: replace(v, device=str(self.device)) for f in fields(settings)
+                if isinstance(v := getattr(settings, f.name), FitSettings) and v.device is None}
+        return replace(settings, **fits)
+
     @contextlib.contextmanager
     def folder(self):
         """work_dir, made; or a temporary folder removed afterwards."""
@@ -91,6 +101,7 @@ class Fitted:
 
 def learn_visited(run: Run, hs: HamNNSettings, corners_only: bool) -> Fitted:
     """Ham-NN (or Ham-CA's corners) learned from transitions the env's own runs visited."""
+    hs = run.on_device(hs)
     if getattr(run.solver, "checkpoint", None) is not None:
         raise ValueError(f"{type(run.env.unwrapped).__name__} learns from visited states and solves after it: "
                          "pass work_dir=, not a solver checkpoint")
@@ -133,6 +144,7 @@ def _recorded(run: Run, data: dict) -> Recorded | None:
 def ham_nn_rounds(run: Run, hs: HamNNSettings, compile, backend="local") -> Fitted:
     """Collect, train, solve; then each augmentation round: label at the solved gradients,
     retrain on everything so far, solve again. u_psi is trained once, on the final data."""
+    hs = run.on_device(hs)
     if getattr(run.solver, "checkpoint", None) is not None:
         raise ValueError("a solver checkpoint resumes one solve; method='ham-nn' solves per round: pass work_dir=")
     problem = run.domain()  # H_nu must hold wherever the solver asks it: on a widened DeepReach box, learn there
@@ -183,6 +195,7 @@ def _rounds(run: Run, problem: ReachProblem, hs: HamNNSettings, compile, backend
 def model_based(run: Run, settings: EnsembleSettings) -> Fitted:
     """MB: transitions drawn in the (solver's) box, the ensemble fitted, the robust
     Hamiltonian solved. Its safe policy is the black box's own corners (METHOD.md 7.3)."""
+    settings = run.on_device(settings)
     if run.visited is not None:
         return model_based_visited(run, settings)
     problem, started = run.domain(), time.perf_counter()
@@ -211,7 +224,7 @@ def model_based_visited(run: Run, settings: EnsembleSettings) -> Fitted:
     if getattr(run.solver, "checkpoint", None) is not None:
         raise ValueError(f"{type(run.env.unwrapped).__name__} learns from visited states and solves after it: "
                          "pass work_dir=, not a solver checkpoint")
-    hs = HamNNSettings(control_data="gradients")  # u_psi once, at the solved value's gradients
+    hs = run.on_device(HamNNSettings(control_data="gradients"))  # u_psi once, at the solved value's gradients
     with run.folder() as wd:
         started = time.perf_counter()
         data = run.visited(wd / "transitions", seed=run.seed, progress=run.progress)

@@ -217,6 +217,54 @@ def test_training_resumes_from_its_checkpoint(tmp_path):
 
 
 
+def test_a_fit_names_its_device_and_a_checkpoint_resumes_on_another(tmp_path):
+    """FitSettings.device moves the model and its data there (the same weights as where the model
+    was, on the CPU); the device is not part of what a checkpoint belongs to; a name torch does not
+    know is refused."""
+    torch.manual_seed(0)
+    inputs, settings = torch.randn(400, 3), FitSettings(epochs=2, batch_size=100)
+    targets = inputs.sum(1, keepdim=True)
+
+    def model():
+        torch.manual_seed(1)
+        return torch.nn.Linear(3, 1)
+
+    def loss(pred, target, weight):
+        return ((pred - target) ** 2).squeeze(1) * weight
+
+    here = model()
+    fit(here, inputs, targets, loss, settings, checkpoint=tmp_path / "c", progress=False)
+    named = model()
+    again = fit(named, inputs, targets, loss, replace(settings, device="cpu"), checkpoint=tmp_path / "c",
+                progress=False)
+    assert again["resumed_seconds"] == again["seconds"]  # the CPU run's checkpoint, finished: nothing to train
+    fresh = model()
+    fit(fresh, inputs, targets, loss, replace(settings, device="cpu"), progress=False)
+    for a, b in zip(here.state_dict().values(), fresh.state_dict().values()):
+        assert torch.equal(a, b)
+    with pytest.raises(ValueError, match="device must name a torch device"):
+        FitSettings(device="gpu0")
+
+
+def test_compute_certificate_trains_ham_nn_on_its_device(monkeypatch):
+    """compute_certificate(device=...) reaches the Ham-NN fits (H_nu and u_psi) through the run's
+    settings, where the settings name no device of their own."""
+    import reach.training
+
+    seen, real = [], reach.training.fit
+
+    def spy(model, inputs, targets, loss, settings, *args, **kwargs):
+        seen.append(settings.device)
+        return real(model, inputs, targets, loss, settings, *args, **kwargs)
+
+    monkeypatch.setattr(reach.training, "fit", spy)
+    monkeypatch.setattr("reach.hamiltonian.neural.fit", spy)
+    hs = HamNNSettings(n_states=300, n_controls=8, augment_rounds=0, hidden=(16,), control_hidden=(8,),
+                       fit=FitSettings(epochs=1), control_fit=FitSettings(epochs=1))
+    safe_gym.compute_certificate(gym.make("safe_gym/Bicycle-v0"), safe_gym.HamNN(hs),
+                                 safe_gym.GridSolver((5, 5, 3, 5, 3)), verify=False, progress=False, device="cpu")
+    assert seen == ["cpu", "cpu"]
+
 def test_a_checkpoint_is_the_same_training_whatever_the_thread_count():
     # A sum of 8M floats differs in its last bits between one and two threads; the tag
     # must not, or a resume with another thread count is refused as another training.

@@ -127,10 +127,10 @@ class NeuralHamiltonian(Hamiltonian):
 
     def _h_net(self, x, p):
         if self.support:  # homogeneous by construction: H(x, 0) = 0 exactly
-            return self.h_net(x.to(self._dtype), p.to(self._dtype)).to(x.dtype)
+            return self.h_net(x.to(*self._on), p.to(*self._on)).to(x.device, x.dtype)
         norm = torch.linalg.vector_norm(p, dim=1)
         unit = p / torch.clamp(norm, min=TINY)[:, None]
-        h = self.h_net(torch.cat([x, unit], dim=1).to(self._dtype)).squeeze(1).to(x.dtype)
+        h = self.h_net(torch.cat([x, unit], dim=1).to(*self._on)).squeeze(1).to(x.device, x.dtype)
         return torch.where(norm > TINY, norm * h, torch.zeros_like(h))
 
     def _u(self, x, p):
@@ -138,7 +138,7 @@ class NeuralHamiltonian(Hamiltonian):
             raise RuntimeError("this Ham-NN estimator has no u_psi network (train one with train_control)")
         norm = torch.linalg.vector_norm(p, dim=1)
         unit = p / torch.clamp(norm, min=TINY)[:, None]
-        z = self.u_net(torch.cat([x, unit], dim=1).to(self._dtype)).to(x.dtype)
+        z = self.u_net(torch.cat([x, unit], dim=1).to(*self._on)).to(x.device, x.dtype)
         if self.control_set is not None:
             return torch.tensor(self.control_set, dtype=x.dtype, device=x.device)[z.argmax(1)]
         u = unnormalise_controls(z, self.control_box)
@@ -153,7 +153,7 @@ class NeuralHamiltonian(Hamiltonian):
         if self.dissipation_mode == "dataset":
             return torch.tensor(self.flow_bound, dtype=x.dtype, device=x.device).expand(x.shape[0], -1)
         if self.support:  # max_k |g_k,i|, the same as max(|H(e_i)|, |H(-e_i)|)
-            return self.h_net.vertices(x.to(self._dtype)).abs().amax(1).to(x.dtype)
+            return self.h_net.vertices(x.to(*self._on)).abs().amax(1).to(x.device, x.dtype)
         n = self.state_dim
         out = []
         for i in range(n):
@@ -164,15 +164,18 @@ class NeuralHamiltonian(Hamiltonian):
         return torch.stack(out, 1)
 
     @property
-    def _dtype(self):
-        return next(self.h_net.parameters()).dtype
+    def _on(self) -> tuple:
+        """(device, dtype) of the networks: inputs go there, results come back to the caller's
+        device (networks trained on a GPU serve a filter on the CPU, and the other way round)."""
+        weight = next(self.h_net.parameters())
+        return weight.device, weight.dtype
 
     def _frozen(self, states, shape, chunk_size):
         if not self.support:
             return _FrozenNeural(self, states, shape, chunk_size)
         with torch.no_grad():  # the velocity vectors at every node, once: [K, n, N]
-            g = torch.cat([self.h_net.vertices(states[i:i + chunk_size].to(self._dtype))
-                           for i in range(0, len(states), chunk_size)]).to(states.dtype)
+            g = torch.cat([self.h_net.vertices(states[i:i + chunk_size].to(*self._on))
+                           for i in range(0, len(states), chunk_size)]).to(states.device, states.dtype)
         frozen = FrozenCandidates(g.permute(1, 2, 0).contiguous(), shape)
         if self.dissipation_mode == "dataset":
             frozen.alpha = list(self.flow_bound)
