@@ -94,6 +94,8 @@ HEADLINES = {
     "delta_violations": lambda d: "; ".join(f"{r['grid']}: highest failing V {r['top'][0]['V']:.3f}, "
                                             f"{r['still_failing']['1 ms']} of {r['failed_above_0']} still fail "
                                             "re-chosen every 1 ms" for r in d["rows"] if r["top"]),
+    "quadruped_table": lambda d: "; ".join(f"{m} mu {_pct(d[m]['mu_0.01'])} / {_pct(d[m]['mu_0.001'])}"
+                                           for m in d["paper"] if m in d),
     "parking": lambda d: f"{d['throughput']['policy_step']['queries_per_s']:,.0f} queries/s; random: "
                          f"{d['rows'][0]['failures']} crashes unfiltered, {d['rows'][1]['failures']} filtered",
 }

@@ -19,7 +19,11 @@ failures, goal rate, time to goal, and a trajectory plot. Verified certificates 
 
 On two cores the methods can certify side by side, one process each over one
 work dir (``--certify-only --threads 1 --methods ham-ca`` beside the same with
-ham-nn); a last run over that work dir reuses both and runs the demo.
+ham-nn); a last run over that work dir reuses both and runs the demo, or, with ``--table``,
+writes Table I's quadruped page (``quadruped_table``) from the methods certified there:
+
+    python bench/quadruped.py --iterations 8000 --samples 40000 --work-dir runs/qt --guard 10 \
+        --methods ham-nn ham-ca fvi dfvi mb --table
 """
 
 from __future__ import annotations
@@ -143,6 +147,38 @@ def _periods(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"a number of control periods (0 for none), got {text!r}")
     return value
+
+
+def table_rows(rows: dict, paper) -> list[str]:
+    """Table I's markdown: our rows (``rows``: method -> certify's row), then the paper's for ``paper``."""
+    lines = ["| method | mu, eps = 1e-2 | mu, eps = 1e-3 | training (s) | verification (s) "
+             "| mu, l alone: 1e-2 / 1e-3 |", "|---|---|---|---|---|---|"]
+    for m, r in rows.items():
+        lines.append(f"| {m} | {r['mu_0.01']:.2f} % | {r['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
+                     f"{r['verification_seconds']:.0f} | {r['by_l_mu_0.01']:.2f} % / {r['by_l_mu_0.001']:.2f} % |")
+    return lines + [f"| {m}, paper (GPU) | {PAPER[m]['mu_1e-2']:.2f} % | {PAPER[m]['mu_1e-3']:.2f} % | "
+                    f"{PAPER[m]['hours'] * 3600:.0f} | | |" for m in paper]
+
+
+def write_table(args, dr: DeepReachSettings, rows: dict) -> None:
+    """``--table``: the page quadruped_table, Table I's quadruped row for the methods certified, the
+    paper's five beside them; the methods not measured named."""
+    info, missing = machine(), [m for m in METHODS if m not in rows]
+    lines = ["## Table I on the quadruped (the shipped travel policy, DeepReach, verified alike)", "",
+             f"`{command()}` on {info['cpu']}, {info['cores']} cores, torch {info['torch']}, {info['date']}. "
+             f"DeepReach SIREN 3x{args.width}, {args.points:,} points, {args.iterations:,} iterations (FVI and D-FVI "
+             "without the gradient penalty, on the recorded commands' Bellman target); verification "
+             f"{args.samples:,} env rollouts, beta = {args.beta:g}"
+             + (f", the safe policy fall-guarded ({args.guard} periods, safe_gym.guard)" if args.guard else "")
+             + ". mu = % of the box outside the verified safe set; a fall counts as a violation whatever V.", "",
+             *table_rows(rows, METHODS)]
+    if missing:
+        lines += ["", f"Not measured at these sizes: {', '.join(missing)} (`--methods`; hours each on 2 cores)."]
+    markdown = "\n".join(lines)
+    print(markdown)
+    if not args.quick:
+        write("quadruped_table", {"machine": info, "command": command(), "deepreach": dr.__dict__, **rows,
+                                  "paper": PAPER, "missing": missing}, markdown)
 
 
 def cert_paths(work: Path, method: str, guard: int = 0) -> tuple[Path, Path]:
@@ -369,6 +405,9 @@ def main() -> None:
                          "value's gradients there (HamNNSettings.control_data)")
     ap.add_argument("--certify-only", action="store_true",
                     help="certify and verify --methods into --work-dir, then stop: no demo, no report")
+    ap.add_argument("--table", action="store_true",
+                    help="write Table I's quadruped page (quadruped_table) from --methods' verified certificates in "
+                         "--work-dir (certifying those not there yet): the table alone, no filter demo")
     ap.add_argument("--quick", action="store_true")
     add_device(ap)
     args = ap.parse_args()
@@ -411,6 +450,8 @@ def main() -> None:
         print(method, rows[method], flush=True)
     if args.certify_only:
         return
+    if args.table:
+        return write_table(args, dr, rows)
     if not np.isfinite(certs["ham-nn"].threshold):  # too few samples for eps = 1e-3 at this beta
         raise SystemExit(f"delta(1e-3) is infinite with {args.samples:,} samples at beta = {args.beta:g}: no demo")
     nn = certs["ham-nn"]
@@ -470,14 +511,8 @@ def main() -> None:
         "failure); the last two columns verify the same certificate with a rollout that falls judged by l alone "
         "(the paper's failure set: the obstacle).",
         "",
-        "| method | mu, eps = 1e-2 | mu, eps = 1e-3 | training (s) | verification (s) | mu, l alone: 1e-2 / 1e-3 |",
-        "|---|---|---|---|---|---|",
+        *table_rows(rows, rows),
     ]
-    for m, r in rows.items():
-        lines.append(f"| {m} | {r['mu_0.01']:.2f} % | {r['mu_0.001']:.2f} % | {r['training_seconds']:.0f} | "
-                     f"{r['verification_seconds']:.0f} | {r['by_l_mu_0.01']:.2f} % / {r['by_l_mu_0.001']:.2f} % |")
-    lines += [f"| {m}, paper (GPU) | {PAPER[m]['mu_1e-2']:.2f} % | {PAPER[m]['mu_1e-3']:.2f} % | "
-              f"{PAPER[m]['hours'] * 3600:.0f} | | |" for m in rows]
     lines += ["", f"Filter demo: {args.runs} runs of the PD goal seeker through the field {list(FIELD)} to the goal "
               f"{FIELD_GOAL} (30 s at most), from the env's random starts outside the verified BRT (outside the box or "
               "V > delta(1e-3), in their obstacle's frame); the Ham-NN certificate "
