@@ -89,6 +89,7 @@ class SafetyFilterWrapper(gym.Wrapper, gym.utils.RecordConstructorArgs):
     def reset(self, **kwargs):
         self._counts = dict(steps=0, interventions=0, outside=0, failures=0)
         self.look.hint = 0  # an episode's look-ahead does not depend on the one before
+        getattr(self.admit, "reset", lambda: None)()  # a rule that keeps something within an episode
         self.intervene.reset()
         return self.env.reset(**kwargs)
 

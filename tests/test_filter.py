@@ -776,3 +776,27 @@ def test_a_holds_worst_value_is_exact_above_the_bar_and_stays_below_it_otherwise
     np.testing.assert_array_equal(worst[above], exact[above])
     assert (worst[~above] < 0.3).all() and (worst >= exact).all()
     assert sum(calls) < values.size  # the fallen were not judged to the end
+
+
+def test_a_dead_end_is_searched_again_only_retry_steps_later(monkeypatch):
+    """KeepsMoving's search for a way out that found none is made again RETRY steps later (a dead
+    end lasts, and the search is the filter's dearest step); an admitted action or a new episode
+    ends the wait."""
+    from types import SimpleNamespace
+
+    from safe_gym.filters import liveness
+
+    searches = []
+    look = SimpleNamespace(threshold=0.0,
+                           advance_batch=lambda snaps, actions: searches.append(len(actions))
+                           or (np.zeros((len(actions), 5)), np.zeros((len(actions), 5)), np.zeros(len(actions), bool)),
+                           judge_batch=lambda states, failed: np.ones(len(states)))
+    rule = KeepsMoving(HOLDS, seconds=0.5)
+    monkeypatch.setattr(rule, "way_out", lambda look, moment, snaps, holds=None, each=False: np.full(len(snaps), -1.0))
+    moment, actions = SimpleNamespace(snapshot=np.zeros(5)), np.zeros((3, 2))
+    answers = [rule.first_admitted(look, moment, actions) for _ in range(liveness.RETRY + 2)]
+    assert answers == [None] * (liveness.RETRY + 2)
+    assert len(searches) == 2  # the first step and the RETRY-th after it, then waiting again
+    rule.reset()
+    rule.first_admitted(look, moment, actions)
+    assert len(searches) == 3  # a new episode searches at once

@@ -17,6 +17,7 @@ from safe_gym.filters.admit import Lookahead
 __all__ = ["KeepsMoving"]
 
 CHUNK = 512  # states judged in one call at least (_worst_along)
+RETRY = 5  # control periods: a search that found no way out is made again this many steps later
 
 
 class KeepsMoving:
@@ -27,7 +28,10 @@ class KeepsMoving:
     ``seconds``: a number, or a function of the state now (the bicycle's preset: the time
     its speed takes to drive 2 m, so that the way out is judged over the same stretch of road
     at any speed). Where no candidate keeps a way out, an intervention that judges by
-    ``safety`` alone (``NearestAdmissible(admit=...)`` as the fallback) takes over.
+    ``safety`` alone (``NearestAdmissible(admit=...)`` as the fallback) takes over; a dead end
+    lasts, so the search for a way out is made again only ``RETRY`` steps later while the
+    agent stays refused (a futile search costs some 9 ms, and a PPO agent learning on the
+    bicycle ran one on 17 % of its steps). Safety is ``safety``'s either way.
     """
 
     predicts = True
@@ -44,6 +48,11 @@ class KeepsMoving:
             raise ValueError("safety= takes a Lookahead: the way out is predicted, so is the step before it")
         self.margin = self.safety.margin
         self._hint = 0  # the hold that kept a way out last (tried first, alone, for the agent's action)
+        self._skip = 0  # steps left before a search that found no way out is made again
+
+    def reset(self) -> None:
+        """A new episode: no dead end remembered."""
+        self._skip = 0
 
     def bar(self, look) -> float:
         return self.safety.bar(look)
@@ -57,13 +66,14 @@ class KeepsMoving:
         snaps = [ahead]
         first = float(self.way_out(look, moment, snaps, [self._hint])[0])  # the hold that did last, alone
         if first >= self.bar(look):
+            self._skip = 0  # admitted: the next refusal searches afresh
             return min(score, first), value
         others = [k for k in range(len(self.holds)) if k != self._hint]
         if not others:
             return min(score, first), value
         best = self.way_out(look, moment, snaps, others, each=True)[0]
         if best.max() >= self.bar(look):
-            self._hint = others[int(np.argmax(best))]
+            self._hint, self._skip = others[int(np.argmax(best))], 0
         return min(score, max(first, float(best.max()))), value
 
     def first_admitted(self, look, moment, actions: np.ndarray) -> int | None:
@@ -71,7 +81,11 @@ class KeepsMoving:
         the first period of all of them in one prediction, then the holds of those it leaves
         above the bar in blocks (the nearest 8, 24 more, the rest: an intervention asks this
         of candidates nearest first, and the first block usually holds the answer), then the
-        safety rule for each that keeps a way out, in order."""
+        safety rule for each that keeps a way out, in order. None without a search for the
+        ``RETRY`` - 1 steps after one that found nothing."""
+        if self._skip:
+            self._skip -= 1
+            return None
         snaps, states, failed = look.advance_batch([moment.snapshot] * len(actions), actions)
         bar = self.bar(look)
         near = np.flatnonzero(look.judge_batch(states, failed) >= bar)
@@ -82,6 +96,7 @@ class KeepsMoving:
             for i in live:
                 if self.safety.first_admitted(look, moment, actions[i:i + 1]) is not None:
                     return int(i)
+        self._skip = RETRY - 1
         return None
 
     def way_out(self, look, moment, snaps, holds=None, each: bool = False) -> np.ndarray:
