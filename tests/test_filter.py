@@ -778,25 +778,56 @@ def test_a_holds_worst_value_is_exact_above_the_bar_and_stays_below_it_otherwise
     assert sum(calls) < values.size  # the fallen were not judged to the end
 
 
-def test_a_dead_end_is_searched_again_only_retry_steps_later(monkeypatch):
-    """KeepsMoving's search for a way out that found none is made again RETRY steps later (a dead
-    end lasts, and the search is the filter's dearest step); an admitted action or a new episode
-    ends the wait."""
+def test_a_dead_end_is_judged_by_the_safety_rule_alone_for_retry_steps(monkeypatch):
+    """After KeepsMoving's search found no way out, the next RETRY - 1 steps are judged by its
+    safety rule alone (a dead end lasts, and the search is the filter's dearest step: what
+    applies is what the fallback would apply); then, or in a new episode, the way out again."""
     from types import SimpleNamespace
 
     from safe_gym.filters import liveness
 
-    searches = []
-    look = SimpleNamespace(threshold=0.0,
-                           advance_batch=lambda snaps, actions: searches.append(len(actions))
-                           or (np.zeros((len(actions), 5)), np.zeros((len(actions), 5)), np.zeros(len(actions), bool)),
+    look = SimpleNamespace(threshold=0.0, period=0.05, judge=lambda state, failed: 1.0,
+                           advance=lambda snap, a: (np.zeros(5), np.zeros(5), False),
+                           advance_batch=lambda snaps, actions: (np.zeros((len(actions), 5)),) * 2
+                           + (np.zeros(len(actions), bool),),
                            judge_batch=lambda states, failed: np.ones(len(states)))
-    rule = KeepsMoving(HOLDS, seconds=0.5)
-    monkeypatch.setattr(rule, "way_out", lambda look, moment, snaps, holds=None, each=False: np.full(len(snaps), -1.0))
-    moment, actions = SimpleNamespace(snapshot=np.zeros(5)), np.zeros((3, 2))
-    answers = [rule.first_admitted(look, moment, actions) for _ in range(liveness.RETRY + 2)]
-    assert answers == [None] * (liveness.RETRY + 2)
-    assert len(searches) == 2  # the first step and the RETRY-th after it, then waiting again
+    safety = SimpleNamespace(predicts=True, margin=0.0, bar=lambda look: 0.0, score=lambda look, m, a: (1.0, 1.0),
+                             first_admitted=lambda look, m, actions: 7)
+    rule = KeepsMoving(HOLDS, seconds=0.5, safety=safety)
+    turns = []
+    monkeypatch.setattr(rule, "way_out", lambda look, moment, snaps, holds=None, each=False:
+                        turns.append(1) or (np.full((len(snaps), len(holds)), -1.0) if each
+                                            else np.full(len(snaps), -1.0)))
+    moment, agent, grid = SimpleNamespace(snapshot=np.zeros(5), state=np.zeros(5)), np.zeros(2), np.zeros((3, 2))
+
+    def step():
+        score = rule.score(look, moment, agent)[0]
+        return score, rule.first_admitted(look, moment, grid) if score < 0 else None
+
+    assert step() == (-1.0, None) and len(turns) == 3  # refused, and no candidate keeps a way out
+    assert [step() for _ in range(liveness.RETRY - 1)] == [(1.0, None)] * (liveness.RETRY - 1)
+    assert len(turns) == 3  # the safety rule alone: no turn judged
+    assert step() == (-1.0, None) and len(turns) == 6  # the way out again, and a dead end again
     rule.reset()
-    rule.first_admitted(look, moment, actions)
-    assert len(searches) == 3  # a new episode searches at once
+    assert step()[0] == -1.0 and len(turns) == 9  # a new episode: the way out at once
+    rule._skip, rule._alone = 2, False
+    assert rule.score(look, moment, agent)[0] == 1.0 and rule.first_admitted(look, moment, grid) == 7
+
+
+def test_keeps_moving_asks_its_safety_rule_only_where_the_hold_is_shorter_than_its_look_ahead():
+    """A hold that keeps a way out is a continuation: over a look-ahead of depth - 1 periods or
+    fewer, the safety rule's own continuations are not searched; over a longer one they are."""
+    from types import SimpleNamespace
+
+    asked = []
+    look = SimpleNamespace(threshold=0.0, period=0.05, judge=lambda state, failed: 1.0,
+                           advance=lambda snap, a: (np.zeros(5), np.zeros(5), False))
+    moment = SimpleNamespace(snapshot=np.zeros(5), state=np.zeros(5))
+    for depth, seconds, refused in ((2, 0.5, False), (11, 0.5, False), (12, 0.5, True)):
+        safety = SimpleNamespace(predicts=True, margin=0.0, depth=depth, bar=lambda look: 0.0,
+                                 score=lambda look, m, a: asked.append(1) or (-1.0, 1.0))
+        rule = KeepsMoving(HOLDS, seconds=seconds, safety=safety)  # 0.5 s: 10 periods
+        rule.way_out = lambda look, moment, snaps, holds=None, each=False: np.full(len(snaps), 2.0)
+        before = len(asked)
+        assert (rule.score(look, moment, np.zeros(2))[0] < 0) == refused
+        assert (len(asked) > before) == refused
