@@ -26,7 +26,7 @@ from reach._files import check_file_target, replace_atomically
 from reach.blackbox import BlackBox, flow
 from reach.hamiltonian.base import FrozenHamiltonian, Hamiltonian
 from reach.problem import ReachProblem
-from reach.training import FitSettings, fit
+from reach.training import FitSettings, fit, without_default_devices
 
 __all__ = ["ControlAffineNet", "Ensemble", "EnsembleSettings", "RobustHamiltonian", "fit_ensemble", "transitions"]
 
@@ -57,7 +57,7 @@ class EnsembleSettings:
             raise ValueError(f"disturbance must be >= 0, got {self.disturbance}")
 
     def to_json(self) -> dict:
-        return asdict(self)
+        return without_default_devices(asdict(self))
 
 
 def _mlp(n_in: int, width: int, n_out: int) -> nn.Sequential:

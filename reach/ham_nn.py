@@ -23,7 +23,7 @@ from reach.blackbox import BlackBox
 from reach.dataset import FACE_DEPTH, CollectSettings, Dataset, collect, label_transitions, toward_faces
 from reach.hamiltonian.neural import NeuralHamiltonian, calibrate_margin, train_control, train_hamiltonian
 from reach.hamiltonian.sampled import ProjectedFlowMax, control_grid
-from reach.training import FitSettings
+from reach.training import FitSettings, without_default_devices
 
 __all__ = ["GradientLabels", "HamNNSettings", "augmentation_data", "control_from_transitions", "control_grid",
            "gradient_costates", "learn_control", "learn_from_transitions", "learn_hamiltonian"]
@@ -95,7 +95,7 @@ class HamNNSettings:
             raise ValueError(f"margin_quantile must be in (0, 1), got {self.margin_quantile}")
 
     def to_json(self) -> dict:
-        return asdict(self)
+        return without_default_devices(asdict(self))
 
 
 def learn_hamiltonian(data: Dataset, problem: ReachProblem, settings: HamNNSettings, *, work_dir, tag: str,

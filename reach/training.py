@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 from reach._digest import tensor_digest
 from reach._files import check_file_target, checkpoint_metadata, replace_atomically
 
-__all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint"]
+__all__ = ["FitSettings", "fit", "load_checkpoint", "save_checkpoint", "without_default_devices"]
 
 Loss = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]  # (pred, target, weight) -> [B]
 
@@ -55,6 +55,18 @@ class FitSettings:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}")
+
+
+def without_default_devices(data: dict) -> dict:
+    """A settings object's ``asdict`` with each fit's ``device`` left out where it is None (the
+    default): a device says where a network trains, not what it is, and certificates made before
+    the field existed record their settings without it."""
+    out = {}
+    for key, value in data.items():
+        if isinstance(value, dict) and "device" in value and value["device"] is None:
+            value = {k: v for k, v in value.items() if k != "device"}
+        out[key] = value
+    return out
 
 
 def fit(model: nn.Module, inputs: torch.Tensor, targets: torch.Tensor, loss: Loss, settings: FitSettings,

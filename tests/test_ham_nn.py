@@ -244,6 +244,9 @@ def test_a_fit_names_its_device_and_a_checkpoint_resumes_on_another(tmp_path):
         assert torch.equal(a, b)
     with pytest.raises(ValueError, match="device must name a torch device"):
         FitSettings(device="gpu0")
+    # the settings a certificate records: a default device left out (as before the field existed)
+    assert "device" not in HamNNSettings().to_json()["fit"]
+    assert HamNNSettings(fit=FitSettings(device="cpu")).to_json()["fit"]["device"] == "cpu"
 
 
 def test_compute_certificate_trains_ham_nn_on_its_device(monkeypatch):
